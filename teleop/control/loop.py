@@ -1,0 +1,334 @@
+"""FixedRateLoop: a fixed-rate loop on an absolute monotonic schedule (default 1000 Hz).
+
+Deadline k is t0 + k*period, t0 being read once at start() and never re-anchored. A deadline that
+has already passed when its wait begins (the previous tick overran), or that we wake for so late
+that the following deadline has passed too, is counted in `missed_deadlines` and skipped: the loop
+waits for the next deadline in the future, never a burst of catch-up ticks (phase is kept).
+Invariant: executed_ticks + missed_deadlines == deadline_index + 1.
+
+Names follow loop-rate-limiters' RateLimiter (frequency, period, dt, slack, remaining(), sleep()).
+Times are seconds on the loop's monotonic clock unless a name ends in _us (microseconds).
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import os
+import sys
+import time
+from contextlib import suppress
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from teleop.errors import InputError
+
+_POLICY_NAMES = {
+    getattr(os, n): n
+    for n in ("SCHED_OTHER", "SCHED_BATCH", "SCHED_IDLE", "SCHED_FIFO", "SCHED_RR")
+    if hasattr(os, n)
+}
+
+
+@dataclass(frozen=True, slots=True)
+class LoopStats:
+    """Summary of the current or last run. Percentiles (numpy "linear") cover the last `history`
+    samples; maxima cover the whole run; NaN when there is no sample. Lateness = wake time minus
+    deadline (one sample per wake, none for tick 0, which defines t0); compute = time from the wake
+    to the end of the tick (run()) or to the next sleep() call."""
+
+    frequency_hz: float
+    executed_ticks: int
+    deadline_index: int
+    missed_deadlines: int
+    lateness_samples: int
+    lateness_p50_us: float
+    lateness_p99_us: float
+    lateness_p999_us: float
+    lateness_max_us: float
+    compute_samples: int
+    compute_p50_us: float
+    compute_p99_us: float
+    compute_p999_us: float
+    compute_max_us: float
+    gc_collections: int
+    scheduler: str | None
+    affinity: list[int] | None
+
+
+class FixedRateLoop:
+    """A fixed-rate loop. Drive it with run(tick), or RateLimiter style:
+    `loop.start(); while ...: work(); loop.sleep()` then `loop.stop()` (or `with loop:`).
+
+    frequency: Hz (> 0). spin_margin_s: sleep until this long before a deadline, then busy-spin.
+    history: samples kept per statistic (preallocated ring, no allocation in the loop).
+    manage_gc: at start() collect, gc.freeze() and gc.disable(); run gc.collect(0) while waiting
+      when more than gc_slack_s (default: half a period) is left before the deadline; at stop()
+      gc.unfreeze() (unless objects were already frozen before start()) and re-enable gc if it was
+      enabled before.
+    realtime: try SCHED_FIFO at `priority`; cpu: try to pin to that CPU. Failures fall back
+      quietly; `scheduler`, `affinity` and `fallback_reason` report what was obtained, and the
+      previous policy and affinity are restored at stop().
+    clock: monotonic seconds; sleep(seconds); wall_clock: seconds since the epoch (read once).
+    on_first_tick: called with no argument by run() after the first tick returns.
+    """
+
+    def __init__(
+        self, frequency: float = 1000.0, *, spin_margin_s: float = 2e-4, history: int = 2**17,
+        manage_gc: bool = True, gc_slack_s: float | None = None,
+        realtime: bool = False, priority: int = 50, cpu: int | None = None,
+        clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
+        wall_clock: Callable[[], float] = time.time,
+        on_first_tick: Callable[[], None] | None = None,
+    ) -> None:
+        if not (math.isfinite(frequency) and frequency > 0):
+            raise InputError(f"frequency must be a finite number of Hz > 0, got {frequency!r}")
+        if not (math.isfinite(spin_margin_s) and spin_margin_s >= 0):
+            raise InputError(f"spin_margin_s must be >= 0 s, got {spin_margin_s!r}")
+        if int(history) < 1:
+            raise InputError(f"history must be >= 1 sample, got {history!r}")
+        if cpu is not None and int(cpu) < 0:
+            raise InputError(f"cpu must be None or a CPU number >= 0, got {cpu!r}")
+        self._frequency = float(frequency)
+        self._period = 1.0 / self._frequency
+        self.spin_margin_s = float(spin_margin_s)
+        self.manage_gc = bool(manage_gc)
+        self.gc_slack_s = self._period / 2 if gc_slack_s is None else float(gc_slack_s)
+        self.realtime, self.priority = bool(realtime), int(priority)
+        self.cpu = None if cpu is None else int(cpu)
+        self._clock, self._sleep, self._wall_clock = clock, sleep, wall_clock
+        self._on_first_tick = on_first_tick
+        self._history = int(history)
+        self._late, self._comp = np.zeros(self._history), np.zeros(self._history)  # rings, s
+        self.t0_monotonic_s = math.nan  # monotonic time of deadline 0
+        self.t0_wall_s = math.nan  # wall-clock time read at t0
+        self.running = False
+        self.scheduler: str | None = None  # policy obtained at the last start(), e.g. "SCHED_FIFO"
+        self.affinity: list[int] | None = None  # CPUs allowed after the last start()
+        self.fallback_reason: str | None = None  # why realtime/cpu was not obtained, if it was not
+        self._prev_sched = self._prev_affinity = None
+        self._gc_active = self._gc_unfreeze = self._gc_was_enabled = False
+        self._reset()
+
+    def _reset(self) -> None:
+        self.deadline_index = 0  # k of the last deadline executed or missed
+        self.executed_ticks = 0  # deadlines reached (ticks run)
+        self.missed_deadlines = self.gc_collections = 0
+        self.slack = 0.0  # deadline minus time when the last wait began; < 0 when the tick overran
+        self._wake = math.nan
+        self._n_late = self._n_comp = 0
+        self._late_max = self._comp_max = -math.inf
+
+    frequency = property(lambda self: self._frequency, doc="Loop frequency, Hz.")
+    period = property(lambda self: self._period, doc="Loop period, s.")
+    dt = period
+
+    @property
+    def next_tick(self) -> float:
+        """Monotonic time of the next deadline, s."""
+        return self.t0_monotonic_s + (self.deadline_index + 1) * self._period
+
+    def deadline(self, k: int) -> float:
+        """Monotonic time of deadline k: t0 + k*period, s."""
+        return self.t0_monotonic_s + k * self._period
+
+    def wall_time(self, t: float) -> float:
+        """Wall-clock time (s since the epoch) of monotonic time t, from the single t0 anchor."""
+        return self.t0_wall_s + (t - self.t0_monotonic_s)
+
+    def remaining(self) -> float:
+        """Time left before the next deadline, s (negative when it has passed)."""
+        return self.next_tick - self._clock()
+
+    def __enter__(self) -> FixedRateLoop:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        """Set up scheduling and gc, reset the counters and anchor t0 (deadline 0 = now)."""
+        if self.running:
+            raise RuntimeError("FixedRateLoop.start(): the loop is already running")
+        self._acquire_os()
+        if self.manage_gc:
+            self._gc_was_enabled = gc.isenabled()
+            self._gc_unfreeze = gc.get_freeze_count() == 0
+            gc.collect()  # then freeze what survives, so that collections never scan it
+            gc.freeze()
+            gc.disable()
+            self._gc_active = True
+        self._reset()
+        self.running = True
+        t0 = self._clock()
+        self.t0_wall_s = self._wall_clock()
+        self.t0_monotonic_s = self._wake = t0
+        self.executed_ticks = 1
+
+    def stop(self) -> None:
+        """Restore gc, scheduler and affinity. Counters and statistics are kept. Idempotent."""
+        if not self.running:
+            return
+        self.running = False
+        if self._gc_active:
+            self._gc_active = False
+            if self._gc_unfreeze:
+                gc.unfreeze()
+            if self._gc_was_enabled:
+                gc.enable()
+        if self._prev_affinity is not None:
+            with suppress(OSError):
+                os.sched_setaffinity(0, self._prev_affinity)
+        if self._prev_sched is not None:
+            with suppress(OSError):
+                os.sched_setscheduler(0, *self._prev_sched)
+        self._prev_sched = self._prev_affinity = None
+
+    def _acquire_os(self) -> None:
+        self.scheduler = self.affinity = self.fallback_reason = None
+        reasons = []
+        if self.realtime:
+            try:
+                prev = (os.sched_getscheduler(0), os.sched_getparam(0))
+                fifo = os.SCHED_FIFO
+                lo, hi = os.sched_get_priority_min(fifo), os.sched_get_priority_max(fifo)
+                os.sched_setscheduler(0, fifo, os.sched_param(min(max(self.priority, lo), hi)))
+                self._prev_sched = prev
+            except (OSError, AttributeError) as exc:
+                reasons.append(f"SCHED_FIFO: {exc!r}")
+        if self.cpu is not None:
+            try:
+                prev_aff = os.sched_getaffinity(0)
+                os.sched_setaffinity(0, {self.cpu})
+                self._prev_affinity = prev_aff
+            except (OSError, AttributeError) as exc:
+                reasons.append(f"affinity {{{self.cpu}}}: {exc!r}")
+        with suppress(OSError, AttributeError):
+            policy = os.sched_getscheduler(0)
+            self.scheduler = _POLICY_NAMES.get(policy, f"policy {policy}")
+        with suppress(OSError, AttributeError):
+            self.affinity = sorted(os.sched_getaffinity(0))
+        self.fallback_reason = "; ".join(reasons) or None
+
+    def _index_after(self, t: float) -> int:
+        """Smallest k >= 0 with t0 + k*period > t."""
+        t0, p = self.t0_monotonic_s, self._period
+        k = max(0, math.floor((t - t0) / p) + 1)
+        while t0 + k * p <= t:
+            k += 1
+        while k > 0 and t0 + (k - 1) * p > t:
+            k -= 1
+        return k
+
+    def _wait(self, now: float, limit: int) -> bool:
+        """Wait for the next deadline < `limit` (an index); False (no wait) when there is none."""
+        t0, p, clock = self.t0_monotonic_s, self._period, self._clock
+        k = self.deadline_index + 1
+        d = t0 + k * p
+        self.slack = d - now
+        while True:
+            if now > d:  # deadline k passed before its wait began, or while we slept: skip
+                after = self._index_after(now)
+                self.missed_deadlines += min(after, limit) - k
+                k = after
+                d = t0 + k * p
+            if k >= limit:
+                self.deadline_index = limit - 1
+                return False
+            if self._gc_active and d - now > self.gc_slack_s:
+                gc.collect(0)
+                self.gc_collections += 1
+                now = clock()
+            rest = d - now - self.spin_margin_s
+            if rest > 0:
+                self._sleep(rest)
+            now = clock()
+            while now < d:
+                now = clock()
+            if now <= t0 + (k + 1) * p:
+                break
+        self.deadline_index = k
+        self.executed_ticks += 1
+        x = now - d
+        self._late[self._n_late % self._history] = x
+        self._n_late += 1
+        if x > self._late_max:
+            self._late_max = x
+        self._wake = now
+        return True
+
+    def _record_compute(self, now: float) -> None:
+        x = now - self._wake
+        self._comp[self._n_comp % self._history] = x
+        self._n_comp += 1
+        if x > self._comp_max:
+            self._comp_max = x
+
+    def sleep(self) -> None:
+        """Wait for the next deadline (RateLimiter style). The time since the last wake is recorded
+        as compute time. Starts the loop if needed (t0 = now, then waits one period)."""
+        if not self.running:
+            self.start()
+            now = self.t0_monotonic_s
+        else:
+            now = self._clock()
+            self._record_compute(now)
+        self._wait(now, sys.maxsize)
+
+    def run(
+        self, tick: Callable[[int, float], object], *, duration_s: float | None = None,
+        max_ticks: int | None = None, should_stop: Callable[[], bool] | None = None,
+    ) -> LoopStats:
+        """Call tick(k, t_deadline_s) at each deadline k (t_deadline_s = t0 + k*period, monotonic s)
+        until `max_ticks` ticks ran, the next deadline is at or after t0 + duration_s, or
+        should_stop() (called after each tick) returns True. At least one tick runs. start() and
+        stop() are called here (stop() also when tick raises). Returns stats()."""
+        if max_ticks is not None and max_ticks < 1:
+            raise InputError(f"max_ticks must be None or >= 1, got {max_ticks!r}")
+        if duration_s is not None and not duration_s > 0:
+            raise InputError(f"duration_s must be None or > 0 s, got {duration_s!r}")
+        self.start()
+        try:
+            limit = sys.maxsize
+            if duration_s is not None:  # the first index whose deadline is >= t0 + duration_s
+                t_end = self.t0_monotonic_s + duration_s
+                limit = self._index_after(t_end)
+                if limit > 1 and self.deadline(limit - 1) >= t_end:
+                    limit -= 1
+            clock, first = self._clock, self._on_first_tick
+            while True:
+                k = self.deadline_index
+                tick(k, self.t0_monotonic_s + k * self._period)
+                self._record_compute(clock())
+                if first is not None and self.executed_ticks == 1:
+                    first()
+                if max_ticks is not None and self.executed_ticks >= max_ticks:
+                    break
+                if should_stop is not None and should_stop():
+                    break
+                if not self._wait(clock(), limit):
+                    break
+        finally:
+            self.stop()
+        return self.stats()
+
+    def stats(self) -> LoopStats:
+        """Statistics summary (computed now; allocates, so call it outside the loop)."""
+
+        def summary(arr: np.ndarray, n: int, mx: float) -> tuple[int, float, float, float, float]:
+            m = min(n, self._history)
+            if m == 0:
+                return 0, math.nan, math.nan, math.nan, math.nan
+            p = np.percentile(arr[:m], (50.0, 99.0, 99.9)) * 1e6
+            return m, float(p[0]), float(p[1]), float(p[2]), mx * 1e6
+
+        late = summary(self._late, self._n_late, self._late_max)
+        comp = summary(self._comp, self._n_comp, self._comp_max)
+        return LoopStats(
+            self._frequency, self.executed_ticks, self.deadline_index, self.missed_deadlines,
+            *late, *comp, self.gc_collections, self.scheduler,
+            None if self.affinity is None else list(self.affinity),
+        )

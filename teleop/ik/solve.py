@@ -1,0 +1,163 @@
+"""Offline IK: iterate one method's partial steps to convergence, with seeded random restarts.
+
+Each iteration: e, J at q; stop if converged; dq = method(J, e); the step alpha*dq is scaled down to at
+most `max_step` rad (or m) per joint, applied with integrate() and clamped into the joint limits. If the
+error E = 1/2|e|^2 grew, the step is halved (up to 8 times) before it is accepted; gd-bb, non-monotone by
+design, is only held to E <= max of its last 10 values. A closed form that meets a singular Jacobian
+raises SingularJacobianError inside; that attempt ends with status "singular".
+
+Converged: position error <= tol_pos and rotation error <= tol_rot; for a tall task (fewer joints than
+task rows: F(q) = 0 has no exact solution in general) also the least-squares optimum |J^T e| <= tol_grad.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from teleop.errors import InputError, SingularJacobianError
+from teleop.ik.methods import StepState, check_fits, get_method
+from teleop.ik.tasks import Task, make_task
+from teleop.robot import Robot
+
+MAX_HALVINGS = 8
+
+
+@dataclass
+class IKResult:
+    q: np.ndarray
+    converged: bool
+    iterations: int          # iterations of all attempts together
+    pos_err: float           # m
+    rot_err: float           # rad
+    grad_norm: float         # |J^T e| at q
+    restarts_used: int       # attempts after the first
+    status: str              # converged | max-iters | singular | stalled
+    method: str = ""
+    task: str = ""
+    attempts: list = field(default_factory=list, repr=False)
+
+    def as_dict(self) -> dict:
+        return {"q": self.q.tolist(), "converged": self.converged, "iterations": self.iterations,
+                "pos_err_m": self.pos_err, "rot_err_rad": self.rot_err, "grad_norm": self.grad_norm,
+                "restarts_used": self.restarts_used, "status": self.status, "method": self.method,
+                "task": self.task}
+
+
+def solve(robot: Robot, target, method: str = "dls", task: str | Task = "pose", alpha: float | None = None,
+          tol_pos: float = 1e-6, tol_rot: float = 1e-5, tol_grad: float = 1e-9, max_iters: int | None = None,
+          restarts: int = 0, seed: int = 0, q0=None, max_step: float = 0.5, q_rest=None,
+          state: StepState | None = None) -> IKResult:
+    """Solve IK for `target` (pin.SE3 for "pose", a vector for the others) from q0 (default: the middle
+    of the joint ranges), then from up to `restarts` random starts drawn with `seed`. Returns the first
+    converged attempt, else the one with the smallest error."""
+    tk = make_task(task)
+    m = get_method(method)
+    tgt = tk.target(target)
+    shape = (tk.dim, robot.nv)
+    check_fits(m, shape)
+    alpha = m.alpha if alpha is None else float(alpha)
+    if not (alpha > 0.0 and np.isfinite(alpha)):
+        raise InputError(f"alpha must be a positive number, got {alpha}")
+    max_iters = m.max_iters if max_iters is None else int(max_iters)
+    base_state = state or StepState()
+    q_rest = None if q_rest is None else robot.check_q(q_rest)
+    rng = np.random.default_rng(seed)
+    start = robot.check_q(robot.middle() if q0 is None else q0)
+    tall = tk.dim > robot.nv
+
+    best, total = None, 0
+    for attempt in range(restarts + 1):
+        q_init = start if attempt == 0 else robot.random_q(rng)
+        st = StepState(**{k: getattr(base_state, k) for k in ("rcond", "damping", "posture_weight", "buss",
+                                                             "bb_alpha0", "bb_alpha_min", "bb_alpha_max")})
+        res = _attempt(robot, tk, tgt, m, st, q_init, alpha, tol_pos, tol_rot, tol_grad, max_iters, max_step,
+                       q_rest, tall)
+        total += res.iterations
+        res.restarts_used = attempt
+        if best is None or res.converged or (not best.converged and res.pos_err + res.rot_err <
+                                              best.pos_err + best.rot_err):
+            best = res
+        if res.converged:
+            break
+    best.iterations = total
+    best.method, best.task = m.name, tk.name
+    return best
+
+
+def _limited_step(robot, m, st, J, e, q, d_post, alpha, max_step):
+    """alpha * step, scaled to |dq|_inf <= max_step, with the joints it would push through a limit
+    taken out (their columns of J zeroed, the step recomputed: an active set), while that leaves J's rank
+    intact for the closed forms. None when the step is not finite."""
+    blocked = None
+    Jw = J
+    while True:
+        dq = alpha * m.step(Jw, e, st, d_post)
+        big = float(np.max(np.abs(dq))) if dq.size else 0.0
+        if not np.isfinite(big):
+            return None
+        if big > max_step:
+            dq *= max_step / big
+        if robot.limit_q_idx.size == 0:
+            return dq
+        qn = robot.integrate(q, dq)[robot.limit_q_idx]
+        hit = ((qn < robot.lower[robot.limit_q_idx]) & (dq[robot.limit_v_idx] < 0)) | \
+              ((qn > robot.upper[robot.limit_q_idx]) & (dq[robot.limit_v_idx] > 0))
+        new = hit if blocked is None else hit & ~blocked
+        if not new.any():
+            return dq
+        blocked = new if blocked is None else blocked | new
+        Jtry = J.copy()
+        Jtry[:, robot.limit_v_idx[blocked]] = 0.0
+        if m.name in ("left-pinv", "right-pinv") and np.linalg.matrix_rank(Jtry) < min(J.shape):
+            return dq  # the closed form would be singular without these joints: clamp instead
+        Jw = Jtry
+
+
+def _attempt(robot, tk, tgt, m, st, q, alpha, tol_pos, tol_rot, tol_grad, max_iters, max_step, q_rest, tall):
+    def measure(q):
+        T, Jl = robot.fk_jacobian(q)
+        e, J = tk.evaluate(T, Jl, tgt)
+        return e, J
+
+    e, J = measure(q)
+    E = 0.5 * float(e @ e)
+    recent = deque([E], maxlen=10)
+    status, it = "max-iters", 0
+    while True:
+        pe, re = tk.errors(e)
+        g = J.T @ e
+        if (pe <= tol_pos and re <= tol_rot) or (tall and float(np.linalg.norm(g)) <= tol_grad):
+            status = "converged"
+            break
+        if it >= max_iters:
+            break
+        d_post = None if q_rest is None else robot.difference(q, q_rest)
+        try:
+            dq = _limited_step(robot, m, st, J, e, q, d_post, alpha, max_step)
+        except SingularJacobianError:
+            status = "singular"
+            break
+        if dq is None:
+            status = "stalled"
+            break
+        bound = max(recent) if m.name == "gd-bb" else E
+        for _ in range(MAX_HALVINGS + 1):
+            q_new = robot.clamp(robot.integrate(q, dq))
+            e_new, J_new = measure(q_new)
+            E_new = 0.5 * float(e_new @ e_new)
+            if E_new <= bound:
+                break
+            dq *= 0.5
+        it += 1
+        if E_new > bound:  # no descent along this direction even for tiny steps: a local stationary point
+            status = "stalled"
+            break
+        st.took_step(robot.difference(q, q_new))
+        q, e, J, E = q_new, e_new, J_new, E_new
+        recent.append(E)
+    pe, re = tk.errors(e)
+    return IKResult(q=q, converged=status == "converged", iterations=it, pos_err=pe, rot_err=re,
+                    grad_norm=float(np.linalg.norm(J.T @ e)), restarts_used=0, status=status)
