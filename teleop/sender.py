@@ -1,0 +1,147 @@
+"""The sending side of target stream v1 (teleop.stream): UdpSender and stream_trajectory.
+
+stream_trajectory plays a trajectory to udp://HOST:PORT at a fixed rate, optionally impaired
+(jitter, loss, adjacent reordering, duplication) from a seeded RNG, so a receiver can be tested
+against a known, reproducible mix. Each call is a new sender start: a new session id.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+import uuid
+from dataclasses import dataclass
+
+import numpy as np
+
+from teleop.errors import InputError
+from teleop.sources.udp import parse_udp_url
+from teleop.stream import encode_target
+
+
+def new_session_id() -> str:
+    """A fresh random session id: 12 hex characters."""
+    return uuid.uuid4().hex[:12]
+
+
+class UdpSender:
+    """Fire-and-forget datagrams to udp://HOST:PORT (unconnected socket: no receiver is fine)."""
+
+    def __init__(self, url: str, session: str | None = None):
+        host, port = parse_udp_url(url)
+        try:
+            family, _, _, _, self.address = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
+        except socket.gaierror as exc:
+            raise InputError(f"cannot resolve UDP host {host!r}: {exc}") from None
+        self.url = url
+        self.session = session if session is not None else new_session_id()
+        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+
+    def send(self, data: bytes) -> None:
+        """Send raw bytes as one datagram (no checks: tests use it to send bad datagrams)."""
+        self._sock.sendto(data, self.address)
+
+    def send_target(self, seq: int, sender_time_s: float, position_m, quat_xyzw,
+                    mode: str = "absolute", engaged: bool = True, frame: str = "world") -> bytes:
+        """Encode one target of this sender's session and send it; returns the datagram."""
+        data = encode_target(self.session, seq, sender_time_s, position_m, quat_xyzw,
+                             mode=mode, engaged=engaged, frame=frame)
+        self.send(data)
+        return data
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def __enter__(self) -> UdpSender:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@dataclass
+class StreamStats:
+    """What stream_trajectory did. sent == generated − dropped_by_loss + duplicated.
+
+    generated: targets built (seq 0 .. generated−1). dropped_by_loss: never sent.
+    reordered: adjacent swaps (the later seq went first; a receiver sees the earlier one as stale).
+    duplicated: extra copies sent right after their original. sent: datagrams written.
+    """
+
+    session: str
+    generated: int = 0
+    dropped_by_loss: int = 0
+    reordered: int = 0
+    duplicated: int = 0
+    sent: int = 0
+
+
+def stream_trajectory(url: str, trajectory, rate_hz: float, duration_s: float,
+                      jitter_s: float = 0.0, loss: float = 0.0, reorder: float = 0.0,
+                      duplicate: float = 0.0, seed: int = 0, session: str | None = None,
+                      mode: str = "absolute", engaged: bool = True, frame: str = "world",
+                      clock=time.monotonic, sleep=time.sleep) -> StreamStats:
+    """Send floor(duration_s · rate_hz) targets; target k is due at start + k / rate_hz + u_k,
+    u_k ~ U(−jitter_s, +jitter_s) (seconds), carries t = k / rate_hz + u_k and trajectory(t).
+
+    trajectory: a callable t -> (position_m, quat_xyzw), or a registry name (teleop.sources.scripted).
+    loss, reorder, duplicate: per-target probabilities in [0, 1]. A reordered target is held and
+    sent right after the next surviving one; a duplicated datagram is sent twice in a row.
+    seed fixes the jitter and the impairments. session: default a new random id per call.
+    clock / sleep: injectable (seconds) so tests can run without real waiting.
+    """
+    rate_hz, duration_s = float(rate_hz), float(duration_s)
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise InputError(f"rate_hz must be positive, got {rate_hz!r}")
+    if not (math.isfinite(duration_s) and duration_s >= 0):
+        raise InputError(f"duration_s must be >= 0, got {duration_s!r}")
+    if not (math.isfinite(jitter_s) and 0.0 <= jitter_s < 0.5 / rate_hz):
+        raise InputError(f"jitter_s must be in [0, {0.5 / rate_hz:.4g}) at {rate_hz} Hz, got {jitter_s!r}")
+    for name, prob in (("loss", loss), ("reorder", reorder), ("duplicate", duplicate)):
+        if not 0.0 <= prob <= 1.0:
+            raise InputError(f"{name} must be a probability in [0, 1], got {prob!r}")
+    if isinstance(trajectory, str):
+        from teleop.sources.scripted import make_trajectory
+        trajectory = make_trajectory(trajectory)
+
+    rng = np.random.default_rng(seed)
+    n = int(math.floor(duration_s * rate_hz + 1e-9))
+    with UdpSender(url, session=session) as tx:
+        stats = StreamStats(session=tx.session)
+
+        def emit(data: bytes, r_dup: float) -> None:
+            tx.send(data)
+            stats.sent += 1
+            if r_dup < duplicate:
+                tx.send(data)
+                stats.sent += 1
+                stats.duplicated += 1
+
+        held = None  # (datagram, r_dup) waiting to go out after the next one
+        start = clock()
+        for k in range(n):
+            u = rng.uniform(-jitter_s, jitter_s) if jitter_s > 0 else 0.0
+            r_loss, r_reorder, r_dup = rng.random(3)  # always drawn: outcomes stay seed-stable
+            t_k = max(0.0, k / rate_hz + u)
+            wait = start + t_k - clock()
+            if wait > 0:
+                sleep(wait)
+            position, quat = trajectory(t_k)
+            data = encode_target(tx.session, k, t_k, position, quat, mode=mode,
+                                 engaged=engaged, frame=frame)
+            stats.generated += 1
+            if r_loss < loss:
+                stats.dropped_by_loss += 1
+            elif held is not None:
+                emit(data, r_dup)
+                emit(*held)
+                held = None
+                stats.reordered += 1
+            elif r_reorder < reorder:
+                held = (data, r_dup)
+            else:
+                emit(data, r_dup)
+        if held is not None:  # nothing came after it: it goes out late but in order
+            emit(*held)
+    return stats

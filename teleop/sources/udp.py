@@ -1,0 +1,173 @@
+"""UdpSource: targets from target-stream-v1 datagrams (teleop.stream) on a non-blocking UDP socket."""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import socket
+import sys
+import time
+import warnings
+from urllib.parse import urlsplit
+
+from teleop.errors import InputError, TeleopError
+from teleop.sources.base import Target
+from teleop.stream import MAX_DATAGRAM_BYTES, SessionGate, StreamCounters, StreamReject, decode_datagram
+
+DEFAULT_RCVBUF_BYTES = 256 * 1024  # Linux doubles it and caps it at net.core.rmem_max
+_SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
+
+
+def parse_udp_url(url: str) -> tuple[str, int]:
+    """'udp://HOST:PORT' → (host, port). IPv6 hosts in brackets: 'udp://[::1]:9000'."""
+    try:
+        parts = urlsplit(url)
+        host, port = parts.hostname, parts.port
+    except ValueError as exc:
+        raise InputError(f"bad UDP url {url!r}: {exc}") from None
+    if parts.scheme != "udp" or not host or port is None or parts.path not in ("", "/"):
+        raise InputError(f"expected udp://HOST:PORT, got {url!r}")
+    return host, port
+
+
+class UdpSource:
+    """Newest valid target from the datagrams queued since the last poll.
+
+    host, port: where to bind (port 0: the OS picks; see `.address`). Binding a non-loopback
+      address warns: the stream is unauthenticated.
+    max_per_poll: at most this many datagrams are read per poll(); the rest stay in the kernel
+      queue and `counters.flood` counts the polls that hit the cap.
+    clock: () -> seconds, read once per poll() and stamped as Target.receive_time_s.
+    session: pin this session id; any other is rejected as "wrong-session".
+    rcvbuf_bytes: requested SO_RCVBUF.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, max_per_poll: int = 64,
+                 clock=time.monotonic, session: str | None = None,
+                 rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES):
+        if type(port) is not int or not 0 <= port <= 65535:
+            raise InputError(f"port must be an int in 0..65535, got {port!r}")
+        if type(max_per_poll) is not int or max_per_poll < 1:
+            raise InputError(f"max_per_poll must be an int >= 1, got {max_per_poll!r}")
+        try:
+            family, _, _, _, sockaddr = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
+        except socket.gaierror as exc:
+            raise InputError(f"cannot resolve UDP host {host!r}: {exc}") from None
+        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
+            self._sock.bind(sockaddr)
+        except OSError as exc:
+            self._sock.close()
+            raise TeleopError(f"cannot bind UDP {host}:{port}: {exc}") from exc
+        self._sock.setblocking(False)
+        self._anc_size = 0
+        if _SO_RXQ_OVFL is not None and hasattr(self._sock, "recvmsg"):
+            try:
+                self._sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+                self._anc_size = socket.CMSG_SPACE(4)
+            except OSError:
+                pass
+        self.address: tuple[str, int] = self._sock.getsockname()[:2]
+        if not ipaddress.ip_address(self.address[0].split("%")[0]).is_loopback:
+            warnings.warn(f"UdpSource bound to non-loopback {self.address[0]}: anyone who can "
+                          "reach this port can move the arm", stacklevel=2)
+        self.max_per_poll = max_per_poll
+        self.counters = StreamCounters()
+        self._gate = SessionGate(pinned=session)
+        self._clock = clock
+        self._bufsize = MAX_DATAGRAM_BYTES + 1  # a longer datagram arrives truncated to this: oversized
+        self._closed = False
+
+    @classmethod
+    def from_url(cls, url: str, **kwargs) -> UdpSource:
+        """UdpSource.from_url("udp://127.0.0.1:9000", max_per_poll=...)."""
+        host, port = parse_udp_url(url)
+        return cls(host=host, port=port, **kwargs)
+
+    @property
+    def session(self) -> str | None:
+        """The current session id (None before the first valid datagram)."""
+        return self._gate.session
+
+    @property
+    def rcvbuf_bytes(self) -> int:
+        """SO_RCVBUF as the kernel set it."""
+        return self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+    def poll(self) -> Target | None:
+        """Read up to max_per_poll queued datagrams; return the newest accepted one, or None."""
+        if self._closed:
+            raise TeleopError("UdpSource.poll() after close()")
+        c = self.counters
+        now = self._clock()
+        newest: Target | None = None
+        n = 0
+        while n < self.max_per_poll:
+            try:
+                data = self._recv()
+            except (BlockingIOError, ConnectionError):  # empty queue (or a stray ICMP error)
+                break
+            n += 1
+            c.read += 1
+            try:
+                target = decode_datagram(data, now)
+                if self._gate.admit(target):
+                    c.session_changes += 1
+            except StreamReject as rej:
+                c.rejected[rej.reason] += 1
+                continue
+            c.accepted += 1
+            if newest is not None:  # the gate only admits newer targets: this one supersedes
+                c.superseded += 1
+            newest = target
+        if n == self.max_per_poll:
+            c.flood += 1
+        if newest is not None:
+            c.returned += 1
+        return newest
+
+    def _recv(self) -> bytes:
+        if not self._anc_size:
+            return self._sock.recv(self._bufsize)
+        data, ancdata, _flags, _addr = self._sock.recvmsg(self._bufsize, self._anc_size)
+        for level, kind, value in ancdata:
+            if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
+                # cumulative drops of this socket when the datagram was queued
+                self.counters.kernel_drops = max(self.counters.kernel_drops,
+                                                 int.from_bytes(value[:4], sys.byteorder))
+        return data
+
+    def read_kernel_drops(self) -> int | None:
+        """Current kernel drop count of this socket from /proc/net/udp[6] (Linux), or None.
+
+        Unlike the per-datagram SO_RXQ_OVFL value it also counts drops after the last datagram
+        read. Updates counters.kernel_drops. Costs a file read: call it for reports, not per tick.
+        """
+        if self._closed:
+            return None
+        inode = str(os.fstat(self._sock.fileno()).st_ino)
+        for name in ("/proc/net/udp", "/proc/net/udp6"):
+            try:
+                with open(name) as f:
+                    for line in f:
+                        cols = line.split()
+                        if len(cols) >= 13 and cols[9] == inode:
+                            drops = int(cols[12])
+                            self.counters.kernel_drops = max(self.counters.kernel_drops, drops)
+                            return drops
+            except OSError:
+                continue
+        return None
+
+    def close(self) -> None:
+        """Close the socket (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            self._sock.close()
+
+    def __enter__(self) -> UdpSource:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,250 @@
+"""Target stream format v1: one JSON object per UDP datagram (see docs/FORMATS.md).
+
+`decode_datagram` checks one datagram on its own (size, syntax, types, finiteness, quaternion);
+`SessionGate` applies the stateful session / sequence rules across datagrams. Both reject by
+raising `StreamReject`, whose `reason` is one of `REJECT_REASONS`. Neither ever raises anything
+else, whatever the bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import deque
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from teleop.errors import InputError, TeleopError
+from teleop.sources.base import Target
+
+FORMAT_VERSION = 1
+MAX_DATAGRAM_BYTES = 1024  # larger datagrams are rejected as "oversized" before parsing
+MAX_SESSION_CHARS = 64
+MAX_FRAME_CHARS = 64
+MAX_SEQ = 2**63 - 1
+QUAT_NORM_TOL = 1e-3  # |‖q‖ − 1| above this is "bad-quaternion"; within it q is normalised
+MODES = ("absolute", "relative")
+
+REJECT_REASONS = (
+    "oversized",
+    "malformed",
+    "version",
+    "non-finite",
+    "bad-quaternion",
+    "stale-seq",
+    "duplicate",
+    "wrong-session",
+)
+
+_REQUIRED = ("v", "session", "seq", "t", "mode", "engaged", "p", "q")
+_ALLOWED = frozenset(_REQUIRED + ("frame",))
+
+
+class StreamReject(TeleopError, ValueError):
+    """A datagram the stream refuses; `reason` is one of REJECT_REASONS."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+@dataclass
+class StreamCounters:
+    """Datagram accounting of a stream source. Between calls to poll() it always holds that
+    read == accepted + sum(rejected.values()) and accepted == returned + superseded.
+
+    read: datagrams taken from the socket. accepted: passed every check. rejected: per reason.
+    superseded: accepted but not returned because a newer one came in the same poll.
+    returned: handed to the caller. flood: polls that stopped at max_per_poll (more may be queued).
+    session_changes: times a new session id replaced the current one (sender restarts).
+    kernel_drops: datagrams the kernel dropped on a full receive buffer (Linux; 0 if unknown).
+    """
+
+    read: int = 0
+    accepted: int = 0
+    rejected: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REJECT_REASONS, 0))
+    superseded: int = 0
+    returned: int = 0
+    flood: int = 0
+    session_changes: int = 0
+    kernel_drops: int = 0
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def consistent(self) -> bool:
+        """True when both accounting identities hold."""
+        return (self.read == self.accepted + self.rejected_total
+                and self.accepted == self.returned + self.superseded)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def encode_target(session: str, seq: int, sender_time_s: float, position_m, quat_xyzw,
+                  mode: str = "absolute", engaged: bool = True, frame: str = "world") -> bytes:
+    """One v1 datagram (compact UTF-8 JSON). Raises InputError for anything decode would reject.
+
+    position_m: [x, y, z] metres; quat_xyzw: unit quaternion (sent as given, not normalised).
+    """
+    p = [float(x) for x in np.asarray(position_m, dtype=np.float64).reshape(-1)]
+    q = [float(x) for x in np.asarray(quat_xyzw, dtype=np.float64).reshape(-1)]
+    if len(p) != 3 or len(q) != 4:
+        raise InputError(f"position_m needs 3 values and quat_xyzw 4, got {len(p)} and {len(q)}")
+    if not all(math.isfinite(x) for x in p + q) or not math.isfinite(sender_time_s):
+        raise InputError(f"non-finite value in target: p={p} q={q} t={sender_time_s}")
+    if abs(math.hypot(*q) - 1.0) > QUAT_NORM_TOL:
+        raise InputError(f"quat_xyzw {q} is not unit norm (tolerance {QUAT_NORM_TOL})")
+    if isinstance(seq, bool) or not isinstance(seq, (int, np.integer)) or not 0 <= seq <= MAX_SEQ:
+        raise InputError(f"seq must be an int in [0, 2**63-1], got {seq!r}")
+    if mode not in MODES:
+        raise InputError(f"mode must be one of {MODES}, got {mode!r}")
+    _check_name("session", session, MAX_SESSION_CHARS, InputError)
+    _check_name("frame", frame, MAX_FRAME_CHARS, InputError)
+    obj = {"v": FORMAT_VERSION, "session": session, "seq": int(seq), "t": float(sender_time_s),
+           "mode": mode, "engaged": bool(engaged), "p": p, "q": q}
+    if frame != "world":
+        obj["frame"] = frame
+    data = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    if len(data) > MAX_DATAGRAM_BYTES:
+        raise InputError(f"encoded datagram is {len(data)} bytes > {MAX_DATAGRAM_BYTES}")
+    return data
+
+
+def decode_datagram(data: bytes, receive_time_s: float,
+                    max_bytes: int = MAX_DATAGRAM_BYTES) -> Target:
+    """Parse and check one datagram (stateless). Raises StreamReject, and nothing else.
+
+    Checks in order: oversized, malformed (UTF-8, JSON, object, keys, types), version,
+    non-finite (t, p, q), bad-quaternion. A quaternion within QUAT_NORM_TOL is normalised.
+    receive_time_s: local clock reading (seconds) stamped into the Target.
+    """
+    try:
+        return _decode(data, receive_time_s, max_bytes)
+    except StreamReject:
+        raise
+    except Exception as exc:  # never crash on input: anything unexpected is "malformed"
+        raise StreamReject("malformed", f"{type(exc).__name__}: {exc}") from None
+
+
+def _decode(data, receive_time_s, max_bytes) -> Target:
+    if len(data) > max_bytes:
+        raise StreamReject("oversized", f"{len(data)} bytes > {max_bytes}")
+    try:
+        obj = json.loads(bytes(data).decode("utf-8"), object_pairs_hook=_no_duplicate_keys)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise StreamReject("malformed", f"not UTF-8 JSON ({type(exc).__name__})") from None
+    if not isinstance(obj, dict):
+        raise StreamReject("malformed", f"top level is {type(obj).__name__}, not an object")
+    v = obj.get("v")
+    if type(v) is not int:
+        raise StreamReject("malformed", f"'v' must be an integer, got {v!r}")
+    if v != FORMAT_VERSION:
+        raise StreamReject("version", f"version {v} (this reader speaks {FORMAT_VERSION})")
+    missing = [k for k in _REQUIRED if k not in obj]
+    if missing:
+        raise StreamReject("malformed", f"missing {missing}")
+    extra = obj.keys() - _ALLOWED
+    if extra:
+        raise StreamReject("malformed", f"unknown keys {sorted(extra)}")
+    session = _check_name("session", obj["session"], MAX_SESSION_CHARS, _malformed)
+    frame = _check_name("frame", obj.get("frame", "world"), MAX_FRAME_CHARS, _malformed)
+    seq = obj["seq"]
+    if type(seq) is not int or not 0 <= seq <= MAX_SEQ:
+        raise StreamReject("malformed", f"'seq' must be an int in [0, 2**63-1], got {seq!r:.40}")
+    mode = obj["mode"]
+    if mode not in MODES:  # a non-string compares unequal
+        raise StreamReject("malformed", f"'mode' must be one of {MODES}, got {mode!r:.40}")
+    engaged = obj["engaged"]
+    if type(engaged) is not bool:
+        raise StreamReject("malformed", f"'engaged' must be true/false, got {engaged!r:.40}")
+    t = _number("t", obj["t"])
+    p = _vector("p", obj["p"], 3)
+    q = _vector("q", obj["q"], 4)
+    if not all(math.isfinite(x) for x in (t, *p, *q)):
+        raise StreamReject("non-finite", "NaN or infinity in t/p/q")
+    norm = math.hypot(*q)
+    if not abs(norm - 1.0) <= QUAT_NORM_TOL:  # also catches norm == 0 and overflow to inf
+        raise StreamReject("bad-quaternion", f"|q| = {norm:.6g}")
+    position = np.array(p, dtype=np.float64)
+    quat = np.array(q, dtype=np.float64) / norm
+    position.flags.writeable = False
+    quat.flags.writeable = False
+    return Target(session=session, seq=seq, sender_time_s=t, receive_time_s=receive_time_s,
+                  mode=mode, engaged=engaged, position_m=position, quat_xyzw=quat, frame=frame)
+
+
+def _no_duplicate_keys(pairs):
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        raise ValueError("duplicate key")
+    return obj
+
+
+def _malformed(msg: str) -> StreamReject:
+    return StreamReject("malformed", msg)
+
+
+def _check_name(key, value, max_chars, error):
+    if not isinstance(value, str) or not 1 <= len(value) <= max_chars:
+        raise error(f"'{key}' must be a string of 1..{max_chars} characters, got {value!r:.80}")
+    return value
+
+
+def _number(key, x) -> float:
+    if type(x) is float:
+        return x
+    if type(x) is int:  # bool is excluded by the exact type test
+        try:
+            return float(x)
+        except OverflowError:
+            raise StreamReject("non-finite", f"'{key}' integer too large for a float") from None
+    raise StreamReject("malformed", f"'{key}' must be a number, got {type(x).__name__}")
+
+
+def _vector(key, xs, n) -> list[float]:
+    if type(xs) is not list or len(xs) != n:
+        raise StreamReject("malformed", f"'{key}' must be a list of {n} numbers")
+    return [_number(key, x) for x in xs]
+
+
+class SessionGate:
+    """The stateful session and sequence rules (see docs/FORMATS.md, "Session rule").
+
+    pinned=None: the first accepted datagram fixes the session; a datagram with a session id never
+    seen before is a sender restart: it replaces the session and restarts the seq rule; a datagram
+    with a session id that was already replaced is "wrong-session". pinned="id": only that session
+    is accepted, any other is "wrong-session". Within the current session, seq must increase
+    strictly: lower than the newest accepted is "stale-seq", equal is "duplicate".
+    The `remember` most recent replaced ids are kept (older ones are forgotten).
+    """
+
+    def __init__(self, pinned: str | None = None, remember: int = 64):
+        self.pinned = pinned
+        self.session: str | None = pinned
+        self.newest_seq: int | None = None
+        self._retired: deque[str] = deque(maxlen=remember)
+
+    def admit(self, target: Target) -> bool:
+        """Accept `target` or raise StreamReject. Returns True when it replaced the session."""
+        sid = target.session
+        if sid == self.session:
+            newest = self.newest_seq
+            if newest is not None:
+                if target.seq < newest:
+                    raise StreamReject("stale-seq", f"seq {target.seq} < newest {newest}")
+                if target.seq == newest:
+                    raise StreamReject("duplicate", f"seq {target.seq} already accepted")
+            self.newest_seq = target.seq
+            return False
+        if self.pinned is not None:
+            raise StreamReject("wrong-session", f"session {sid!r} is not the pinned one")
+        if sid in self._retired:
+            raise StreamReject("wrong-session", f"session {sid!r} was already replaced")
+        changed = self.session is not None
+        if changed:
+            self._retired.append(self.session)
+        self.session, self.newest_seq = sid, target.seq
+        return changed
