@@ -117,7 +117,7 @@ class Robot:
                 if j not in support or info.get(full.names[j], {}).get("mimic") or full.names[j] in freeze]
         q_ref = pin.neutral(full)
         q_ref = np.clip(q_ref, full.lowerPositionLimit, full.upperPositionLimit)
-        model = pin.buildReducedModel(full, lock, q_ref) if lock else full
+        model = _reduce(full, lock, q_ref) if lock else full
         if model.njoints <= 1:
             raise RobotModelError(f"{where}: no joint moves frame {ee_frame!r}")
         bounded = np.ones(model.nq, bool)
@@ -191,7 +191,8 @@ class Robot:
     def middle(self) -> np.ndarray:
         """The middle of each bounded joint's range; neutral for unbounded joints. The default IK start."""
         q = pin.neutral(self.model)
-        return np.where(self.bounded, 0.5 * (self.lower + self.upper), q) if np.any(self.bounded) else q
+        mid = 0.5 * (np.where(self.bounded, self.lower, 0.0) + np.where(self.bounded, self.upper, 0.0))
+        return np.where(self.bounded, mid, q)
 
     def random_q(self, rng: np.random.Generator) -> np.ndarray:
         """A configuration drawn uniformly within the limits; unbounded angles uniformly in [-pi, pi)."""
@@ -210,6 +211,31 @@ class Robot:
 
     def __repr__(self) -> str:
         return f"Robot({self.model.name!r}, ee={self.ee_frame!r}, nq={self.nq}, nv={self.nv})"
+
+
+def _rename(model: pin.Model, old_to_new: dict[str, str]) -> None:
+    """Rename joints (model.names) and their JOINT frames in place."""
+    for j in range(model.njoints):
+        if model.names[j] in old_to_new:
+            model.names[j] = old_to_new[model.names[j]]
+    for i, f in enumerate(model.frames):
+        if f.type == pin.FrameType.JOINT and f.name in old_to_new:
+            f.name = old_to_new[f.name]
+            model.frames[i] = f
+
+
+def _reduce(full: pin.Model, lock: list[int], q_ref: np.ndarray) -> pin.Model:
+    """pin.buildReducedModel, working around its failure on a joint named like a link (common in
+    real URDFs): such joints get a temporary name while the model is reduced."""
+    links = {f.name for f in full.frames if f.type == pin.FrameType.BODY}
+    clash = {n: n + "#joint" for n in full.names if n in links}
+    if clash:
+        full = full.copy()
+        _rename(full, clash)
+    model = pin.buildReducedModel(full, lock, q_ref)
+    if clash:
+        _rename(model, {v: k for k, v in clash.items()})
+    return model
 
 
 def _find_frame(model: pin.Model, name: str, where: str = "") -> int:

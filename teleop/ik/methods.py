@@ -11,7 +11,9 @@ Methods (E(q) = 1/2 |e|^2, grad E = -J^T e):
 - pinv        dq = J+ e, J+ by SVD with cutoff rcond (any shape)
 - left-pinv   dq = (J^T J)^-1 J^T e (tall or square J)
 - right-pinv  dq = J^T (J J^T)^-1 e (wide or square J)
-- dls         dq = J^T (J J^T + lambda^2 I)^-1 e (any shape; robust near singularities)
+- dls         dq = J^T (J J^T + lambda^2 I)^-1 e (any shape; robust near singularities), with
+              lambda^2 = damping^2 + lm_weight * E (Sugihara's Levenberg-Marquardt damping: strong far
+              from a solution or at an unreachable target, vanishing near a solution)
 - transpose   dq = a_B J^T e with Buss's a_B = <e, J J^T e> / |J J^T e|^2 (or 1 with buss=False)
 - gd          dq = -grad E = J^T e; the step size is the caller's constant alpha
 - gd-bb       dq = -a_k grad E, a_k = s^T y / y^T y (Barzilai-Borwein, the lecture's formula), with
@@ -39,7 +41,8 @@ class StepState:
     """Parameters of the step methods and the memory gd-bb keeps between steps (explicit, copyable)."""
 
     rcond: float = 1e-6            # pinv: singular values below rcond * w_max are treated as zero
-    damping: float = 1e-2          # dls: lambda (task units: m and rad)
+    damping: float = 3e-3          # dls: lambda (task units: m and rad)
+    lm_weight: float = 1.0         # dls: lambda^2 = damping^2 + lm_weight * E (Sugihara's LM damping)
     posture_weight: float = 0.0    # w, 0 disables the posture term
     buss: bool = True              # transpose: Buss's optimal step scale
     bb_alpha0: float = 0.5         # gd-bb: first step size
@@ -83,10 +86,11 @@ def step_right_pinv(J, e, state, d_posture=None):
 
 
 def step_dls(J, e, state, d_posture=None):
+    lam2 = state.damping**2 + state.lm_weight * 0.5 * float(e @ e)
     if d_posture is None or state.posture_weight <= 0.0:
-        return linalg.damped(J, state.damping) @ e
+        return linalg.damped(J, np.sqrt(lam2)) @ e
     w = state.posture_weight
-    H = J.T @ J + (state.damping**2 + w) * np.eye(J.shape[1])
+    H = J.T @ J + (lam2 + w) * np.eye(J.shape[1])
     return np.linalg.solve(H, J.T @ e + w * d_posture)
 
 

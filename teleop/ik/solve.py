@@ -1,9 +1,12 @@
 """Offline IK: iterate one method's partial steps to convergence, with seeded random restarts.
 
 Each iteration: e, J at q; stop if converged; dq = method(J, e); the step alpha*dq is scaled down to at
-most `max_step` rad (or m) per joint, applied with integrate() and clamped into the joint limits. If the
-error E = 1/2|e|^2 grew, the step is halved (up to 8 times) before it is accepted; gd-bb, non-monotone by
-design, is only held to E <= max of its last 10 values. A closed form that meets a singular Jacobian
+most `max_step` rad (or m) per joint, applied with integrate() and clamped into the joint limits; joints
+the step would push through a limit are taken out of J and the step recomputed (an active set). If the
+error E = 1/2|e|^2 grew, the step is halved (up to 20 times) before it is accepted; gd-bb, non-monotone by
+design, is only held to E <= max of its last 10 values. If no halving descends (near a singularity the
+Newton direction is dominated by 1/sigma_min), one steepest-descent step (J^T e, Buss-scaled) is tried;
+if that fails too the attempt ends "stalled" (a local stationary point). A closed form that meets a singular Jacobian
 raises SingularJacobianError inside; that attempt ends with status "singular".
 
 Converged: position error <= tol_pos and rotation error <= tol_rot; for a tall task (fewer joints than
@@ -13,16 +16,17 @@ task rows: F(q) = 0 has no exact solution in general) also the least-squares opt
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from teleop.errors import InputError, SingularJacobianError
+from teleop.linalg import COND_MAX
 from teleop.ik.methods import StepState, check_fits, get_method
 from teleop.ik.tasks import Task, make_task
 from teleop.robot import Robot
 
-MAX_HALVINGS = 8
+MAX_HALVINGS = 20
 
 
 @dataclass
@@ -71,8 +75,8 @@ def solve(robot: Robot, target, method: str = "dls", task: str | Task = "pose", 
     best, total = None, 0
     for attempt in range(restarts + 1):
         q_init = start if attempt == 0 else robot.random_q(rng)
-        st = StepState(**{k: getattr(base_state, k) for k in ("rcond", "damping", "posture_weight", "buss",
-                                                             "bb_alpha0", "bb_alpha_min", "bb_alpha_max")})
+        st = replace(base_state)
+        st.reset()
         res = _attempt(robot, tk, tgt, m, st, q_init, alpha, tol_pos, tol_rot, tol_grad, max_iters, max_step,
                        q_rest, tall)
         total += res.iterations
@@ -111,9 +115,21 @@ def _limited_step(robot, m, st, J, e, q, d_post, alpha, max_step):
         blocked = new if blocked is None else blocked | new
         Jtry = J.copy()
         Jtry[:, robot.limit_v_idx[blocked]] = 0.0
-        if m.name in ("left-pinv", "right-pinv") and np.linalg.matrix_rank(Jtry) < min(J.shape):
+        if m.name in ("left-pinv", "right-pinv") and np.linalg.cond(Jtry) > COND_MAX:
             return dq  # the closed form would be singular without these joints: clamp instead
         Jw = Jtry
+
+
+def _descend(robot, measure, q, dq, bound):
+    """Halve dq until E at the new (clamped) q is <= bound; returns (q, e, J, E) of the last try."""
+    for _ in range(MAX_HALVINGS + 1):
+        q_new = robot.clamp(robot.integrate(q, dq))
+        e_new, J_new = measure(q_new)
+        E_new = 0.5 * float(e_new @ e_new)
+        if E_new <= bound:
+            break
+        dq = 0.5 * dq
+    return q_new, e_new, J_new, E_new
 
 
 def _attempt(robot, tk, tgt, m, st, q, alpha, tol_pos, tol_rot, tol_grad, max_iters, max_step, q_rest, tall):
@@ -144,15 +160,20 @@ def _attempt(robot, tk, tgt, m, st, q, alpha, tol_pos, tol_rot, tol_grad, max_it
             status = "stalled"
             break
         bound = max(recent) if m.name == "gd-bb" else E
-        for _ in range(MAX_HALVINGS + 1):
-            q_new = robot.clamp(robot.integrate(q, dq))
-            e_new, J_new = measure(q_new)
-            E_new = 0.5 * float(e_new @ e_new)
-            if E_new <= bound:
-                break
-            dq *= 0.5
+        q_new, e_new, J_new, E_new = _descend(robot, measure, q, dq, bound)
+        if E_new > bound:
+            # No descent along the method's direction (near a singularity the Newton direction is
+            # dominated by 1/sigma_min): fall back to the steepest-descent direction J^T e once.
+            g = J.T @ e
+            JJg = J @ g
+            den = float(JJg @ JJg)
+            dq = g * (float(e @ JJg) / den if den > 0.0 else 1.0)
+            big = float(np.max(np.abs(dq))) if dq.size else 0.0
+            if big > max_step:
+                dq *= max_step / big
+            q_new, e_new, J_new, E_new = _descend(robot, measure, q, dq, bound)
         it += 1
-        if E_new > bound:  # no descent along this direction even for tiny steps: a local stationary point
+        if E_new > bound:  # no descent even along the gradient: a local stationary point
             status = "stalled"
             break
         st.took_step(robot.difference(q, q_new))

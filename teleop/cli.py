@@ -1,0 +1,160 @@
+"""The `teleop` command line. Every reporting command takes --json and then prints one JSON object.
+
+Exit codes: 0 ok, 1 the job ran but failed (e.g. IK did not converge), 2 bad input or configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from teleop.errors import TeleopError
+
+ROBOTS_DIR = Path(__file__).resolve().parent.parent / "configs" / "robots"
+DEFAULT_ROBOT = ROBOTS_DIR / "arm7.urdf"
+
+
+def _robot(path: str | None, ee: str | None):
+    from teleop.robot import Robot
+
+    return Robot.from_urdf(path or DEFAULT_ROBOT, ee or "ee")
+
+
+def _emit(args, obj: dict, text: str) -> None:
+    print(json.dumps(obj) if args.json else text)
+
+
+# ------------------------------------------------------------------ teleop methods
+def cmd_methods(args) -> int:
+    from teleop.ik.methods import METHODS
+
+    rows = [{"name": m.name, "shapes": sorted(m.shapes), "alpha": m.alpha, "max_iters": m.max_iters,
+             "summary": m.summary} for m in METHODS.values()]
+    text = "\n".join(f"{r['name']:<11} J: {'/'.join(r['shapes']):<18} alpha={r['alpha']:<4} {r['summary']}"
+                     for r in rows)
+    _emit(args, {"methods": rows}, text)
+    return 0
+
+
+# ------------------------------------------------------------------ teleop ik
+def cmd_ik(args) -> int:
+    from teleop.ik.methods import StepState
+    from teleop.ik.solve import solve
+    from teleop.pose import parse_pose, pq_from_se3
+
+    robot = _robot(args.robot, args.ee)
+    T = parse_pose(args.target)
+    target = T if args.task == "pose" else T.translation
+    q0 = None if args.q0 is None else np.array([float(x) for x in args.q0.replace(",", " ").split()])
+    res = solve(robot, target, method=args.method, task=args.task, alpha=args.alpha, max_iters=args.max_iters,
+                restarts=args.restarts, seed=args.seed, q0=q0, tol_pos=args.tol_pos, tol_rot=args.tol_rot,
+                state=StepState(damping=args.damping))
+    p, quat = pq_from_se3(robot.fk(res.q))
+    out = res.as_dict() | {"robot": str(args.robot or DEFAULT_ROBOT), "ee": robot.ee_frame,
+                           "joint_names": robot.joint_names, "ee_position_m": p.tolist(),
+                           "ee_quat_xyzw": quat.tolist()}
+    text = (f"{res.status}: method {res.method}, task {res.task}, {res.iterations} iterations, "
+            f"{res.restarts_used} restarts\n"
+            f"  position error {res.pos_err:.3g} m, rotation error {res.rot_err:.3g} rad\n"
+            f"  q = {np.array2string(res.q, precision=5, max_line_width=200)}\n"
+            f"  ee = {np.array2string(p, precision=5)}  quat xyzw {np.array2string(quat, precision=5)}")
+    _emit(args, out, text)
+    return 0 if res.converged else 1
+
+
+# ------------------------------------------------------------------ teleop bench
+def cmd_bench(args) -> int:
+    from teleop import bench
+
+    if args.what == "ik":
+        robot = _robot(args.robot, args.ee)
+        methods = args.methods.split(",") if args.methods else None
+        res = bench.bench_ik(robot, n=args.n, seed=args.seed, methods=methods, task=args.task, start=args.start)
+        _emit(args, res, bench.format_ik_table(res))
+        return 0
+    raise TeleopError(f"unknown benchmark {args.what!r}")
+
+
+# ------------------------------------------------------------------ teleop demo
+def cmd_demo(args) -> int:
+    """The main job that exists so far: offline IK on the 7-DoF arm, every method, with a summary."""
+    from teleop.ik.methods import METHODS
+    from teleop.ik.solve import solve
+
+    robot = _robot(None, None)
+    rng = np.random.default_rng(args.seed)
+    targets = [robot.fk(robot.random_q(rng)) for _ in range(args.n)]
+    print(f"teleop demo: offline IK on {robot.model.name} ({robot.nv} joints, ee frame {robot.ee_frame!r}), "
+          f"{args.n} random reachable poses, cold start at mid-range, up to 10 seeded restarts")
+    print(f"{'method':<11} {'solved':>7} {'restarts':>9} {'iters med':>10} {'pos err max':>12} {'rot err max':>12}")
+    for m in METHODS.values():
+        if not m.accepts((6, robot.nv)):
+            print(f"{m.name:<11} {'-':>7}  (needs a {' or '.join(sorted(m.shapes))} Jacobian; this task is 6x7)")
+            continue
+        res = [solve(robot, T, method=m.name, restarts=10, seed=i) for i, T in enumerate(targets)]
+        ok = [r for r in res if r.converged]
+        print(f"{m.name:<11} {len(ok):>3}/{len(res):<3} {sum(r.restarts_used for r in res):>9} "
+              f"{np.median([r.iterations for r in res]):>10.0f} {max(r.pos_err for r in res):>12.2e} "
+              f"{max(r.rot_err for r in res):>12.2e}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="teleop", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("methods", help="list the IK methods and the Jacobian shapes they accept")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_methods)
+
+    s = sub.add_parser("ik", help="solve IK offline for one target pose")
+    s.add_argument("--robot", help=f"URDF path (default {DEFAULT_ROBOT.relative_to(ROBOTS_DIR.parent.parent)})")
+    s.add_argument("--ee", help="end-effector frame (default 'ee')")
+    s.add_argument("--task", choices=["pose", "position"], default="pose")
+    s.add_argument("--target", required=True, help='"x y z qx qy qz qw" (m, quaternion xyzw) or "x y z"')
+    s.add_argument("--method", default="dls")
+    s.add_argument("--alpha", type=float, help="partial-step factor (default: the method's)")
+    s.add_argument("--damping", type=float, default=3e-3, help="dls lambda")
+    s.add_argument("--max-iters", type=int)
+    s.add_argument("--restarts", type=int, default=10)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--q0", help="start configuration, nq numbers (default: mid-range)")
+    s.add_argument("--tol-pos", type=float, default=1e-6, help="m")
+    s.add_argument("--tol-rot", type=float, default=1e-5, help="rad")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_ik)
+
+    s = sub.add_parser("bench", help="benchmarks: ik")
+    s.add_argument("what", choices=["ik"])
+    s.add_argument("--robot")
+    s.add_argument("--ee")
+    s.add_argument("--n", type=int, default=1000)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--methods", help="comma-separated (default: every method that fits)")
+    s.add_argument("--task", choices=["pose", "position"], default="pose")
+    s.add_argument("--start", choices=["middle", "near"], default="middle")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_bench)
+
+    s = sub.add_parser("demo", help="the main job: offline IK on the 7-DoF arm with a summary")
+    s.add_argument("--n", type=int, default=20)
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(fn=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except TeleopError as exc:
+        print(f"teleop: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

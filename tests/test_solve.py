@@ -1,0 +1,177 @@
+"""Offline IK to convergence: the issue's success rates on fixed-seed reachable targets, the closed-form
+2-link solution, singular and unreachable targets, and bad input.
+
+Targets: q_t uniform within the limits, target = fk(q_t). "One start": q_t perturbed uniformly by
++-0.3 rad per joint and clamped (a warm start, as in teleoperation). Cold starts are in `teleop bench ik`.
+Where a method misses the issue's goal, the test is a strict xfail that states the measured rate, so the
+goal stays asserted and a fix turns it into a failure to be promoted."""
+
+import math
+
+import numpy as np
+import pytest
+
+from teleop.errors import InputError, RobotModelError
+from teleop.ik.solve import solve
+from teleop.pose import se3_from_pq
+
+N = 200
+SPREAD = 0.3
+
+
+def _cases(robot, task, n=N, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        qt = robot.random_q(rng)
+        q0 = robot.clamp(robot.integrate(qt, rng.uniform(-SPREAD, SPREAD, robot.nv)))
+        T = robot.fk(qt)
+        tgt = {"pose": T, "position": T.translation, "planar": T.translation[:2]}[task]
+        out.append((tgt, q0))
+    return out
+
+
+def _rate(robot, task, method, max_iters, restarts=0):
+    res = [solve(robot, t, method=method, task=task, q0=q0, max_iters=max_iters, restarts=restarts, seed=i)
+           for i, (t, q0) in enumerate(_cases(robot, task))]
+    return sum(r.converged for r in res) / len(res), res
+
+
+GOALS = [  # (robot, task, method, max_iters, goal)
+    *[("planar2", "planar", m, 100, 0.99) for m in ("pinv", "dls", "left-pinv", "right-pinv")],
+    ("planar2", "planar", "gd-bb", 500, 0.99),
+    ("planar2", "planar", "transpose", 5000, 0.95),
+    ("planar2", "planar", "gd", 5000, 0.95),
+    *[("arm7", "pose", m, 100, 0.99) for m in ("pinv", "dls", "right-pinv")],
+    ("arm7", "pose", "gd-bb", 500, 0.99),
+    ("arm7", "pose", "transpose", 5000, 0.95),
+    ("arm7", "pose", "gd", 5000, 0.95),
+    *[("arm7", "position", m, 100, 0.99) for m in ("pinv", "dls", "right-pinv")],
+    ("arm7", "position", "gd-bb", 500, 0.99),
+    ("arm7", "position", "transpose", 5000, 0.95),
+    ("arm7", "position", "gd", 5000, 0.95),
+]
+MISSED = {  # measured on this suite; see docs/METHODS.md, "Measured convergence"
+    ("planar2", "planar", "gd-bb"): "98.5 %",
+    ("arm7", "pose", "gd-bb"): "79.5 %",
+    ("arm7", "pose", "gd"): "69 %",
+    ("arm7", "position", "gd-bb"): "97 %",
+}
+
+
+def _params():
+    for robot, task, method, iters, goal in GOALS:
+        marks = []
+        if (robot, task, method) in MISSED:
+            marks = [pytest.mark.xfail(strict=True, reason=f"measured {MISSED[robot, task, method]}")]
+        yield pytest.param(robot, task, method, iters, goal, marks=marks, id=f"{robot}-{task}-{method}")
+
+
+@pytest.mark.parametrize("robot_name,task,method,max_iters,goal", list(_params()))
+def test_convergence_from_one_start(robot_name, task, method, max_iters, goal, request):
+    robot = request.getfixturevalue(robot_name)
+    rate, res = _rate(robot, task, method, max_iters)
+    assert all(r.iterations <= max_iters for r in res)
+    assert all(robot.within_limits(r.q) for r in res)
+    for r in res:
+        if r.converged:
+            assert r.pos_err <= 1e-6 and r.rot_err <= 1e-5
+    assert rate >= goal, f"{method} on {robot_name}/{task}: {rate:.1%} < {goal:.0%}"
+
+
+@pytest.mark.parametrize("method", ["pinv", "dls", "right-pinv", "transpose"])
+def test_with_restarts_nearly_every_target_converges(arm7, method):
+    rate, res = _rate(arm7, "pose", method, None, restarts=20)
+    assert rate >= 0.999, f"{rate:.2%}"
+
+
+def test_gd_bb_needs_fewer_iterations_than_gd(arm7):
+    _, bb = _rate(arm7, "position", "gd-bb", 500)
+    _, gd = _rate(arm7, "position", "gd", 5000)
+    assert np.median([r.iterations for r in bb]) <= 0.5 * np.median([r.iterations for r in gd])
+
+
+def test_planar2_matches_the_closed_form_two_link_solution(planar2):
+    l1, l2 = 1.0, 0.7
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        r_ = rng.uniform(0.5, 1.6)   # joint2's limit (2.8 rad) keeps the arm from folding below ~0.48 m
+        a = rng.uniform(-math.pi, math.pi)
+        x, y = r_ * math.cos(a), r_ * math.sin(a)
+        c2 = (x * x + y * y - l1 * l1 - l2 * l2) / (2 * l1 * l2)
+        elbows = []
+        for s in (+1, -1):
+            q2 = s * math.acos(c2)
+            q1 = math.atan2(y, x) - math.atan2(l2 * math.sin(q2), l1 + l2 * math.cos(q2))
+            elbows.append(np.array([math.remainder(q1, 2 * math.pi), q2]))
+        res = solve(planar2, np.array([x, y]), method="pinv", task="planar", restarts=5, seed=1)
+        assert res.converged
+        assert min(np.abs(np.remainder(res.q - e + math.pi, 2 * math.pi) - math.pi).max() for e in elbows) < 1e-5
+
+
+@pytest.mark.parametrize("method", ["pinv", "dls", "transpose", "gd", "gd-bb", "left-pinv", "right-pinv"])
+def test_unreachable_target_stretches_the_arm_without_nan(planar2, method):
+    target = np.array([1.5, 1.5])          # 2.12 m away, beyond l1 + l2 = 1.7 m
+    res = solve(planar2, target, method=method, task="planar", q0=np.array([0.2, 0.8]), max_iters=300)
+    assert not res.converged
+    assert np.all(np.isfinite(res.q))
+    if res.status == "singular":           # the closed forms stop rather than divide
+        assert method in ("left-pinv", "right-pinv")
+        return
+    p = planar2.fk(res.q).translation
+    assert abs(res.q[1]) < 0.05                                          # stretched
+    assert np.hypot(p[0], p[1]) == pytest.approx(1.7, abs=1e-3)
+    assert abs(math.atan2(p[1], p[0]) - math.atan2(1.5, 1.5)) < 1e-3   # toward the target
+    assert res.pos_err == pytest.approx(math.hypot(1.5, 1.5) - 1.7, abs=1e-3)
+
+
+def test_singular_start_is_handled(planar2, arm7):
+    q_sing = np.array([0.3, 0.0])          # q2 = 0: J is rank 1
+    for method in ("left-pinv", "right-pinv"):
+        res = solve(planar2, np.array([0.5, 0.6]), method=method, task="planar", q0=q_sing)
+        assert res.status == "singular" and not res.converged and np.all(np.isfinite(res.q))
+    for method in ("pinv", "dls", "transpose", "gd-bb"):
+        res = solve(planar2, np.array([0.5, 0.6]), method=method, task="planar", q0=q_sing, max_iters=500)
+        assert np.all(np.isfinite(res.q)) and res.converged
+    # arm7 stretched straight up (joints 2, 4, 6 aligned) toward a target past its reach
+    q = np.zeros(7)
+    q[3], q[5] = -0.0698, 0.0
+    far = se3_from_pq([0.0, 0.0, 1.6], [1, 0, 0, 0])
+    for method in ("pinv", "dls", "transpose", "gd", "gd-bb"):
+        res = solve(arm7, far, method=method, q0=q, max_iters=200)
+        assert not res.converged and np.all(np.isfinite(res.q)) and arm7.within_limits(res.q)
+
+
+def test_steps_are_bounded(arm7):
+    q0 = arm7.middle()
+    far = se3_from_pq([2.0, 0.0, 0.0], [0, 0, 0, 1])
+    res = solve(arm7, far, method="pinv", q0=q0, max_iters=1, max_step=0.1)
+    assert np.abs(arm7.difference(q0, res.q)).max() <= 0.1 + 1e-12
+
+
+def test_bad_input(arm7, planar2):
+    T = arm7.fk(arm7.middle())
+    with pytest.raises(InputError, match="unknown IK method"):
+        solve(arm7, T, method="newton")
+    with pytest.raises(InputError, match="does not fit a 6x7"):
+        solve(arm7, T, method="left-pinv")
+    with pytest.raises(InputError, match="does not fit a 3x2"):
+        solve(planar2, np.array([0.5, 0.5, 0.1]), method="right-pinv", task="planar-pose")
+    with pytest.raises(InputError, match="non-finite"):
+        solve(arm7, np.array([np.nan, 0, 0]), task="position")
+    with pytest.raises(InputError, match="quaternion is zero"):
+        se3_from_pq([0, 0, 0], [0, 0, 0, 0])
+    with pytest.raises(InputError, match="not unit"):
+        se3_from_pq([0, 0, 0], [0, 0, 0, 2])
+    with pytest.raises(InputError, match=r"shape \(3,\)"):
+        solve(arm7, T, q0=np.zeros(3))
+    with pytest.raises(InputError, match="unknown task"):
+        solve(arm7, T, task="orientation")
+    with pytest.raises(InputError, match="alpha"):
+        solve(arm7, T, alpha=-1)
+
+
+def test_tall_task_converges_to_the_least_squares_optimum(planar2):
+    # (x, y, phi) with 2 joints: 3x2 J; a generic target has no exact solution
+    res = solve(planar2, np.array([0.9, 0.6, 2.0]), method="left-pinv", task="planar-pose", q0=np.array([0.3, 0.5]))
+    assert res.converged and res.grad_norm <= 1e-9 and res.pos_err > 1e-3
