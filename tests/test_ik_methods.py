@@ -32,7 +32,10 @@ def test_each_step_equals_its_formula():
         st = StepState(damping=0.1)
         pinv = np.linalg.pinv(J)
         assert np.allclose(METHODS["pinv"].step(J, e, st), pinv @ e)
-        assert np.allclose(METHODS["dls"].step(J, e, st), J.T @ np.linalg.solve(J @ J.T + 0.01 * np.eye(shape[0]), e))
+        lam2 = 0.01 + 0.5 * (e @ e)    # damping^2 + lm_weight * E (Sugihara)
+        assert np.allclose(METHODS["dls"].step(J, e, st), J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(shape[0]), e))
+        assert np.allclose(METHODS["dls"].step(J, e, StepState(damping=0.1, lm_weight=0.0)),
+                           J.T @ np.linalg.solve(J @ J.T + 0.01 * np.eye(shape[0]), e))
         assert np.allclose(METHODS["gd"].step(J, e, st), J.T @ e)
         JJte = J @ J.T @ e
         assert np.allclose(METHODS["transpose"].step(J, e, st), (e @ JJte) / (JJte @ JJte) * (J.T @ e))
@@ -81,7 +84,7 @@ def test_posture_in_the_null_space_does_not_disturb_the_task():
         assert np.allclose(J @ dq, e)                      # the task is still solved exactly
         assert not np.allclose(dq, np.linalg.pinv(J) @ e)  # and the posture moved the null space
     dq = METHODS["dls"].step(J, e, st, d)
-    H = J.T @ J + (st.damping**2 + 0.5) * np.eye(7)
+    H = J.T @ J + (st.damping**2 + 0.5 * (e @ e) + 0.5) * np.eye(7)
     assert np.allclose(dq, np.linalg.solve(H, J.T @ e + 0.5 * d))
 
 

@@ -1,0 +1,42 @@
+"""Safety-layer building blocks: pure functions on joint velocities, no robot, no clock.
+
+Units: v in rad/s (or m/s for prismatic joints), a in rad/s^2, dt in s, distances in rad (or m).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def uniform_scale(v: np.ndarray, limit: np.ndarray) -> float:
+    """The largest factor k <= 1 with |k v_i| <= limit_i for every i: one factor for all joints, so the
+    direction of v is kept (MoveIt Servo's velocity scaling)."""
+    a = np.abs(v)
+    over = a > limit
+    if not over.any():
+        return 1.0
+    return float(np.min(limit[over] / a[over]))
+
+
+def stopping_speed(d: np.ndarray, a: np.ndarray, dt: float) -> np.ndarray:
+    """Largest speed from which a joint can still stop within distance d (>= 0) decelerating at a, in
+    discrete steps of dt: with n whole braking steps the distance covered is a dt^2 n(n+1)/2, and the
+    fraction f of one more step; v = (n + f) a dt. Exact for the integrator q += v dt."""
+    D = np.maximum(d, 0.0) / (a * dt * dt)
+    n = np.floor(0.5 * (np.sqrt(8.0 * D + 1.0) - 1.0))
+    f = np.clip((D - 0.5 * n * (n + 1.0)) / (n + 1.0), 0.0, 1.0)
+    return (n + f) * a * dt
+
+
+def singularity_scale(cond: float, low: float, high: float, moving_away: bool) -> float:
+    """MoveIt Servo's scheme: 1 below `low`, falling linearly to 0 at `high` (halt above). Moving away
+    from the singularity (the condition number decreasing) the range is doubled."""
+    if moving_away:
+        low, high = 2.0 * low, 2.0 * high
+    if not math.isfinite(cond) or cond >= high:
+        return 0.0
+    if cond <= low:
+        return 1.0
+    return (high - cond) / (high - low)

@@ -1,0 +1,223 @@
+"""placo's KinematicsSolver (a QP per step, eiquadprog) behind teleop's interfaces: the comparison side.
+
+`PlacoReference(robot)` builds a placo model from the same (mesh-stripped) URDF text as `robot` and offers
+- ``solve(target, q0) -> IKResult``: placo's one-QP-step ``solver.solve(True)`` repeated from q0 until our
+  tolerances hold, measured with OUR measure (``teleop.pose.pose_errors`` on ``robot.fk`` of the mapped q),
+  iterations counted as in ``teleop.ik.solve`` (steps taken; 0 when q0 already meets the tolerances);
+- ``step(q, target) -> q_next``: one QP per control tick, with velocity limits ``|dq| <= v_max * dt``.
+
+The QP (placo's soft tasks; cost ``weight * |A dq - b|^2``):
+- "pose": a frame task on ``robot.ee_frame`` (position weight 1 per m, orientation weight 1 per rad). placo's
+  error is the world-frame position error and ``log3(R_target R_ee^T)`` in world axes (not our SE(3) log in
+  the end-effector frame); both vanish at the same solutions, and every result is measured our way.
+- "position": a position task (world axes).
+- regularisation ``regularization * |dq|^2``; the default, ``StepState().damping**2``, is our dls's lambda^2;
+- posture (``posture_weight > 0``): a joints task ``posture_weight * |dq - (q_rest - q)|^2``, our dls's
+  posture term, toward ``q_rest`` (default ``robot.middle()``); continuous joints have no posture target.
+- joint limits: hard ``lower <= q + dq <= upper`` (placo's default; unbounded joints get +-1e10);
+- velocity limits (``step`` only): hard ``|dq| <= dt * v_max`` with ``robot.velocity_limit``.
+
+Configuration mapping: placo always adds a floating base (7 leading q entries, 6 v entries; masked with
+``mask_fbase(True)``) and keeps every joint of the URDF (a joint named like a link is renamed, see
+placo_urdf). Our q entries sit at ``get_joint_offset(name)``; the joints our Robot froze (e.g. the Panda's
+fingers) are masked (``mask_dof``) and held at the value our reduced model froze them at (Pinocchio's
+neutral, clipped into the limits).
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pinocchio as pin
+
+from teleop.errors import InputError, RobotModelError
+from teleop.ik.methods import StepState
+from teleop.ik.solve import IKResult
+from teleop.ik.tasks import make_task
+from teleop.pose import pose_errors
+from teleop.robot import Robot, strip_urdf
+
+UNBOUNDED_LIMIT = 1e10  # placo needs finite bounds; a joint our Robot leaves unbounded gets these (rad or m)
+JOINT_SUFFIX = "__joint"
+
+
+def placo_urdf(text: str) -> tuple[str, dict[str, str]]:
+    """The URDF text placo gets, and the joint renames in it: no <visual>/<collision> (placo would load
+    meshes), and a joint named like a link renamed to name + JOINT_SUFFIX, because placo looks frames up
+    by name only and fails on "Several frames match"."""
+    root = ET.fromstring(strip_urdf(text))
+    links = {link.get("name") for link in root.iter("link")}
+    names = {j.get("name") for j in root.iter("joint")}
+    rename = {}
+    for j in root.iter("joint"):
+        n = j.get("name")
+        if n in links:
+            new = n + JOINT_SUFFIX
+            while new in names or new in links:
+                new += "_"
+            rename[n] = new
+            j.set("name", new)
+    for m in root.iter("mimic"):
+        if m.get("joint") in rename:
+            m.set("joint", rename[m.get("joint")])
+    return ET.tostring(root, encoding="unicode"), rename
+
+
+class PlacoReference:
+    """placo's KinematicsSolver for one Robot and its end-effector frame.
+
+    Parameters: `task` "pose" (target a pin.SE3, T_world_target) or "position" (a 3-vector in m, world
+    axes, or a pin.SE3 whose translation is used); `posture_weight` and `q_rest` as in our dls;
+    `dt` the control period in s, needed by `step` (velocity limits); `regularization` the weight of |dq|^2.
+    """
+
+    def __init__(self, robot: Robot, task: str = "pose", posture_weight: float = 0.0, q_rest=None,
+                 dt: float | None = None, regularization: float | None = None):
+        import placo  # optional dependency: only the comparison needs it
+
+        if task not in ("pose", "position"):
+            raise InputError(f"PlacoReference supports the tasks 'pose' and 'position', not {task!r}")
+        self.robot, self.task = robot, make_task(task)
+        text, rename = placo_urdf(robot.urdf_text)
+        self.wrapper = w = placo.RobotWrapper("", 0, text)  # a path is needed, even unused: ""
+        if robot.ee_frame not in set(w.frame_names()):
+            raise RobotModelError(f"placo does not know the frame {robot.ee_frame!r}")
+        self.solver = s = placo.KinematicsSolver(w)
+        s.mask_fbase(True)
+        pm, ours = w.model, robot.model
+
+        # Where our q entries live in placo's q; the frozen joints' values in placo's q.
+        self._iq = np.empty(robot.nq, int)
+        self.placo_names = [rename.get(n, n) for n in robot.joint_names]  # ours, in placo's naming
+        for j in range(1, ours.njoints):
+            name, jm = self.placo_names[j - 1], ours.joints[j]
+            if not pm.existJointName(name):
+                raise RobotModelError(f"placo's model has no joint {name!r}")
+            pj = pm.joints[pm.getJointId(name)]
+            if (pj.nq, pj.nv) != (jm.nq, jm.nv) or w.get_joint_offset(name) != pj.idx_q \
+                    or w.get_joint_v_offset(name) != pj.idx_v:
+                raise RobotModelError(f"joint {name!r}: placo's layout differs from Pinocchio's")
+            self._iq[jm.idx_q:jm.idx_q + jm.nq] = np.arange(pj.idx_q, pj.idx_q + pj.nq)
+            w.set_velocity_limit(name, float(robot.velocity_limit[jm.idx_v]))
+            if jm.nq == 1 and not robot.bounded[jm.idx_q]:
+                w.set_joint_limits(name, -UNBOUNDED_LIMIT, UNBOUNDED_LIMIT)
+        if np.array_equal(self._iq, np.arange(self._iq[0], self._iq[0] + robot.nq)):
+            self._iq = slice(int(self._iq[0]), int(self._iq[0]) + robot.nq)  # the usual case: faster
+        self.frozen = [n for n in list(pm.names)[2:] if n not in set(self.placo_names)]  # placo's names
+        for name in self.frozen:
+            s.mask_dof(name)
+        self._q_full = np.clip(pin.neutral(pm), pm.lowerPositionLimit, pm.upperPositionLimit)
+        self._q_full[:7] = (0, 0, 0, 0, 0, 0, 1)  # the floating base at the origin: world = URDF root
+
+        if task == "pose":
+            self.ee_task = s.add_frame_task(robot.ee_frame, np.eye(4))
+            self.ee_task.configure("ee", "soft", 1.0, 1.0)
+        else:
+            self.ee_task = s.add_position_task(robot.ee_frame, np.zeros(3))
+            self.ee_task.configure("ee", "soft", 1.0)
+        reg = StepState().damping ** 2 if regularization is None else float(regularization)
+        self.regularization_task = s.add_regularization_task(reg) if reg > 0 else None
+        self.posture_task = None
+        if posture_weight > 0.0:
+            q_rest = robot.middle() if q_rest is None else robot.check_q(q_rest)
+            self.posture_task = s.add_joints_task()
+            self.posture_task.set_joints({self.placo_names[j - 1]: float(q_rest[ours.joints[j].idx_q])
+                                          for j in range(1, ours.njoints) if ours.joints[j].nq == 1})
+            self.posture_task.configure("posture", "soft", float(posture_weight))
+        self.dt = None
+        if dt is not None:
+            if not (dt > 0 and np.isfinite(dt)):
+                raise InputError(f"dt must be a positive number of seconds, got {dt}")
+            self.dt = s.dt = float(dt)
+        self._velocity_limits = False
+        self._started = False  # step() has written the whole state once
+
+    # ---------------------------------------------------------------- state mapping
+    def to_placo(self, q: np.ndarray) -> np.ndarray:
+        """placo's q (floating base at the origin, frozen joints at their values) for our q."""
+        qp = self._q_full.copy()
+        qp[self._iq] = q
+        return qp
+
+    def from_placo(self, q_placo: np.ndarray) -> np.ndarray:
+        """Our q from placo's q."""
+        return np.array(q_placo, dtype=float)[self._iq]
+
+    def set_q(self, q: np.ndarray, full: bool = True) -> None:
+        """Put our q into placo's state (in place) and update its kinematics. With full=False only our
+        joints' entries are written: the masked base and frozen joints never move once set."""
+        state_q = self.wrapper.state.q  # a view on placo's vector (fetch anew: solve(True) replaces it)
+        if full:
+            state_q[:] = self._q_full
+        state_q[self._iq] = q
+        self.wrapper.update_kinematics()
+
+    def get_q(self) -> np.ndarray:
+        """Our q from placo's state (a copy)."""
+        return self.wrapper.state.q[self._iq].copy()
+
+    def set_target(self, target) -> None:
+        """T_world_target (pin.SE3) for "pose"; a position (m, world axes) or an SE3 for "position"."""
+        if self.task.name == "pose":
+            self.ee_task.T_world_frame = target.homogeneous
+        else:
+            self.ee_task.target_world = target.translation if isinstance(target, pin.SE3) else target
+
+    def _use_velocity_limits(self, on: bool) -> None:
+        if on != self._velocity_limits:
+            self.solver.enable_velocity_limits(on)
+            self._velocity_limits = on
+
+    def errors(self, q: np.ndarray, target) -> tuple[float, float]:
+        """(position error m, rotation error rad) at our q, our measure; rotation 0 for "position"."""
+        T = self.robot.fk(q)
+        if self.task.name == "pose":
+            return pose_errors(T, target)
+        return float(np.linalg.norm(target - T.translation)), 0.0
+
+    # ---------------------------------------------------------------- offline solve
+    def solve(self, target, q0=None, tol_pos: float = 1e-6, tol_rot: float = 1e-5,
+              max_iters: int = 100) -> IKResult:
+        """Repeat placo's QP step from q0 (default robot.middle()) until pos <= tol_pos (m) and
+        rot <= tol_rot (rad), or max_iters steps. Status: converged | max-iters | stalled (placo's QP
+        raised, e.g. infeasible from a start outside the joint limits)."""
+        tgt = self.task.target(target)
+        q = self.robot.check_q(self.robot.middle() if q0 is None else q0)
+        self._use_velocity_limits(False)
+        self.set_q(q)
+        self.set_target(tgt)
+        status, it = "max-iters", 0
+        while True:
+            pe, re = self.errors(q, tgt)
+            if pe <= tol_pos and re <= tol_rot:
+                status = "converged"
+                break
+            if it >= max_iters:
+                break
+            try:
+                self.solver.solve(True)
+            except RuntimeError:
+                status = "stalled"
+                break
+            self.wrapper.update_kinematics()
+            q = self.get_q()
+            it += 1
+        e, J = self.task.error_jacobian(self.robot, q, tgt)
+        return IKResult(q=q, converged=status == "converged", iterations=it, pos_err=pe, rot_err=re,
+                        grad_norm=float(np.linalg.norm(J.T @ e)), restarts_used=0, status=status,
+                        method="placo", task=self.task.name)
+
+    # ---------------------------------------------------------------- per tick
+    def step(self, q: np.ndarray, target) -> np.ndarray:
+        """One control tick: our q (nq) and a target (not validated: a pin.SE3 for "pose", a position for
+        "position") in, the next q out, with |dq| <= v_max * dt and q within the joint limits. placo raises
+        RuntimeError when the QP is infeasible (q outside its joint limits)."""
+        if self.dt is None:
+            raise InputError("PlacoReference.step needs dt (the loop period in s)")
+        self._use_velocity_limits(True)
+        self.set_q(q, full=not self._started)
+        self._started = True
+        self.set_target(target)
+        self.solver.solve(True)
+        return self.wrapper.state.q[self._iq].copy()
