@@ -1,0 +1,290 @@
+"""Run configuration: TOML (stdlib ``tomllib``) checked against a schema, written back with ``tomli_w``.
+
+The schema is the dataclasses below: every field has a type (that of its default; a tuple default means a
+list of floats), a unit (in its name, e.g. ``_s``, ``_hz``, ``_m``, ``_rad``), a range, a default and a doc.
+``load(path, overrides)`` layers defaults, then the file, then overrides (``{"loop.rate_hz": "500"}`` or
+``["loop.rate_hz=500"]``; strings are parsed to the key's type). Any unknown key or bad value raises
+``ConfigError`` naming the dotted key and where it came from (the file, or ``--set key=value``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tomli_w
+
+from teleop.control.shaping import ShapingConfig
+from teleop.errors import ConfigError, InputError
+from teleop.ik.methods import METHODS
+from teleop.sources.udp import parse_udp_url
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+TRAJECTORY_NAMES = ("circle", "figure8", "line", "waypoints", "hold")
+
+
+def _f(default, unit="", lo=None, hi=None, doc="", *, lo_open=False, hi_open=False, choices=None):
+    """A schema field: the default plus its unit, range [lo, hi] (open ends if asked), choices and doc."""
+    meta = dict(unit=unit, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, choices=choices, doc=doc)
+    return field(default=default, metadata=meta)
+
+
+class _Section:
+    def to_dict(self) -> dict:  # lists, not tuples: TOML and JSON
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+@dataclass(frozen=True)
+class LoopConfig(_Section):
+    rate_hz: float = _f(1000.0, "Hz", 1, 10000, "control loop rate")
+    spin_margin_s: float = _f(0.0002, "s", 0, 0.01, "busy-wait this long before each deadline instead of sleeping")
+    realtime: bool = _f(False, "", doc="try SCHED_FIFO (needs privileges; a warning if refused)")
+    cpu: int = _f(-1, "", -1, 4095, "pin the loop to this CPU; -1 = no pinning")
+
+
+@dataclass(frozen=True)
+class RobotConfig(_Section):
+    urdf: str = _f("configs/robots/arm7.urdf", "path", doc="URDF; a relative path is tried from the CWD, then the repo root")
+    ee: str = _f("ee", "frame", doc="end-effector frame name")
+    q0: tuple[float, ...] = _f((), "rad", doc="initial joint positions; empty = middle of the joint ranges")
+
+    def urdf_path(self) -> Path:
+        """The URDF path: as given if absolute or found from the CWD, else relative to the repo root."""
+        p = Path(self.urdf).expanduser()
+        for cand in (p,) if p.is_absolute() else (p, REPO_ROOT / p):
+            if cand.exists():
+                return cand
+        raise ConfigError(f"robot.urdf = {self.urdf!r}: no such file (looked in the CWD and {REPO_ROOT})")
+
+
+@dataclass(frozen=True)
+class IkConfig(_Section):
+    method: str = _f("dls", "", doc="IK step method", choices=tuple(METHODS))
+    alpha: float = _f(0.0, "", 0, 10, "step fraction; 0 = the method's default")
+    steps_per_tick: int = _f(1, "", 1, 50, "IK steps per control tick")
+    damping: float = _f(0.003, "", 0, 1, "dls damping lambda")
+    rcond: float = _f(1e-6, "", 0, 1, "relative singular-value cutoff of the SVD pseudo-inverse")
+    posture_weight: float = _f(1e-5, "", 0, 10, "weight of the pull toward q_rest (null space for the pinv methods, regulariser for dls)")
+    q_rest: tuple[float, ...] = _f((), "rad", doc="rest posture; empty = robot.q0")
+
+
+@dataclass(frozen=True)
+class SafetyConfig(_Section):
+    hold_after_s: float = _f(0.1, "s", 0, 10, "no fresh target for this long -> hold")
+    halt_after_s: float = _f(0.5, "s", 0, 60, "no fresh target for this long -> halt (decelerate to rest); >= hold_after_s")
+    resume_distance_m: float = _f(0.02, "m", 0, 1, "resume only when the target is this close to the ee")
+    resume_angle_rad: float = _f(0.2, "rad", 0, math.pi, "... and this close in orientation")
+    position_margin_rad: float = _f(0.01, "rad", 0, 0.5, "keep this far inside the joint limits")
+    velocity_scale: float = _f(1.0, "", 0, 1, "fraction of the URDF joint velocity limits", lo_open=True)
+    acceleration_scale: float = _f(1.0, "", 0, 1, "fraction of the joint acceleration limits", lo_open=True)
+    max_ee_speed_mps: float = _f(1.0, "m/s", 0, 10, "end-effector linear speed limit", lo_open=True)
+    max_ee_angular_speed_radps: float = _f(3.0, "rad/s", 0, 50, "end-effector angular speed limit", lo_open=True)
+    cond_slowdown: float = _f(30.0, "", 1, 1e6, "Jacobian condition number where slowing down starts")
+    cond_halt: float = _f(100.0, "", 1, 1e6, "Jacobian condition number where motion halts; > cond_slowdown")
+    max_error_m: float = _f(0.5, "m", 0, 10, "bound on the reference's distance from the ee (limits lurches)", lo_open=True)
+
+
+@dataclass(frozen=True)
+class ShapingSection(_Section):
+    max_extrapolation_s: float = _f(0.05, "s", 0, 1, "how long past the newest target a late motion is continued")
+    max_extrapolation_m: float = _f(0.03, "m", 0, 1, "how far past it (position)")
+    max_extrapolation_rad: float = _f(0.2, "rad", 0, math.pi, "how far past it (rotation angle)")
+    min_period_s: float = _f(0.002, "s", 0, 10, "receive intervals are clamped to at least this", lo_open=True)
+    max_period_s: float = _f(0.2, "s", 0, 10, "longer intervals are pauses, ignored; >= min_period_s", lo_open=True)
+    default_period_s: float = _f(1.0 / 60.0, "s", 0, 10, "input period before one is measured; in [min, max]_period_s", lo_open=True)
+    period_smoothing: float = _f(0.1, "", 0, 1, "weight of each new interval in the period's running average", lo_open=True)
+
+    def to_shaping_config(self) -> ShapingConfig:
+        return ShapingConfig(**dataclasses.asdict(self))
+
+
+@dataclass(frozen=True)
+class SourceConfig(_Section):
+    kind: str = _f("scripted", "", doc="target source", choices=("udp", "scripted"))
+    url: str = _f("udp://127.0.0.1:5555", "", doc="udp://HOST:PORT the udp source listens on")
+    max_per_poll: int = _f(64, "datagrams", 1, 10000, "read at most this many datagrams per poll")
+    session: str = _f("", "", doc="accept only this session id; empty = accept sender restarts")
+    trajectory: str = _f("figure8", "", doc="scripted trajectory, centred on the initial ee pose", choices=TRAJECTORY_NAMES)
+    rate_hz: float = _f(60.0, "Hz", 0, 10000, "scripted target rate", lo_open=True)
+    jitter_s: float = _f(0.003, "s", 0, 1, "scripted send-time jitter (uniform, +-); < 0.5 / rate_hz")
+    radius_m: float = _f(0.1, "m", 0, 10, "circle radius", lo_open=True)
+    period_s: float = _f(8.0, "s", 0, 3600, "trajectory period", lo_open=True)
+    amplitude_m: float = _f(0.1, "m", 0, 10, "figure8 / line amplitude", lo_open=True)
+
+
+@dataclass(frozen=True)
+class SimConfig(_Section):
+    lag_tau_s: float = _f(0.0, "s", 0, 1, "first-order lag of the simulated arm; 0 = none")
+
+
+@dataclass(frozen=True)
+class RunConfig(_Section):
+    duration_s: float = _f(10.0, "s", 0, 1e7, "run length; 0 = until Ctrl-C")
+    out: str = _f("", "path", doc="output folder; empty = logs/<timestamp>")
+
+
+@dataclass(frozen=True)
+class Config:
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    ik: IkConfig = field(default_factory=IkConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    shaping: ShapingSection = field(default_factory=ShapingSection)
+    source: SourceConfig = field(default_factory=SourceConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def to_dict(self) -> dict:
+        return {s.name: getattr(self, s.name).to_dict() for s in dataclasses.fields(self)}
+
+
+SECTIONS = {f.name: f.default_factory for f in dataclasses.fields(Config)}
+FIELDS = {f"{s}.{f.name}": f for s, cls in SECTIONS.items() for f in dataclasses.fields(cls)}
+
+
+def _hint(name: str, known) -> str:
+    close = difflib.get_close_matches(name, list(known), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _range(m) -> str:
+    if m["lo"] is None:
+        return ", ".join(m["choices"]) if m["choices"] else ""
+    g = (lambda x: "π" if x == math.pi else f"{x:g}".replace("e+0", "e"))
+    return f"{'(' if m['lo_open'] else '['}{g(m['lo'])}, {g(m['hi'])}{')' if m['hi_open'] else ']'}"
+
+
+def _check(key: str, value, where: str):
+    """The value converted to the key's type (list -> tuple of float), or ConfigError."""
+    f = FIELDS[key]
+    m, kind = f.metadata, type(f.default)
+    bad = f"{where}: {key} = {value!r} must be"
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind is float and not number or kind is int and (isinstance(value, bool) or not isinstance(value, int)):
+        raise ConfigError(f"{bad} {'an integer' if kind is int else 'a number'}")
+    if kind in (bool, str) and not isinstance(value, kind):
+        raise ConfigError(f"{bad} {'true or false' if kind is bool else 'a string'}")
+    if kind is tuple:
+        if not isinstance(value, (list, tuple)) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+            raise ConfigError(f"{bad} a list of finite numbers")
+        return tuple(float(v) for v in value)
+    if m["choices"] and value not in m["choices"]:
+        raise ConfigError(f"{bad} one of {', '.join(m['choices'])}")
+    if m["lo"] is not None:
+        lo, hi = m["lo"], m["hi"]
+        if not ((lo < value if m["lo_open"] else lo <= value) and (value < hi if m["hi_open"] else value <= hi)):
+            raise ConfigError(f"{bad} in {_range(m)}{' ' + m['unit'] if m['unit'] else ''}")
+    return float(value) if kind is float else value
+
+
+def _parse(key: str, text: str, where: str):
+    """An override string parsed to the key's type ("500" -> 500.0, "true" -> True, "1,2" -> [1.0, 2.0])."""
+    kind = type(FIELDS[key].default)
+    try:
+        if kind is bool:
+            return {"true": True, "1": True, "yes": True, "on": True,
+                    "false": False, "0": False, "no": False, "off": False}[text.strip().lower()]
+        if kind is tuple:
+            inner = text.strip().removeprefix("[").removesuffix("]").strip()
+            return [float(v) for v in inner.split(",")] if inner else []
+        return kind(text.strip()) if kind in (int, float) else text
+    except (KeyError, ValueError):
+        what = {bool: "true or false", tuple: "a list of numbers", int: "an integer"}.get(kind, "a number")
+        raise ConfigError(f"{where}: {key} = {text!r} must be {what}") from None
+
+
+def _read(path) -> dict:
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror or exc}") from None
+
+
+def _cross(values: dict, origin: dict) -> None:
+    """Rules between keys; the error names the key and where it (else the other key) was set."""
+    def require(ok: bool, key: str, rule: str, other: str | None = None):
+        if not ok:
+            where = origin.get(key) or origin.get(other) or "defaults"
+            raise ConfigError(f"{where}: {key} = {values[key]!r} must be {rule}")
+    v = values
+    require(v["safety.halt_after_s"] >= v["safety.hold_after_s"], "safety.halt_after_s",
+            f">= safety.hold_after_s ({v['safety.hold_after_s']!r})", "safety.hold_after_s")
+    require(v["safety.cond_halt"] > v["safety.cond_slowdown"], "safety.cond_halt",
+            f"> safety.cond_slowdown ({v['safety.cond_slowdown']!r})", "safety.cond_slowdown")
+    require(v["source.jitter_s"] < 0.5 / v["source.rate_hz"], "source.jitter_s",
+            f"< 0.5 / source.rate_hz ({0.5 / v['source.rate_hz']:g})", "source.rate_hz")
+    require(v["shaping.max_period_s"] >= v["shaping.min_period_s"], "shaping.max_period_s",
+            f">= shaping.min_period_s ({v['shaping.min_period_s']!r})", "shaping.min_period_s")
+    require(v["shaping.min_period_s"] <= v["shaping.default_period_s"] <= v["shaping.max_period_s"],
+            "shaping.default_period_s", "in [shaping.min_period_s, shaping.max_period_s]", "shaping.max_period_s")
+    q0, q_rest = v["robot.q0"], v["ik.q_rest"]
+    require(not (q0 and q_rest) or len(q0) == len(q_rest), "ik.q_rest", f"as long as robot.q0 ({len(q0)})",
+            "robot.q0")
+    try:
+        parse_udp_url(v["source.url"])
+    except InputError:
+        require(False, "source.url", "udp://HOST:PORT")
+
+
+def load(path=None, overrides: dict | list | tuple | None = None) -> Config:
+    """Defaults, then the TOML file at ``path`` (if given), then ``overrides``; ConfigError on any problem."""
+    values = {k: f.default for k, f in FIELDS.items()}
+    origin: dict[str, str] = {}
+    if path is not None:
+        where = str(path)
+        for section, table in _read(path).items():
+            if section not in SECTIONS:
+                raise ConfigError(f"{where}: unknown section {section!r}{_hint(section, SECTIONS)}")
+            if not isinstance(table, dict):
+                raise ConfigError(f"{where}: {section!r} must be a table ([{section}])")
+            for name, value in table.items():
+                key = f"{section}.{name}"
+                if key not in FIELDS:
+                    raise ConfigError(f"{where}: unknown key {key!r}{_hint(key, FIELDS)}")
+                values[key], origin[key] = _check(key, value, where), where
+    if isinstance(overrides, (list, tuple)):
+        if bad := [item for item in overrides if "=" not in item]:
+            raise ConfigError(f"--set {bad[0]}: expected key=value")
+        overrides = dict(tuple(s.strip() for s in item.split("=", 1)) for item in overrides)
+    for key, value in (overrides or {}).items():
+        where = f"--set {key}={value}"
+        if key not in FIELDS:
+            raise ConfigError(f"{where}: unknown key {key!r}{_hint(key, FIELDS)}")
+        if isinstance(value, str):
+            value = _parse(key, value, where)
+        values[key], origin[key] = _check(key, value, where), where
+    _cross(values, origin)
+    sections = {s: {} for s in SECTIONS}
+    for key, value in values.items():
+        s, name = key.split(".")
+        sections[s][name] = value
+    return Config(**{s: cls(**sections[s]) for s, cls in SECTIONS.items()})
+
+
+def dump(cfg: Config, path) -> Path:
+    """Write the resolved config as TOML (``load(dump(cfg, p)) == cfg``); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("# teleop resolved config (teleop.config.dump)\n" + tomli_w.dumps(cfg.to_dict()))
+    return path
+
+
+def schema_table() -> str:
+    """The schema as a markdown table: key, type, unit, range, default, doc."""
+    names = {float: "float", int: "int", bool: "bool", str: "string", tuple: "list of float"}
+    rows = ["| key | type | unit | range | default | doc |", "|---|---|---|---|---|---|"]
+    for key, f in FIELDS.items():
+        m = f.metadata
+        default = tomli_w.dumps({"x": list(f.default) if isinstance(f.default, tuple) else f.default})[4:].strip()
+        rows.append(f"| `{key}` | {names[type(f.default)]} | {m['unit'] or '—'} | {_range(m)} | `{default}` | {m['doc']} |")
+    return "\n".join(rows)
