@@ -79,16 +79,112 @@ def cmd_bench(args) -> int:
     raise TeleopError(f"unknown benchmark {args.what!r}")
 
 
+# ------------------------------------------------------------------ teleop run
+def _run_config(args):
+    from teleop.config import load
+
+    sets = list(args.set or [])
+    for flag, key in (("rate", "loop.rate_hz"), ("duration", "run.duration_s"), ("method", "ik.method"),
+                      ("alpha", "ik.alpha")):
+        v = getattr(args, flag, None)
+        if v is not None:
+            sets.append(f"{key}={v}")
+    src = getattr(args, "source", None)
+    if src:
+        if src.startswith("udp://"):
+            sets += ["source.kind=udp", f"source.url={src}"]
+        elif src.startswith("scripted:"):
+            sets += ["source.kind=scripted", f"source.trajectory={src.split(':', 1)[1]}"]
+        else:
+            raise TeleopError(f"--source {src!r}: expected udp://HOST:PORT or scripted:NAME")
+    return load(args.config, sets)
+
+
+def _out_dir(cfg, out: str | None) -> Path:
+    import time as _time
+
+    return Path(out or cfg.run.out or Path("logs") / _time.strftime("%Y%m%d-%H%M%S"))
+
+
+def cmd_run(args) -> int:
+    from teleop.runner import Run, format_summary, run
+
+    cfg = _run_config(args)
+    built = Run.build(cfg)
+    where = (f"udp://{built.source.address[0]}:{built.source.address[1]}" if cfg.source.kind == "udp"
+             else f"scripted:{cfg.source.trajectory}")
+    say = sys.stderr if args.json else sys.stdout
+    first = lambda: print(f"teleop run: first tick done; {cfg.loop.rate_hz:g} Hz, method {cfg.ik.method}, "  # noqa: E731
+                          f"source {where}", file=say, flush=True)
+    summary = run(cfg, out_dir=_out_dir(cfg, args.out), on_first_tick=first, built=built)
+    _emit(args, summary, format_summary(summary))
+    return 0
+
+
+# ------------------------------------------------------------------ teleop stream
+def cmd_stream(args) -> int:
+    if args.keyboard:
+        from teleop.keyboard import run_keyboard
+
+        res = run_keyboard(args.to, rate_hz=args.rate, mode=args.mode)
+        _emit(args, res, f"\nsent {res['sent']} targets, session {res['session']}")
+        return 0
+    from teleop.sender import stream_trajectory
+    from teleop.sources.scripted import make_trajectory
+
+    params = {"circle": {"radius": args.radius, "period_s": args.period},
+              "figure8": {"amplitude": args.amplitude, "period_s": args.period},
+              "line": {"amplitude": args.amplitude, "period_s": args.period}}.get(args.trajectory, {})
+    if args.centre:
+        params["centre"] = tuple(float(x) for x in args.centre.replace(",", " ").split())
+    traj = make_trajectory(args.trajectory, **params)
+    st = stream_trajectory(args.to, traj, args.rate, args.duration, jitter_s=args.jitter, loss=args.loss,
+                           reorder=args.reorder, duplicate=args.duplicate, seed=args.seed, mode=args.mode)
+    d = {k: getattr(st, k) for k in ("session", "generated", "sent", "dropped_by_loss", "reordered", "duplicated")}
+    _emit(args, d, f"teleop stream: {d['generated']} targets to {args.to} at {args.rate:g} Hz "
+                   f"({d['sent']} datagrams sent, {d['dropped_by_loss']} dropped by --loss, {d['reordered']} "
+                   f"reordered, {d['duplicated']} duplicated), session {d['session']}")
+    return 0
+
+
 # ------------------------------------------------------------------ teleop demo
 def cmd_demo(args) -> int:
-    """The main job that exists so far: offline IK on the 7-DoF arm, every method, with a summary."""
+    """The main job: a streamer process sends a 60 Hz figure-8 over UDP to a live `teleop run`."""
+    import subprocess
+
+    from teleop.config import load
+    from teleop.runner import Run, format_summary, run
+
+    if args.offline:
+        return _offline_demo(args)
+    cfg = load(None, ["source.kind=udp", "source.url=udp://127.0.0.1:0", f"run.duration_s={args.duration + 1}"])
+    built = Run.build(cfg)
+    port = built.source.address[1]
+    cmd = [sys.executable, "-m", "teleop.cli", "stream", "--to", f"udp://127.0.0.1:{port}", "--trajectory",
+           "figure8", "--rate", "60", "--jitter", "0.003", "--duration", str(args.duration), "--mode", "relative",
+           "--amplitude", "0.1", "--period", "5"]
+    print(f"teleop demo: live teleop of {built.robot.model.name} at {cfg.loop.rate_hz:g} Hz; a streamer process "
+          f"sends a 60 Hz figure-8 (relative mode) to udp://127.0.0.1:{port} for {args.duration:g} s", flush=True)
+    sender = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    try:
+        summary = run(cfg, out_dir=_out_dir(cfg, None), built=built,
+                      on_first_tick=lambda: print("teleop run: first tick done", flush=True))
+    finally:
+        out, _ = sender.communicate(timeout=30)
+    print(out.strip())
+    print(format_summary(summary))
+    return 0
+
+
+def _offline_demo(args) -> int:
+    """Offline IK on the 7-DoF arm, every method, with a summary."""
     from teleop.ik.methods import METHODS
     from teleop.ik.solve import solve
 
     robot = _robot(None, None)
     rng = np.random.default_rng(args.seed)
     targets = [robot.fk(robot.random_q(rng)) for _ in range(args.n)]
-    print(f"teleop demo: offline IK on {robot.model.name} ({robot.nv} joints, ee frame {robot.ee_frame!r}), "
+    print(f"teleop demo --offline: IK on {robot.model.name} ({robot.nv} joints, ee frame {robot.ee_frame!r}), "
           f"{args.n} random reachable poses, cold start at mid-range, up to 10 seeded restarts")
     print(f"{'method':<11} {'solved':>7} {'restarts':>9} {'iters med':>10} {'pos err max':>12} {'rot err max':>12}")
     for m in METHODS.values():
@@ -140,8 +236,42 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_bench)
 
-    s = sub.add_parser("demo", help="the main job: offline IK on the 7-DoF arm with a summary")
-    s.add_argument("--n", type=int, default=20)
+    s = sub.add_parser("run", help="the live teleop loop on the simulated arm")
+    s.add_argument("--config", help="TOML config (default: built-in defaults, see configs/default.toml)")
+    s.add_argument("--source", help="udp://127.0.0.1:PORT or scripted:NAME (circle, figure8, line, waypoints, hold)")
+    s.add_argument("--rate", type=float, help="loop rate, Hz (loop.rate_hz)")
+    s.add_argument("--duration", type=float, help="seconds, 0 = until Ctrl-C (run.duration_s)")
+    s.add_argument("--method", help="IK method (ik.method)")
+    s.add_argument("--alpha", type=float, help="partial-step factor (ik.alpha)")
+    s.add_argument("--out", help="run folder (default logs/<timestamp>)")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override any config key (repeatable)")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_run)
+
+    s = sub.add_parser("stream", help="send targets over UDP: a scripted trajectory or the keyboard")
+    s.add_argument("--to", required=True, help="udp://HOST:PORT")
+    s.add_argument("--trajectory", default="figure8", help="circle, figure8, line, waypoints, hold")
+    s.add_argument("--rate", type=float, default=60.0, help="Hz")
+    s.add_argument("--duration", type=float, default=10.0, help="s")
+    s.add_argument("--mode", choices=["relative", "absolute"], default="relative",
+                   help="relative (default): the motion is applied to the ee pose captured at engage")
+    s.add_argument("--centre", help='"x y z" centre of the trajectory (absolute mode)')
+    s.add_argument("--radius", type=float, default=0.1, help="circle radius, m")
+    s.add_argument("--amplitude", type=float, default=0.1, help="figure8 / line amplitude, m")
+    s.add_argument("--period", type=float, default=8.0, help="trajectory period, s")
+    s.add_argument("--jitter", type=float, default=0.0, help="uniform send-time jitter, +- s")
+    s.add_argument("--loss", type=float, default=0.0, help="fraction of targets dropped")
+    s.add_argument("--reorder", type=float, default=0.0, help="fraction of targets swapped with the next")
+    s.add_argument("--duplicate", type=float, default=0.0, help="fraction of targets sent twice")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--keyboard", action="store_true", help="drive the target from the terminal")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_stream)
+
+    s = sub.add_parser("demo", help="the main job: a 60 Hz figure-8 streamed over UDP to a live run")
+    s.add_argument("--duration", type=float, default=10.0, help="s of streaming")
+    s.add_argument("--offline", action="store_true", help="offline IK on the 7-DoF arm instead")
+    s.add_argument("--n", type=int, default=20, help="--offline: number of poses")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(fn=cmd_demo)
     return p

@@ -68,7 +68,7 @@ class IkConfig(_Section):
     steps_per_tick: int = _f(1, "", 1, 50, "IK steps per control tick")
     damping: float = _f(0.003, "", 0, 1, "dls damping lambda")
     rcond: float = _f(1e-6, "", 0, 1, "relative singular-value cutoff of the SVD pseudo-inverse")
-    posture_weight: float = _f(1e-5, "", 0, 10, "weight of the pull toward q_rest (null space for the pinv methods, regulariser for dls)")
+    posture_weight: float = _f(1e-3, "", 0, 1, "fraction of the way to q_rest taken per IK step, in the null space")
     q_rest: tuple[float, ...] = _f((), "rad", doc="rest posture; empty = robot.q0")
 
 

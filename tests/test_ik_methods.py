@@ -84,8 +84,9 @@ def test_posture_in_the_null_space_does_not_disturb_the_task():
         assert np.allclose(J @ dq, e)                      # the task is still solved exactly
         assert not np.allclose(dq, np.linalg.pinv(J) @ e)  # and the posture moved the null space
     dq = METHODS["dls"].step(J, e, st, d)
-    H = J.T @ J + (st.damping**2 + 0.5 * (e @ e) + 0.5) * np.eye(7)
-    assert np.allclose(dq, np.linalg.solve(H, J.T @ e + 0.5 * d))
+    lam2 = st.damping**2 + 0.5 * (e @ e)
+    Jd = J.T @ np.linalg.inv(J @ J.T + lam2 * np.eye(6))
+    assert np.allclose(dq, Jd @ e + (np.eye(7) - Jd @ J) @ (0.5 * d))
 
 
 def test_unknown_method():

@@ -21,13 +21,11 @@ def uniform_scale(v: np.ndarray, limit: np.ndarray) -> float:
 
 
 def stopping_speed(d: np.ndarray, a: np.ndarray, dt: float) -> np.ndarray:
-    """Largest speed from which a joint can still stop within distance d (>= 0) decelerating at a, in
-    discrete steps of dt: with n whole braking steps the distance covered is a dt^2 n(n+1)/2, and the
-    fraction f of one more step; v = (n + f) a dt. Exact for the integrator q += v dt."""
-    D = np.maximum(d, 0.0) / (a * dt * dt)
-    n = np.floor(0.5 * (np.sqrt(8.0 * D + 1.0) - 1.0))
-    f = np.clip((D - 0.5 * n * (n + 1.0)) / (n + 1.0), 0.0, 1.0)
-    return (n + f) * a * dt
+    """Largest speed v = n a dt from which a joint can still stop within distance d (>= 0) decelerating
+    by a dt per step of dt (the integrator q += v dt): the distance covered, a dt^2 n(n+1)/2, equals d
+    for n = sqrt(2 D + 1/4) - 1/2 with D = d / (a dt^2)."""
+    adt = a * dt
+    return adt * (np.sqrt(2.0 * np.maximum(d, 0.0) / (adt * dt) + 0.25) - 0.5)
 
 
 def singularity_scale(cond: float, low: float, high: float, moving_away: bool) -> float:

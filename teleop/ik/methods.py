@@ -21,8 +21,10 @@ Methods (E(q) = 1/2 |e|^2, grad E = -J^T e):
               when y^T y or s^T y vanishes or turns negative; a_k is clamped to [bb_alpha_min, bb_alpha_max];
               the memory is reset on a new target (state.reset()).
 Posture (redundant arms): pinv, left-pinv, right-pinv add (I - J+ J) w d_posture, the null-space
-projection; dls solves min |J dq - e|^2 + lambda^2 |dq|^2 + w |dq - d_posture|^2. transpose, gd and
-gd-bb ignore the posture term.
+projection; dls adds (I - J# J) w d_posture with its damped inverse J# (nearly a projector where
+sigma >> lambda). A regulariser form, min |J dq - e|^2 + lambda^2 |dq|^2 + w |dq - d|^2, was tried and
+dropped: in the null space it moves w / (lambda^2 + w) of the way per step, so with lambda^2 ~ 1e-5 any
+useful w pulls the arm half-way to rest every tick. transpose, gd and gd-bb ignore the posture term.
 """
 
 from __future__ import annotations
@@ -87,11 +89,8 @@ def step_right_pinv(J, e, state, d_posture=None):
 
 def step_dls(J, e, state, d_posture=None):
     lam2 = state.damping**2 + state.lm_weight * 0.5 * float(e @ e)
-    if d_posture is None or state.posture_weight <= 0.0:
-        return linalg.damped(J, np.sqrt(lam2)) @ e
-    w = state.posture_weight
-    H = J.T @ J + (lam2 + w) * np.eye(J.shape[1])
-    return np.linalg.solve(H, J.T @ e + w * d_posture)
+    Jd = linalg.damped(J, np.sqrt(lam2))
+    return Jd @ e + _null_space_posture(Jd, J, state, d_posture)
 
 
 def step_transpose(J, e, state, d_posture=None):

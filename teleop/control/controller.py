@@ -1,0 +1,295 @@
+"""Controller.tick: one (or k) partial IK steps toward the shaped reference, then the safety layer.
+
+    state, q_command, status = controller.tick(state, q_measured, reference, t)
+
+No clock reads and no I/O: time and the reference are arguments, the memory is the explicit
+ControllerState, so a replay from the same inputs is bit-identical.
+
+Each tick, working from the MEASURED q:
+1. Goal. Absolute mode: the reference pose. Relative mode (clutch): while engaged, the operator's motion
+   since engaging is applied to the end-effector pose captured at engage (position added in world axes,
+   rotation R_op R_op,engage^T applied on the world side). Fresh = the newest target is younger than
+   hold_after_s and engaged.
+2. Mode. TRACK follows the goal. HOLD (no fresh target for hold_after_s, or the deadman released) keeps
+   converging to the last valid goal. HALT (no fresh target for halt_after_s) decelerates to rest within
+   the acceleration limit and stays; it resumes only when a fresh target lies within resume_distance_m and
+   resume_angle_rad of the end-effector, or on re-engaging in relative mode (the clutch re-captures the
+   pose, so there is never a lurch). A target beyond that distance while halted is refused
+   (status rejected-input).
+3. IK: k = steps_per_tick partial steps q <- q + alpha dq of the configured method (posture term on
+   redundant arms), the task error clipped to max_error_m; v_des = (q_ik - q) / dt.
+4. Safety, in this order: joint velocity limit (one factor for all joints, keeping direction); Cartesian
+   end-effector speed limit (one factor); singularity scaling (speed scaled down as the condition number of
+   J rises from cond_slowdown to cond_halt, halt above; twice the range when moving away, i.e. when the
+   condition number decreases; hysteresis: a singular halt is left only below cond_slowdown); joint
+   acceleration limit (the change of velocity scaled by one factor, keeping its direction); joint position
+   limits with a margin (each joint's speed limited so that it can still stop before lower + margin /
+   upper - margin at its acceleration limit, and within its acceleration bound); NaN guard (a non-finite
+   command is replaced by braking).
+   The acceleration limit comes after the scalings (which all shrink v), so every limit holds at once.
+5. Status: one code per tick, the most important that applied (see Status).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+import pinocchio as pin
+
+from teleop.control.safety import singularity_scale, stopping_speed, uniform_scale
+from teleop.ik.methods import StepState, check_fits, get_method
+from teleop.ik.tasks import make_task
+from teleop.robot import Robot
+
+
+class Status(IntEnum):
+    """Per-tick status, ordered from least to most important (the highest that applied is reported)."""
+
+    OK = 0
+    INTERPOLATED = 1
+    EXTRAPOLATED = 2
+    VELOCITY_CLAMPED = 3
+    SINGULAR_SLOWDOWN = 4
+    JOINT_LIMIT = 5
+    REJECTED_INPUT = 6
+    STALE_HOLD = 7
+    SINGULAR_HALT = 8
+    HALTED = 9
+
+    @property
+    def label(self) -> str:
+        return self.name.lower().replace("_", "-")
+
+
+TRACK, HOLD, HALT = "track", "hold", "halt"
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Controller and safety parameters. Seconds, metres, radians."""
+
+    dt: float = 0.001
+    method: str = "dls"
+    alpha: float = 0.0               # 0: the method's default
+    steps_per_tick: int = 1
+    damping: float = 3e-3
+    rcond: float = 1e-6
+    posture_weight: float = 1e-3
+    hold_after_s: float = 0.1
+    halt_after_s: float = 0.5
+    resume_distance_m: float = 0.02
+    resume_angle_rad: float = 0.2
+    position_margin_rad: float = 0.01
+    velocity_scale: float = 1.0
+    acceleration_scale: float = 1.0
+    max_ee_speed_mps: float = 1.0
+    max_ee_angular_speed_radps: float = 3.0
+    cond_slowdown: float = 30.0
+    cond_halt: float = 100.0
+    max_error_m: float = 0.5
+
+
+@dataclass
+class ControllerState:
+    """The controller's whole memory (explicit, so replays are exact)."""
+
+    mode: str = HALT                 # start at rest until a target near the arm arrives
+    v: np.ndarray | None = None      # last commanded joint velocity (nv)
+    goal: pin.SE3 | None = None      # last valid goal pose (world)
+    engaged: bool = False
+    session: str | None = None
+    clutch_ee: pin.SE3 | None = None  # relative mode: ee pose at engage
+    clutch_op: pin.SE3 | None = None  # relative mode: operator pose at engage
+    cond_prev: float = 1.0
+    singular_halt: bool = False
+    step: StepState = field(default_factory=StepState)
+    err_pos_m: float = math.nan      # |p_goal - p_ee| at this tick's measured q (nan without a goal)
+    err_rot_rad: float = math.nan    # angle(R_ee^T R_goal)
+
+
+def _se3(p, quat_xyzw) -> pin.SE3:
+    x, y, z, w = quat_xyzw
+    return pin.SE3(pin.Quaternion(w, x, y, z).normalized().toRotationMatrix(), np.asarray(p, float))
+
+
+class Controller:
+    """The per-tick controller for one robot and one parameter set."""
+
+    def __init__(self, robot: Robot, params: ControllerParams = ControllerParams(), q_rest=None):
+        self.robot, self.p = robot, params
+        self.task = make_task("pose")
+        self.method = get_method(params.method)
+        check_fits(self.method, (6, robot.nv))
+        self.alpha = params.alpha or self.method.alpha
+        self.q_rest = robot.middle() if q_rest is None or len(q_rest) == 0 else robot.check_q(q_rest)
+        self.v_max = robot.velocity_limit * params.velocity_scale
+        self.a_max = robot.acceleration_limit * params.acceleration_scale
+        self.dv_max = self.a_max * params.dt
+        iq, iv = robot.limit_q_idx, robot.limit_v_idx
+        self._iq, self._iv = iq, iv
+        self._lo_q = robot.lower[iq] + params.position_margin_rad
+        self._hi_q = robot.upper[iq] - params.position_margin_rad
+        self._a_lim = self.a_max[iv]
+        self._a_lim2 = np.concatenate((self._a_lim, self._a_lim))
+
+    def initial_state(self) -> ControllerState:
+        return ControllerState(v=np.zeros(self.robot.nv),
+                               step=StepState(damping=self.p.damping, rcond=self.p.rcond,
+                                              posture_weight=self.p.posture_weight))
+
+    # ------------------------------------------------------------------ the tick
+    def tick(self, state: ControllerState, q, reference, t: float):
+        """Advance the controller by one tick at time t (s) from the measured q. The state is updated in
+        place and returned (copy it first to keep the old one)."""
+        p, robot = self.p, self.robot
+        st = state
+        status = Status.OK
+        T_ee, J_local = robot.fk_jacobian(q)
+        T_ee = pin.SE3(T_ee)
+        goal, fresh, status = self._goal(st, reference, T_ee, status)
+
+        # ---- mode transitions
+        age = reference.age_s if reference is not None and reference.kind != "none" else math.inf
+        if st.mode == HALT:
+            if fresh and goal is not None:
+                dp, dr = _distance(T_ee, goal)
+                if reference.mode == "relative" or (dp <= p.resume_distance_m and dr <= p.resume_angle_rad):
+                    st.mode = TRACK
+                elif reference.new_target:
+                    status = max(status, Status.REJECTED_INPUT)
+        elif age > p.halt_after_s:
+            st.mode = HALT
+        elif not fresh:
+            st.mode = HOLD
+        else:
+            st.mode = TRACK
+        if st.mode == TRACK and goal is not None:
+            st.goal = goal
+            if reference.new_target and self.method.name == "gd-bb":
+                st.step.reset()  # Barzilai-Borwein's memory is about one target
+
+        # ---- IK toward the goal (or braking)
+        v_des = np.zeros(robot.nv)
+        cond = st.cond_prev
+        if st.goal is not None:
+            st.err_pos_m, st.err_rot_rad = _distance(T_ee, st.goal)
+        if st.mode != HALT and st.goal is not None:
+            q_ik = q
+            for k in range(p.steps_per_tick):
+                if k:
+                    T_ee_k, J_local = robot.fk_jacobian(q_ik)
+                else:
+                    T_ee_k = T_ee
+                e, J = self.task.evaluate(T_ee_k, J_local, st.goal)
+                n = math.sqrt(float(e[:3] @ e[:3]))
+                if n > p.max_error_m:
+                    e = e * (p.max_error_m / n)
+                if k == 0:
+                    cond = _cond(J)
+                d_post = robot.difference(q_ik, self.q_rest) if p.posture_weight > 0 else None
+                dq = self.method.step(J, e, st.step, d_post)
+                q_next = robot.integrate(q_ik, self.alpha * dq)
+                st.step.took_step(robot.difference(q_ik, q_next))
+                q_ik = q_next
+            v_des = robot.difference(q, q_ik) / p.dt
+            if st.mode == HOLD:
+                status = max(status, Status.STALE_HOLD)
+        else:
+            status = max(status, Status.HALTED)
+
+        # ---- safety layer
+        k_v = uniform_scale(v_des, self.v_max)
+        v_des *= k_v
+        tw = J_local @ v_des  # ee twist in its own axes: the norms are the same in world axes
+        lin, ang = float(tw[:3] @ tw[:3]), float(tw[3:] @ tw[3:])
+        k_c = min(1.0, p.max_ee_speed_mps / math.sqrt(max(lin, 1e-300)),
+                  p.max_ee_angular_speed_radps / math.sqrt(max(ang, 1e-300)))
+        v_des *= k_c
+        if k_v < 1.0 or k_c < 1.0:
+            status = max(status, Status.VELOCITY_CLAMPED)
+        if st.mode != HALT and st.goal is not None:
+            moving_away = cond < st.cond_prev
+            k_s = singularity_scale(cond, p.cond_slowdown, p.cond_halt, moving_away)
+            if st.singular_halt and cond > p.cond_slowdown and not moving_away:
+                k_s = 0.0  # hysteresis: stay halted until clearly away or moving away
+            st.singular_halt = k_s == 0.0
+            if k_s < 1.0:
+                v_des *= k_s
+                status = max(status, Status.SINGULAR_HALT if k_s == 0.0 else Status.SINGULAR_SLOWDOWN)
+            st.cond_prev = cond
+        v_prev = st.v
+        dv = v_des - v_prev
+        k_a = uniform_scale(dv, self.dv_max)
+        v = v_prev + k_a * dv
+        if k_a < 1.0 and status < Status.VELOCITY_CLAMPED:
+            status = Status.VELOCITY_CLAMPED
+        if self._iq.size:
+            v, hit = self._position_limits(q, v, v_prev)
+            if hit:
+                status = max(status, Status.JOINT_LIMIT)
+        if not np.all(np.isfinite(v)):
+            v = v_prev - np.clip(v_prev, -self.dv_max, self.dv_max)  # NaN guard: brake
+            status = max(status, Status.REJECTED_INPUT)
+        st.v = v
+        q_cmd = robot.clamp(robot.integrate(q, v * p.dt))
+        return st, q_cmd, status
+
+    # ------------------------------------------------------------------ helpers
+    def _goal(self, st: ControllerState, ref, T_ee: pin.SE3, status: Status):
+        """(goal pose or None, fresh, status) from the reference, updating the clutch."""
+        if ref is None or ref.kind == "none" or ref.position_m is None:
+            return None, False, status
+        if ref.kind == "interpolated":
+            status = Status.INTERPOLATED
+        elif ref.kind == "extrapolated":
+            status = Status.EXTRAPOLATED
+        fresh = ref.engaged and ref.age_s <= self.p.hold_after_s
+        T_op = _se3(ref.position_m, ref.quat_xyzw)
+        if ref.mode != "relative":
+            st.engaged, st.clutch_ee = ref.engaged, None
+            return (T_op if ref.engaged else None), fresh, status
+        # relative mode: (re)capture on engage or on a new session
+        if ref.engaged and (not st.engaged or st.clutch_ee is None or ref.session != st.session):
+            st.clutch_ee, st.clutch_op = T_ee, T_op
+            st.step.reset()
+        st.engaged, st.session = ref.engaged, ref.session
+        if not ref.engaged or st.clutch_ee is None:
+            return None, False, status
+        R = T_op.rotation @ st.clutch_op.rotation.T @ st.clutch_ee.rotation
+        p = st.clutch_ee.translation + (T_op.translation - st.clutch_op.translation)
+        return pin.SE3(R, p), fresh, status
+
+    def _position_limits(self, q, v, v_prev):
+        """Per bounded joint: a speed from which it can still stop before its limit (minus the margin),
+        kept within its acceleration bound around v_prev. Returns (v, whether any joint was limited)."""
+        iq, iv, dt = self._iq, self._iv, self.p.dt
+        qi = q[iq]
+        room = stopping_speed(np.concatenate((self._hi_q - qi, qi - self._lo_q)), self._a_lim2, dt)
+        m = qi.size
+        hi, lo = room[:m], -room[m:]
+        # never demand more deceleration than the limit allows: the bound moves at most a dt per tick
+        hi = np.maximum(hi, v_prev[iv] - self.dv_max[iv])
+        lo = np.minimum(lo, v_prev[iv] + self.dv_max[iv])
+        vi = v[iv]
+        clipped = np.clip(vi, lo, hi)
+        hit = bool(np.any(clipped != vi))
+        if hit:
+            v = v.copy()
+            v[iv] = clipped
+        return v, hit
+
+
+def _distance(T_a: pin.SE3, T_b: pin.SE3) -> tuple[float, float]:
+    d = T_b.translation - T_a.translation
+    w = pin.log3(T_a.rotation.T @ T_b.rotation)
+    return math.sqrt(float(d @ d)), math.sqrt(float(w @ w))
+
+
+def _cond(J: np.ndarray) -> float:
+    """Condition number of J from the eigenvalues of the smaller Gram matrix (cheaper than an SVD)."""
+    G = J @ J.T if J.shape[0] <= J.shape[1] else J.T @ J
+    lam = np.linalg.eigvalsh(G)
+    return math.inf if lam[0] <= 0.0 else math.sqrt(lam[-1] / lam[0])

@@ -1,0 +1,202 @@
+"""`teleop run`: the live loop. Source -> shaping -> controller -> simulated arm, paced by FixedRateLoop.
+
+The tick does no I/O beyond the source's non-blocking poll and allocates little; statistics go into
+preallocated arrays. Ctrl-C and SIGTERM stop the loop cleanly; the summary is returned (and printed by the
+CLI), the resolved config and the summary are written to the run folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from teleop.config import Config, dump
+from teleop.control.controller import HALT, HOLD, Controller, ControllerParams, Status
+from teleop.control.loop import FixedRateLoop
+from teleop.control.shaping import ShapingState, shape
+from teleop.pose import pq_from_se3
+from teleop.robot import Robot
+from teleop.sim import SimulatedArm
+from teleop.sources.scripted import ScriptedSource, make_trajectory
+from teleop.sources.udp import UdpSource
+
+TRAJ_PARAM = {"circle": ("radius", "period_s"), "figure8": ("amplitude", "period_s"),
+              "line": ("amplitude", "period_s")}
+
+
+def controller_params(cfg: Config) -> ControllerParams:
+    s, ik = cfg.safety, cfg.ik
+    return ControllerParams(
+        dt=1.0 / cfg.loop.rate_hz, method=ik.method, alpha=ik.alpha, steps_per_tick=ik.steps_per_tick,
+        damping=ik.damping, rcond=ik.rcond, posture_weight=ik.posture_weight,
+        **{k: getattr(s, k) for k in ("hold_after_s", "halt_after_s", "resume_distance_m", "resume_angle_rad",
+                                      "position_margin_rad", "velocity_scale", "acceleration_scale",
+                                      "max_ee_speed_mps", "max_ee_angular_speed_radps", "cond_slowdown",
+                                      "cond_halt", "max_error_m")})
+
+
+def scripted_trajectory(cfg: Config, T_world_ee0, mode: str = "absolute"):
+    """The configured trajectory, placed so that it starts at the initial end-effector pose (absolute mode)
+    or at the origin with identity orientation (relative mode: only its motion matters)."""
+    sc = cfg.source
+    params = {"circle": {"radius": sc.radius_m, "period_s": sc.period_s},
+              "figure8": {"amplitude": sc.amplitude_m, "period_s": sc.period_s},
+              "line": {"amplitude": sc.amplitude_m, "period_s": sc.period_s}}.get(sc.trajectory, {})
+    if mode == "relative":
+        return make_trajectory(sc.trajectory, **params)
+    p0, quat0 = pq_from_se3(T_world_ee0)
+    probe = make_trajectory(sc.trajectory, quat_xyzw=tuple(quat0), **params)
+    centre = p0 - (probe(0.0)[0] - np.asarray(probe.centre))
+    return make_trajectory(sc.trajectory, centre=tuple(centre), quat_xyzw=tuple(quat0), **params)
+
+
+@dataclass
+class Run:
+    """Everything a run is made of, built from a Config (so tests can drive the parts)."""
+
+    cfg: Config
+    robot: Robot
+    controller: Controller
+    sim: SimulatedArm
+    source: object
+    q0: np.ndarray
+
+    @classmethod
+    def build(cls, cfg: Config, clock=time.monotonic) -> "Run":
+        robot = Robot.from_urdf(cfg.robot.urdf_path(), cfg.robot.ee)
+        q0 = robot.middle() if not cfg.robot.q0 else robot.clamp(robot.check_q(cfg.robot.q0))
+        q_rest = cfg.ik.q_rest or q0
+        ctl = Controller(robot, controller_params(cfg), q_rest=np.asarray(q_rest, float))
+        sim = SimulatedArm(robot, q0, 1.0 / cfg.loop.rate_hz, cfg.sim.lag_tau_s)
+        sc = cfg.source
+        if sc.kind == "udp":
+            src = UdpSource.from_url(sc.url, max_per_poll=sc.max_per_poll, clock=clock, session=sc.session or None)
+        else:
+            src = ScriptedSource(scripted_trajectory(cfg, robot.fk(q0)), rate_hz=sc.rate_hz, jitter_s=sc.jitter_s,
+                                 clock=clock)
+        return cls(cfg, robot, ctl, sim, src, q0)
+
+
+def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run | None = None,
+        install_signals: bool = True) -> dict:
+    """Run the live loop for cfg.run.duration_s (0: until Ctrl-C / SIGTERM). Returns the summary."""
+    r = built or Run.build(cfg)
+    rate = cfg.loop.rate_hz
+    duration = cfg.run.duration_s or None
+    n_max = int((duration or 3600.0) * rate) + 2
+    err_p = np.full(n_max, np.nan)
+    err_r = np.full(n_max, np.nan)
+    delays = np.full(n_max, np.nan)
+    status_counts = np.zeros(len(Status), np.int64)
+    events = {"hold": 0, "halt": 0, "resume": 0}
+    stop = {"flag": False, "signal": None}
+    box = {"sh": ShapingState(), "st": r.controller.initial_state(), "q": r.sim.q, "mode": HALT, "k0": None,
+           "applied": 0}
+    shcfg = cfg.shaping.to_shaping_config()
+    ctl, sim, src = r.controller, r.sim, r.source
+
+    def tick(k: int, t: float) -> None:
+        target = src.poll()
+        box["sh"], ref = shape(box["sh"], target, t, shcfg)
+        st, q_cmd, status = ctl.tick(box["st"], box["q"], ref, t)
+        box["st"] = st
+        box["q"] = sim.step(q_cmd)
+        status_counts[status] += 1
+        i = box["applied"] if False else k
+        if i < n_max:
+            err_p[i] = st.err_pos_m
+            err_r[i] = st.err_rot_rad
+            if ref.new_target:
+                delays[i] = ref.applied_delay_s
+        if st.mode != box["mode"]:
+            events["hold" if st.mode == HOLD else "halt" if st.mode == HALT else "resume"] += 1
+            box["mode"] = st.mode
+
+    def handler(signum, frame):
+        stop["flag"], stop["signal"] = True, signal.Signals(signum).name
+
+    old = {}
+    if install_signals:
+        for s in (signal.SIGINT, signal.SIGTERM):
+            old[s] = signal.signal(s, handler)
+    loop = FixedRateLoop(rate, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
+                         cpu=None if cfg.loop.cpu < 0 else cfg.loop.cpu, on_first_tick=on_first_tick)
+    try:
+        stats = loop.run(tick, duration_s=duration, max_ticks=n_max - 1, should_stop=lambda: stop["flag"])
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        src.close()
+    summary = _summary(r, stats, err_p, err_r, delays, status_counts, events, stop["signal"], rate)
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        dump(cfg, out_dir / "config.toml")
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        summary["out"] = str(out_dir)
+    return summary
+
+
+def _pct(a: np.ndarray, qs=(50, 99, 100)) -> dict:
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {f"p{q}" if q < 100 else "max": None for q in qs}
+    v = np.percentile(a, qs)
+    return {("max" if q == 100 else f"p{q}"): float(x) for q, x in zip(qs, v)} | {"mean": float(a.mean())}
+
+
+def _summary(r: Run, stats, err_p, err_r, delays, status_counts, events, stopped_by, rate) -> dict:
+    n = stats.executed_ticks
+    skip = int(rate)  # tracking error after the first second (the arm first has to reach the stream)
+    src = r.source
+    counters = src.counters.as_dict() if hasattr(src.counters, "as_dict") else vars(src.counters)
+    return {
+        "ticks": n, "deadlines": stats.deadline_index + 1, "missed_deadlines": stats.missed_deadlines,
+        "rate_hz": rate, "stopped_by": stopped_by or "duration",
+        "lateness_us": {"p50": stats.lateness_p50_us, "p99": stats.lateness_p99_us,
+                        "p99.9": stats.lateness_p999_us, "max": stats.lateness_max_us},
+        "compute_us": {"p50": stats.compute_p50_us, "p99": stats.compute_p99_us,
+                       "p99.9": stats.compute_p999_us, "max": stats.compute_max_us},
+        "tracking_error_m": _pct(err_p[skip:n]), "tracking_error_rad": _pct(err_r[skip:n]),
+        "receive_to_applied_ms": {k: (None if v is None else v * 1e3) for k, v in _pct(delays[:n]).items()},
+        "source": {"kind": r.cfg.source.kind, **{k: v for k, v in counters.items()}},
+        "status_counts": {s.label: int(status_counts[s]) for s in Status if status_counts[s]},
+        "events": events, "method": r.controller.method.name,
+        "scheduler": stats.scheduler, "affinity": stats.affinity,
+    }
+
+
+def format_summary(s: dict) -> str:
+    def f(x, scale=1.0, fmt="{:.3g}"):
+        return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x * scale)
+
+    lat, te, tr, d = s["lateness_us"], s["tracking_error_m"], s["tracking_error_rad"], s["receive_to_applied_ms"]
+    src = s["source"]
+    lines = [
+        f"ticks {s['ticks']} of {s['deadlines']} deadlines at {s['rate_hz']:g} Hz, missed {s['missed_deadlines']}"
+        f" (stopped by {s['stopped_by']}); method {s['method']}",
+        f"wake lateness us: p50 {f(lat['p50'])}  p99 {f(lat['p99'])}  p99.9 {f(lat['p99.9'])}  max {f(lat['max'])};"
+        f" tick compute us: p50 {f(s['compute_us']['p50'])}  p99 {f(s['compute_us']['p99'])}",
+        f"tracking error (after 1 s): mean {f(te.get('mean'), 1e3)} mm  p99 {f(te['p99'], 1e3)} mm  "
+        f"max {f(te['max'], 1e3)} mm;  rotation max {f(tr['max'])} rad",
+        f"receive -> applied: p50 {f(d['p50'])} ms  max {f(d['max'])} ms (plus one input period of interpolation)",
+    ]
+    if src["kind"] == "udp":
+        rej = {k: v for k, v in src.get("rejected", {}).items() if v}
+        lines.append(f"datagrams: read {src.get('read')}  accepted {src.get('accepted')}  returned "
+                     f"{src.get('returned')}  superseded {src.get('superseded')}  rejected {rej or 0}  "
+                     f"flood {src.get('flood')}  kernel drops {src.get('kernel_drops')}")
+    else:
+        lines.append(f"scripted targets: emitted {src.get('emitted')}  returned {src.get('returned')}")
+    lines.append("status: " + ", ".join(f"{k} {v}" for k, v in s["status_counts"].items()))
+    ev = s["events"]
+    lines.append(f"events: hold {ev['hold']}  halt {ev['halt']}  resume {ev['resume']};  scheduler "
+                 f"{s['scheduler']}, affinity {s['affinity']}")
+    if "out" in s:
+        lines.append(f"run folder: {s['out']}")
+    return "\n".join(lines)
