@@ -19,7 +19,7 @@ import numpy as np
 from teleop.config import Config, dump
 from teleop.control.controller import HALT, HOLD, Controller, ControllerParams, Status
 from teleop.control.loop import FixedRateLoop
-from teleop.control.shaping import ShapingState, shape
+from teleop.control.pipeline import Pipeline
 from teleop.pose import pq_from_se3
 from teleop.robot import Robot
 from teleop.sim import SimulatedArm
@@ -96,27 +96,22 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     status_counts = np.zeros(len(Status), np.int64)
     events = {"hold": 0, "halt": 0, "resume": 0}
     stop = {"flag": False, "signal": None}
-    box = {"sh": ShapingState(), "st": r.controller.initial_state(), "q": r.sim.q, "mode": HALT, "k0": None,
-           "applied": 0}
-    shcfg = cfg.shaping.to_shaping_config()
-    ctl, sim, src = r.controller, r.sim, r.source
+    pipe = Pipeline(r.controller, r.sim, cfg.shaping.to_shaping_config())
+    src = r.source
+    last = {"mode": HALT}
 
     def tick(k: int, t: float) -> None:
-        target = src.poll()
-        box["sh"], ref = shape(box["sh"], target, t, shcfg)
-        st, q_cmd, status = ctl.tick(box["st"], box["q"], ref, t)
-        box["st"] = st
-        box["q"] = sim.step(q_cmd)
+        ref, _, status = pipe.step(src.poll(), t)
+        st = pipe.state
         status_counts[status] += 1
-        i = box["applied"] if False else k
-        if i < n_max:
-            err_p[i] = st.err_pos_m
-            err_r[i] = st.err_rot_rad
+        if k < n_max:
+            err_p[k] = st.err_pos_m
+            err_r[k] = st.err_rot_rad
             if ref.new_target:
-                delays[i] = ref.applied_delay_s
-        if st.mode != box["mode"]:
+                delays[k] = ref.applied_delay_s
+        if st.mode != last["mode"]:
             events["hold" if st.mode == HOLD else "halt" if st.mode == HALT else "resume"] += 1
-            box["mode"] = st.mode
+            last["mode"] = st.mode
 
     def handler(signum, frame):
         stop["flag"], stop["signal"] = True, signal.Signals(signum).name

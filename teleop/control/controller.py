@@ -153,13 +153,14 @@ class Controller:
 
         # ---- mode transitions
         age = reference.age_s if reference is not None and reference.kind != "none" else math.inf
+        rejected = False
         if st.mode == HALT:
             if fresh and goal is not None:
                 dp, dr = _distance(T_ee, goal)
                 if reference.mode == "relative" or (dp <= p.resume_distance_m and dr <= p.resume_angle_rad):
                     st.mode = TRACK
                 elif reference.new_target:
-                    status = max(status, Status.REJECTED_INPUT)
+                    rejected = True  # a fresh target too far from the arm to resume on
         elif age > p.halt_after_s:
             st.mode = HALT
         elif not fresh:
@@ -235,7 +236,7 @@ class Controller:
             status = max(status, Status.REJECTED_INPUT)
         st.v = v
         q_cmd = robot.clamp(robot.integrate(q, v * p.dt))
-        return st, q_cmd, status
+        return st, q_cmd, (Status.REJECTED_INPUT if rejected else status)
 
     # ------------------------------------------------------------------ helpers
     def _goal(self, st: ControllerState, ref, T_ee: pin.SE3, status: Status):
