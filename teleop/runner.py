@@ -107,8 +107,8 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
         if k < n_max:
             err_p[k] = st.err_pos_m
             err_r[k] = st.err_rot_rad
-            if ref.new_target:
-                delays[k] = ref.applied_delay_s
+            if ref.new_target:  # receive (kernel stamp) -> the poll of the tick that applies it
+                delays[k] = getattr(src, "last_poll_s", t) - ref.receive_time_s
         if st.mode != last["mode"]:
             events["hold" if st.mode == HOLD else "halt" if st.mode == HALT else "resume"] += 1
             last["mode"] = st.mode

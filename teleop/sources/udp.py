@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import math
 import socket
+import struct
 import sys
 import time
 import warnings
@@ -16,6 +18,8 @@ from teleop.stream import MAX_DATAGRAM_BYTES, SessionGate, StreamCounters, Strea
 
 DEFAULT_RCVBUF_BYTES = 256 * 1024  # Linux doubles it and caps it at net.core.rmem_max
 _SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
+# Kernel receive timestamps (struct timespec, CLOCK_REALTIME) on each datagram: Linux's SO_TIMESTAMPNS.
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 
 
 def parse_udp_url(url: str) -> tuple[str, int]:
@@ -40,6 +44,10 @@ class UdpSource:
     clock: () -> seconds, read once per poll() and stamped as Target.receive_time_s.
     session: pin this session id; any other is rejected as "wrong-session".
     rcvbuf_bytes: requested SO_RCVBUF.
+    Receive times: with the default clock (time.monotonic) on Linux, each datagram's receive_time_s is
+    the kernel's receive timestamp (SO_TIMESTAMPNS) mapped onto time.monotonic, so the delay between a
+    datagram's arrival and the tick that applies it is measured, not hidden by the poll; otherwise (an
+    injected clock, for tests and replay) it is the clock read at the poll. `last_poll_s` is that read.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, max_per_poll: int = 64,
@@ -68,6 +76,16 @@ class UdpSource:
                 self._anc_size = socket.CMSG_SPACE(4)
             except OSError:
                 pass
+        self._kernel_stamps = False
+        if clock is time.monotonic and _SO_TIMESTAMPNS is not None and self._anc_size:
+            try:
+                self._sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._anc_size += socket.CMSG_SPACE(16)
+                self._kernel_stamps = True
+            except OSError:
+                pass
+        self._stamp = None  # the last datagram's kernel receive time (CLOCK_REALTIME s), if any
+        self.last_poll_s = math.nan
         self.address: tuple[str, int] = self._sock.getsockname()[:2]
         if not ipaddress.ip_address(self.address[0].split("%")[0]).is_loopback:
             warnings.warn(f"UdpSource bound to non-loopback {self.address[0]}: anyone who can "
@@ -101,6 +119,8 @@ class UdpSource:
             raise TeleopError("UdpSource.poll() after close()")
         c = self.counters
         now = self._clock()
+        self.last_poll_s = now
+        to_mono = now - time.time() if self._kernel_stamps else 0.0
         newest: Target | None = None
         n = 0
         while n < self.max_per_poll:
@@ -110,8 +130,12 @@ class UdpSource:
                 break
             n += 1
             c.read += 1
+            t_recv = now
+            if self._stamp is not None:
+                t_recv = min(now, self._stamp + to_mono)
+                self._stamp = None
             try:
-                target = decode_datagram(data, now)
+                target = decode_datagram(data, t_recv)
                 if self._gate.admit(target):
                     c.session_changes += 1
             except StreamReject as rej:
@@ -132,7 +156,10 @@ class UdpSource:
             return self._sock.recv(self._bufsize)
         data, ancdata, _flags, _addr = self._sock.recvmsg(self._bufsize, self._anc_size)
         for level, kind, value in ancdata:
-            if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(value) >= 16:
+                sec, nsec = struct.unpack("qq", value[:16])
+                self._stamp = sec + nsec * 1e-9
+            elif level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
                 # cumulative drops of this socket when the datagram was queued
                 self.counters.kernel_drops = max(self.counters.kernel_drops,
                                                  int.from_bytes(value[:4], sys.byteorder))
