@@ -139,3 +139,17 @@ def test_ik_bad_input_exits_2():
         out = subprocess.run(TELEOP + ["ik", *args], capture_output=True, text=True, timeout=60)
         assert out.returncode == 2, (args, out.stderr)
         assert out.stderr.startswith("teleop: error:"), out.stderr
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_signal_stops_cleanly_with_a_summary(tmp_path, sig):
+    import signal as _signal
+
+    proc = subprocess.Popen(TELEOP + ["run", "--duration", "0", "--json", "--out", str(tmp_path / "run")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_started(proc)
+    time.sleep(0.3)
+    proc.send_signal(getattr(_signal, sig))
+    s = _finish(proc)
+    assert s["stopped_by"] == sig and s["ticks"] > 0
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["ticks"] == s["ticks"]
