@@ -108,6 +108,9 @@ class ControllerState:
     step: StepState = field(default_factory=StepState)
     err_pos_m: float = math.nan      # |p_goal - p_ee| at this tick's measured q (nan without a goal)
     err_rot_rad: float = math.nan    # angle(R_ee^T R_goal)
+    err: np.ndarray = field(default_factory=lambda: np.zeros(6))  # task error e at q (v, w), ee frame; 0 when no IK step ran
+    T_ee: pin.SE3 | None = None      # end-effector pose at this tick's measured q
+    iterations: int = 0              # IK steps taken this tick
 
 
 def _se3(p, quat_xyzw) -> pin.SE3:
@@ -149,6 +152,8 @@ class Controller:
         status = Status.OK
         T_ee, J_local = robot.fk_jacobian(q)
         T_ee = pin.SE3(T_ee)
+        st.T_ee = T_ee
+        st.iterations = 0
         goal, fresh, status = self._goal(st, reference, T_ee, status)
 
         # ---- mode transitions
@@ -177,6 +182,7 @@ class Controller:
         cond = st.cond_prev
         if st.goal is not None:
             st.err_pos_m, st.err_rot_rad = _distance(T_ee, st.goal)
+        st.err[:] = 0.0  # filled below when an IK step runs
         if st.mode != HALT and st.goal is not None:
             q_ik = q
             for k in range(p.steps_per_tick):
@@ -185,6 +191,9 @@ class Controller:
                 else:
                     T_ee_k = T_ee
                 e, J = self.task.evaluate(T_ee_k, J_local, st.goal)
+                if k == 0:
+                    st.err[:] = e
+                st.iterations = k + 1
                 n = math.sqrt(float(e[:3] @ e[:3]))
                 if n > p.max_error_m:
                     e = e * (p.max_error_m / n)
