@@ -118,6 +118,8 @@ class FixedRateLoop:
         self.missed_deadlines = self.gc_collections = 0
         self.slack = 0.0  # deadline minus time when the last wait began; < 0 when the tick overran
         self._wake = math.nan
+        self.last_lateness_s = math.nan  # of the current tick (nan for tick 0, which defines t0)
+        self.last_compute_s = math.nan   # of the previous tick
         self._n_late = self._n_comp = 0
         self._late_max = self._comp_max = -math.inf
 
@@ -253,6 +255,7 @@ class FixedRateLoop:
         self.deadline_index = k
         self.executed_ticks += 1
         x = now - d
+        self.last_lateness_s = x
         self._late[self._n_late % self._history] = x
         self._n_late += 1
         if x > self._late_max:
@@ -262,6 +265,7 @@ class FixedRateLoop:
 
     def _record_compute(self, now: float) -> None:
         x = now - self._wake
+        self.last_compute_s = x
         self._comp[self._n_comp % self._history] = x
         self._n_comp += 1
         if x > self._comp_max:
