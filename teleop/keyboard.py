@@ -49,6 +49,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from teleop.errors import InputError
+from teleop.pose import quat_mul
 from teleop.sender import UdpSender
 from teleop.stream import MODES, QUAT_NORM_TOL
 
@@ -89,16 +90,6 @@ class KeyState:
         return cls(p, q, bool(engaged), False, p, q)
 
 
-def quat_multiply(a, b) -> tuple[float, float, float, float]:
-    """Hamilton product a * b of (x, y, z, w) quaternions."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz)
-
-
 def axis_angle_quat(axis: int, angle_rad: float) -> tuple[float, float, float, float]:
     """The unit quaternion (x, y, z, w) of a rotation by angle_rad about basis axis 0/1/2."""
     half = 0.5 * angle_rad
@@ -137,7 +128,7 @@ def apply_key(state: KeyState, key, step_m: float, step_rad: float) -> KeyState:
         return replace(state, position_m=tuple(p))
     if k in _ROTATIONS:
         axis, sign = _ROTATIONS[k]
-        q = quat_multiply(state.quat_xyzw, axis_angle_quat(axis, sign * step_rad))
+        q = tuple(float(x) for x in quat_mul(state.quat_xyzw, axis_angle_quat(axis, sign * step_rad)))
         n = math.sqrt(sum(c * c for c in q))
         return replace(state, quat_xyzw=tuple(c / n for c in q))
     if k == " ":

@@ -29,6 +29,16 @@ def check_quat(quat_xyzw) -> np.ndarray:
     return q / n
 
 
+def quat_mul(a, b) -> np.ndarray:
+    """Hamilton product a ⊗ b of quaternions (x, y, z, w)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz])
+
+
 def check_position(p) -> np.ndarray:
     p = np.asarray(p, dtype=float)
     if p.shape != (3,):

@@ -38,6 +38,7 @@ import numpy as np
 import pinocchio as pin
 
 from teleop.errors import InputError
+from teleop.pose import quat_mul
 from teleop.sources.base import Target
 
 KINDS = ("interpolated", "extrapolated", "held", "none")
@@ -146,16 +147,6 @@ class Reference:
 
 
 # ---------------------------------------------------------------- quaternions (x, y, z, w)
-def quat_mul(a, b) -> np.ndarray:
-    """Hamilton product a ⊗ b of quaternions (x, y, z, w)."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz])
-
-
 def _unit(q: np.ndarray) -> np.ndarray:
     """q normalised; returned as is when already unit to rounding (so targets pass through bit for bit)."""
     n = math.sqrt(float(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]))

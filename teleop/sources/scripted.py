@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from teleop.errors import InputError
+from teleop.pose import quat_mul
 from teleop.sources.base import Target
 
 _AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
@@ -43,15 +44,6 @@ def _positive(name, value) -> float:
     if not (math.isfinite(v) and v > 0):
         raise InputError(f"{name} must be a positive finite number, got {value!r}")
     return v
-
-
-def _quat_mul(a, b) -> np.ndarray:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz])
 
 
 @dataclass(frozen=True)
@@ -86,7 +78,7 @@ class Trajectory:
             return self._q.copy()
         half = 0.5 * self.wobble_rad * math.sin(2.0 * math.pi * t / self.wobble_period_s)
         d = np.array([*(math.sin(half) * self._w), math.cos(half)])
-        q = _quat_mul(self._q, d)
+        q = quat_mul(self._q, d)
         return q / np.linalg.norm(q)
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray]:
