@@ -1,0 +1,375 @@
+"""`teleop info LOG`: what a run's MCAP log holds, read without trusting that it was finalized.
+
+    d = info("logs/RUN/run.mcap")     # or the run folder
+    print(format_info(d))             # or json.dumps(d) for --json
+
+The file is read front to back (memory-mapped): every record up to the end, or up to the first
+incomplete one when the writer died (``finalized`` False, ``truncated`` True when a partial record
+follows the last complete one). Message counts come from the Message Index records after each chunk
+(the chunk is walked record by record when it has none); /teleop/tick is decoded in bulk with our
+fixed layout (teleop.record.cdr.TickCodec) when its schema is ours, else with mcap-ros2-support.
+
+Keys of the dict: path, finalized, truncated, profile, library, start_ns, end_ns, duration_s, messages,
+chunks, channels {topic: {schema, messages}}, ticks, first_tick, last_tick, ticks_missing (gaps in the
+executed-tick index), deadlines_missed (from deadline_index), lateness_us and compute_us
+({mean, p50, p99, p99.9, max}), error_pos_m and error_rot_rad (same, over ticks with a goal),
+status_counts and ctl_mode_counts ({name: count}), has_target_ticks, method, rate_hz, drops and
+rows_lost (from the "recorder" metadata written at close; None when the file was not finalized),
+recorder, teleop (the "teleop" metadata, JSON values decoded), fingerprint.
+"""
+
+from __future__ import annotations
+
+import json
+import mmap
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from teleop.record import cdr
+
+MAGIC = b"\x89MCAP0\r\n"
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+OP_MESSAGE_INDEX, OP_METADATA, OP_DATA_END = 0x07, 0x0C, 0x0F
+TICK_TOPIC = "/teleop/tick"
+
+
+class _Buf:
+    """Little-endian reads from a bytes-like object."""
+
+    def __init__(self, mv, pos: int = 0):
+        self.mv, self.pos = mv, pos
+
+    def u16(self):
+        (v,) = struct.unpack_from("<H", self.mv, self.pos)
+        self.pos += 2
+        return v
+
+    def u32(self):
+        (v,) = struct.unpack_from("<I", self.mv, self.pos)
+        self.pos += 4
+        return v
+
+    def u64(self):
+        (v,) = struct.unpack_from("<Q", self.mv, self.pos)
+        self.pos += 8
+        return v
+
+    def raw(self, n):
+        b = bytes(self.mv[self.pos:self.pos + n])
+        self.pos += n
+        return b
+
+    def str(self):
+        return self.raw(self.u32()).decode("utf-8", "replace")
+
+    def map_ss(self):
+        end = self.pos + 4 + self.u32()
+        out = {}
+        while self.pos < end:
+            k = self.str()
+            out[k] = self.str()
+        return out
+
+
+def _decompress(compression: str, data: bytes, usize: int) -> bytes:
+    if compression == "":
+        return data
+    if compression == "zstd":
+        import zstandard
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+    if compression == "lz4":
+        import lz4.frame
+        return lz4.frame.decompress(data)
+    raise ValueError(f"unsupported chunk compression {compression!r}")
+
+
+def _json_values(d: dict[str, str]) -> dict:
+    """Metadata values are JSON texts (teleop.record.mcap_sink); a value that is not stays a string."""
+    out = {}
+    for k, v in d.items():
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            out[k] = v
+    return out
+
+
+def _stats(x: np.ndarray, scale: float = 1.0) -> dict | None:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if not len(x):
+        return None
+    p = np.percentile(x, [50, 99, 99.9]) * scale
+    return {"mean": float(x.mean() * scale), "p50": float(p[0]), "p99": float(p[1]), "p99.9": float(p[2]),
+            "max": float(x.max() * scale)}
+
+
+class _Scan:
+    def __init__(self):
+        self.schemas: dict[int, tuple[str, str, bytes]] = {}
+        self.channels: dict[int, tuple[str, int, str]] = {}
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.counts: dict[int, int] = {}
+        self.t_start: int | None = None
+        self.t_end: int | None = None
+        self.tick_payloads: list[np.ndarray] = []   # fixed-width blocks (k, L)
+        self.tick_list: list[bytes] = []            # variable payloads (fallback)
+        self.chunks = 0
+        self.bad_chunks = 0
+        self.header = ("", "")
+        self.finalized = False
+        self.truncated = False
+
+    def tick_cid(self) -> int | None:
+        for cid, (topic, _, _) in self.channels.items():
+            if topic == TICK_TOPIC:
+                return cid
+        return None
+
+    def see_time(self, lo: int, hi: int) -> None:
+        self.t_start = lo if self.t_start is None else min(self.t_start, lo)
+        self.t_end = hi if self.t_end is None else max(self.t_end, hi)
+
+    # records inside a chunk, or in the data section
+    def record(self, op: int, body: memoryview) -> None:
+        b = _Buf(body)
+        if op == OP_SCHEMA:
+            sid = b.u16()
+            name, enc = b.str(), b.str()
+            self.schemas[sid] = (name, enc, b.raw(b.u32()))
+        elif op == OP_CHANNEL:
+            cid, sid = b.u16(), b.u16()
+            topic, enc = b.str(), b.str()
+            self.channels[cid] = (topic, sid, enc)
+        elif op == OP_MESSAGE:
+            cid, _seq, log, _pub = struct.unpack_from("<HIQQ", body, 0)
+            self.counts[cid] = self.counts.get(cid, 0) + 1
+            self.see_time(log, log)
+            if cid == self.tick_cid():
+                self.tick_list.append(bytes(body[22:]))
+        elif op == OP_METADATA:
+            name = b.str()
+            self.metadata[name] = b.map_ss()
+
+    def chunk(self, body: memoryview, indexes: list[tuple[int, np.ndarray]]) -> None:
+        b = _Buf(body)
+        t0, t1, usize, crc = b.u64(), b.u64(), b.u64(), b.u32()
+        compression = b.str()
+        n = b.u64()
+        data = _decompress(compression, bytes(body[b.pos:b.pos + n]), usize)
+        if len(data) != usize or (crc and zlib.crc32(data) != crc):
+            self.bad_chunks += 1
+            return
+        self.chunks += 1
+        if not indexes:  # walk it
+            mv, pos = memoryview(data), 0
+            while pos + 9 <= len(mv):
+                op, ln = struct.unpack_from("<BQ", mv, pos)
+                self.record(op, mv[pos + 9:pos + 9 + ln])
+                pos += 9 + ln
+            return
+        arr = np.frombuffer(data, np.uint8)
+        tick_cid = self.tick_cid()
+        for cid, entries in indexes:
+            if not len(entries):
+                continue
+            self.counts[cid] = self.counts.get(cid, 0) + len(entries)
+            self.see_time(int(entries[:, 0].min()), int(entries[:, 0].max()))
+            if cid == tick_cid:
+                offs = entries[:, 1].astype(np.int64)
+                lens = arr[offs[:, None] + 1 + np.arange(8)].copy().view("<u8")[:, 0].astype(np.int64) - 22
+                if np.all(lens == lens[0]):
+                    self.tick_payloads.append(arr[offs[:, None] + 31 + np.arange(lens[0])])
+                else:
+                    self.tick_list.extend(data[o + 31:o + 31 + L] for o, L in zip(offs, lens))
+
+
+def _scan(path: Path) -> _Scan:
+    sc = _Scan()
+    with open(path, "rb") as f:
+        if f.read(len(MAGIC)) != MAGIC:
+            raise ValueError(f"{path}: not an MCAP file")
+        size = f.seek(0, 2)
+        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    try:
+        mv = memoryview(mm)
+        pos = len(MAGIC)
+        pending_chunk = None
+        pending_idx: list[tuple[int, np.ndarray]] = []
+
+        def flush_chunk():
+            nonlocal pending_chunk, pending_idx
+            if pending_chunk is not None:
+                sc.chunk(pending_chunk, pending_idx)
+            pending_chunk, pending_idx = None, []
+
+        while True:
+            if pos + 9 > size or pos + 9 + struct.unpack_from("<BQ", mv, pos)[1] > size:
+                sc.truncated = pos != size
+                if sc.truncated:
+                    pending_idx = []  # its message indexes may be cut short: walk the chunk instead
+                break
+            op, ln = struct.unpack_from("<BQ", mv, pos)
+            body = mv[pos + 9:pos + 9 + ln]
+            pos += 9 + ln
+            if op == OP_MESSAGE_INDEX and pending_chunk is not None:
+                cid, nbytes = struct.unpack_from("<HI", body, 0)
+                ent = np.frombuffer(body[6:6 + nbytes], "<u8").reshape(-1, 2)
+                pending_idx.append((cid, ent))
+                continue
+            flush_chunk()
+            if op == OP_CHUNK:
+                pending_chunk = body
+            elif op == OP_HEADER:
+                b = _Buf(body)
+                sc.header = (b.str(), b.str())
+            elif op == OP_DATA_END:
+                pass
+            elif op == OP_FOOTER:
+                sc.finalized = bytes(mv[pos:pos + len(MAGIC)]) == MAGIC
+                break
+            else:
+                sc.record(op, body)
+        flush_chunk()
+        pending_idx = body = mv = None
+    finally:
+        try:
+            mm.close()
+        except BufferError:
+            pass
+    return sc
+
+
+def _decode_ticks(sc: _Scan) -> np.ndarray | None:
+    """The /teleop/tick messages as records of TickCodec's dtype (our layout), or None."""
+    cid = sc.tick_cid()
+    if cid is None:
+        return None
+    sname, enc, data = sc.schemas.get(sc.channels[cid][1], ("", "", b""))
+    blocks = [p.reshape(len(p), -1) for p in sc.tick_payloads]
+    blocks += [np.frombuffer(b, np.uint8)[None] for b in sc.tick_list]
+    if not blocks:
+        return None
+    ours = sname == "teleop_msgs/msg/Tick" and data.decode("utf-8", "replace") == cdr.schema_text(sname)
+    if ours:
+        first = blocks[0][0]
+        (flen,) = struct.unpack_from("<I", first.tobytes(), 12)
+        frame_id = first[16:16 + flen - 1].tobytes().decode("utf-8", "replace")
+        codec = cdr.TickCodec(frame_id)
+        if all(b.shape[1] == codec.width for b in blocks):
+            return codec.decode(np.ascontiguousarray(np.concatenate(blocks)).tobytes())
+    # not our layout: mcap-ros2-support's decoder, one message at a time
+    from mcap_ros2._dynamic import generate_dynamic
+    dec = generate_dynamic(sname, data.decode())[sname]
+    codec = cdr.TickCodec("")
+    fields = [n for n in codec.dtype.names if n not in ("sec", "nanosec", "goal_p", "goal_q")]
+    out = np.zeros(sum(len(b) for b in blocks), [(n, codec.dtype[n]) for n in fields])
+    i = 0
+    for b in blocks:
+        for row in b:
+            m = dec(row.tobytes())
+            for n in fields:
+                out[n][i] = getattr(m, n, 0)
+            i += 1
+    return out
+
+
+def info(path) -> dict:
+    """Summary of a teleop MCAP log (a file, or a run folder holding run.mcap); see the module doc."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "run.mcap"
+    sc = _scan(path)
+    teleop = _json_values(sc.metadata.get("teleop", {}))
+    recorder = _json_values(sc.metadata["recorder"]) if "recorder" in sc.metadata else None
+    fingerprint = _json_values(sc.metadata.get("fingerprint", {}))
+    channels = {}
+    for cid in sorted(sc.channels):
+        topic, sid, _ = sc.channels[cid]
+        channels[topic] = {"schema": sc.schemas.get(sid, ("",))[0], "messages": sc.counts.get(cid, 0)}
+    d = {
+        "path": str(path), "finalized": sc.finalized, "truncated": sc.truncated,
+        "profile": sc.header[0], "library": sc.header[1],
+        "start_ns": sc.t_start, "end_ns": sc.t_end,
+        "duration_s": (sc.t_end - sc.t_start) / 1e9 if sc.t_start is not None else 0.0,
+        "messages": int(sum(sc.counts.values())), "chunks": sc.chunks, "bad_chunks": sc.bad_chunks,
+        "channels": channels,
+        "method": teleop.get("method"), "rate_hz": teleop.get("rate_hz"),
+        "drops": recorder.get("drops") if recorder else None,
+        "rows_lost": recorder.get("rows_lost") if recorder else None,
+        "recorder": recorder, "teleop": teleop, "fingerprint": fingerprint,
+    }
+    ticks = _decode_ticks(sc)
+    status_names = {int(k): v for k, v in (teleop.get("status_codes") or {}).items()}
+    ctl_names = dict(enumerate(teleop.get("ctl_modes") or ()))
+    if ticks is None or not len(ticks):
+        d.update(ticks=0, first_tick=None, last_tick=None, ticks_missing=0, deadlines_missed=0,
+                 lateness_us=None, compute_us=None, error_pos_m=None, error_rot_rad=None,
+                 status_counts={}, ctl_mode_counts={}, has_target_ticks=0)
+        return d
+    tk = ticks["tick"].astype(np.int64)
+    di = ticks["deadline_index"].astype(np.int64)
+    goal = ticks["err_pos_m"] if "goal_p" not in ticks.dtype.names else \
+        np.where(np.isfinite(ticks["goal_p"][:, 0]), ticks["err_pos_m"], np.nan)
+    goal_rot = ticks["err_rot_rad"] if "goal_p" not in ticks.dtype.names else \
+        np.where(np.isfinite(ticks["goal_p"][:, 0]), ticks["err_rot_rad"], np.nan)
+
+    def counts(values, names):
+        u, c = np.unique(values, return_counts=True)
+        return {names.get(int(k), str(int(k))): int(n) for k, n in zip(u, c)}
+
+    d.update(
+        ticks=int(len(ticks)), first_tick=int(tk.min()), last_tick=int(tk.max()),
+        ticks_missing=int(tk.max() - tk.min() + 1 - len(np.unique(tk))),
+        deadlines_missed=int((di.max() - di.min() + 1) - (tk.max() - tk.min() + 1)),
+        lateness_us=_stats(ticks["lateness_s"], 1e6), compute_us=_stats(ticks["compute_s"], 1e6),
+        error_pos_m=_stats(goal), error_rot_rad=_stats(goal_rot),
+        status_counts=counts(ticks["status"], status_names),
+        ctl_mode_counts=counts(ticks["ctl_mode"], ctl_names),
+        has_target_ticks=int(np.count_nonzero(ticks["has_target"])),
+    )
+    return d
+
+
+def _fmt_stats(s: dict | None, unit: str, fmt: str = "{:.1f}") -> str:
+    if not s:
+        return "—"
+    return "  ".join(f"{k} {fmt.format(s[k])}" for k in ("mean", "p50", "p99", "p99.9", "max")) + f" {unit}"
+
+
+def format_info(d: dict) -> str:
+    """A human-readable report of info(path)."""
+    state = "finalized" if d["finalized"] else ("NOT finalized (truncated)" if d["truncated"] else "NOT finalized")
+    lines = [f"{d['path']}: {state}, {d['chunks']} chunks" + (f", {d['bad_chunks']} corrupt" if d["bad_chunks"] else ""),
+             f"duration   {d['duration_s']:.3f} s   ticks {d['ticks']}"
+             + (f" ({d['first_tick']}..{d['last_tick']}, {d['ticks_missing']} missing)" if d["ticks"] else "")
+             + f"   deadlines missed {d.get('deadlines_missed', 0)}",
+             f"method     {d.get('method')}   rate {d.get('rate_hz')} Hz",
+             f"drops      {d['drops'] if d['drops'] is not None else 'unknown (no recorder record)'}"
+             + (f"   rows lost {d['rows_lost']}" if d.get("rows_lost") else ""),
+             f"lateness   {_fmt_stats(d.get('lateness_us'), 'us')}",
+             f"compute    {_fmt_stats(d.get('compute_us'), 'us')}",
+             f"error pos  {_fmt_stats(d.get('error_pos_m'), 'm', '{:.3g}')}",
+             f"error rot  {_fmt_stats(d.get('error_rot_rad'), 'rad', '{:.3g}')}",
+             "status     " + (", ".join(f"{k} {v}" for k, v in d.get("status_counts", {}).items()) or "—"),
+             "mode       " + (", ".join(f"{k} {v}" for k, v in d.get("ctl_mode_counts", {}).items()) or "—"),
+             "", f"{'channel':22s} {'messages':>9s}  schema"]
+    for topic, c in d["channels"].items():
+        lines.append(f"{topic:22s} {c['messages']:9d}  {c['schema']}")
+    fp = d.get("fingerprint") or {}
+    if fp:
+        pk = fp.get("packages") or {}
+        lines += ["", "fingerprint",
+                  "  packages " + ", ".join(f"{k} {v}" for k, v in pk.items()),
+                  f"  python   {str(fp.get('python', '')).split()[0] if fp.get('python') else '?'}"
+                  f"   ik kernel {fp.get('ik_kernel')}",
+                  f"  platform {fp.get('platform')}",
+                  f"  cpu      {fp.get('cpu_model')} ({fp.get('cpu_count')} cpus)"]
+        blas = fp.get("blas") or {}
+        if isinstance(blas, dict) and "blas" in blas:
+            b = blas["blas"]
+            lines.append(f"  blas     {b.get('name')} {b.get('version')}")
+    return "\n".join(lines)
