@@ -128,6 +128,15 @@ class RunConfig(_Section):
 
 
 @dataclass(frozen=True)
+class RecordConfig(_Section):
+    mcap: bool = _f(True, "", doc="write every tick to RUN/run.mcap (ROS 2 schemas)")
+    rerun: bool = _f(True, "", doc="write RUN/run.rrd (Rerun recording)")
+    tf_every: int = _f(10, "ticks", 1, 1000, "/tf (and the Rerun joint transforms) every this many ticks")
+    ring_rows: int = _f(16384, "rows", 64, 10_000_000, "shared-memory ring size (16384 = 16 s at 1 kHz)")
+    flush_s: float = _f(0.25, "s", 0, 10, "the writer flushes the logs at least this often", lo_open=True)
+
+
+@dataclass(frozen=True)
 class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
@@ -137,6 +146,7 @@ class Config:
     source: SourceConfig = field(default_factory=SourceConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
 
     def to_dict(self) -> dict:
         return {s.name: getattr(self, s.name).to_dict() for s in dataclasses.fields(self)}

@@ -83,9 +83,41 @@ class Run:
         return cls(cfg, robot, ctl, sim, src, q0)
 
 
+def record_meta(r: "Run") -> dict:
+    """What the sinks (and replay) need about the run: JSON-able."""
+    from teleop.record.fingerprint import fingerprint
+
+    robot, cfg = r.robot, r.cfg
+    return {"urdf_text": robot.urdf_text, "urdf_path": str(robot.urdf_path or ""), "joint_names": robot.joint_names,
+            "nq": robot.nq, "nv": robot.nv, "ee_frame": robot.ee_frame, "rate_hz": cfg.loop.rate_hz,
+            "method": cfg.ik.method, "config": cfg.to_dict(), "q0": [float(x) for x in r.q0],
+            "seeds": {"scripted_jitter": 0}, "t0_unix_ns": time.time_ns(), "task": "pose",
+            "fingerprint": fingerprint()}
+
+
+def make_recorder(r: "Run", out_dir: Path, live_viewer: bool = False):
+    """The Recorder (shared-memory ring + writer process) with the configured sinks, or None."""
+    from teleop.record.recorder import Recorder
+    from teleop.record.schema import row_dtype
+
+    rc = r.cfg.record
+    sinks = []
+    if rc.mcap:
+        sinks.append(("teleop.record.mcap_sink:McapSink", {"tf_every": rc.tf_every}))
+    if rc.rerun or live_viewer:
+        sinks.append(("teleop.record.rerun_sink:RerunSink", {"transform_every": rc.tf_every, "live": live_viewer}))
+    if not sinks:
+        return None
+    return Recorder(row_dtype(r.robot.nq, r.robot.nv), out_dir, sinks, capacity=rc.ring_rows, flush_s=rc.flush_s,
+                    meta=record_meta(r))
+
+
 def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run | None = None,
-        install_signals: bool = True) -> dict:
-    """Run the live loop for cfg.run.duration_s (0: until Ctrl-C / SIGTERM). Returns the summary."""
+        install_signals: bool = True, live_viewer: bool = False) -> dict:
+    """Run the live loop for cfg.run.duration_s (0: until Ctrl-C / SIGTERM). Returns the summary.
+    With out_dir, every tick is recorded (MCAP, Rerun) by a writer process, off the hot path."""
+    from teleop.record.rows import RowFiller
+
     r = built or Run.build(cfg)
     rate = cfg.loop.rate_hz
     duration = cfg.run.duration_s or None
@@ -98,11 +130,24 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     stop = {"flag": False, "signal": None}
     pipe = Pipeline(r.controller, r.sim, cfg.shaping.to_shaping_config())
     src = r.source
-    last = {"mode": HALT}
+    last = {"mode": HALT, "n": 0}
+    rec = make_recorder(r, out_dir, live_viewer) if out_dir is not None else None
+    filler = RowFiller(r.robot.nq, r.robot.nv, cfg.ik.method, 0.0, 0)
+    put = rec.put if rec is not None else None
+    loop = FixedRateLoop(rate, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
+                         cpu=None if cfg.loop.cpu < 0 else cfg.loop.cpu, on_first_tick=on_first_tick)
 
     def tick(k: int, t: float) -> None:
-        ref, _, status = pipe.step(src.poll(), t)
+        target = src.poll()
+        q = pipe.q
+        ref, q_cmd, status = pipe.step(target, t)
         st = pipe.state
+        n = last["n"]
+        last["n"] = n + 1
+        if put is not None:
+            if n == 0:
+                filler.t0_mono, filler.t0_ns = loop.t0_monotonic_s, int(round(loop.t0_wall_s * 1e9))
+            put(filler.fill(n, k, t, loop.last_lateness_s, loop.last_compute_s, target, ref, st, q, q_cmd, status))
         status_counts[status] += 1
         if k < n_max:
             err_p[k] = st.err_pos_m
@@ -120,15 +165,22 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     if install_signals:
         for s in (signal.SIGINT, signal.SIGTERM):
             old[s] = signal.signal(s, handler)
-    loop = FixedRateLoop(rate, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
-                         cpu=None if cfg.loop.cpu < 0 else cfg.loop.cpu, on_first_tick=on_first_tick)
+    report = None
     try:
+        if rec is not None:
+            rec.start()
         stats = loop.run(tick, duration_s=duration, max_ticks=n_max - 1, should_stop=lambda: stop["flag"])
     finally:
         for s, h in old.items():
             signal.signal(s, h)
         src.close()
+        if rec is not None:
+            report = rec.stop()
     summary = _summary(r, stats, err_p, err_r, delays, status_counts, events, stop["signal"], rate)
+    if report is not None:
+        summary["record"] = {"rows": last["n"], "written": report.get("written"), "drops": report.get("drops"),
+                             "sink_errors": report.get("sink_errors"),
+                             "files": [str(out_dir / f) for f in ("run.mcap", "run.rrd") if (out_dir / f).exists()]}
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         dump(cfg, out_dir / "config.toml")
