@@ -149,6 +149,9 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
                 filler.t0_mono, filler.t0_ns = loop.t0_monotonic_s, int(round(loop.t0_wall_s * 1e9))
             put(filler.fill(n, k, t, loop.last_lateness_s, loop.last_compute_s, target, ref, st, q, q_cmd, status))
         status_counts[status] += 1
+        if put is not None and n % 64 == 0 and rec.sink_errors and not st.inhibit:
+            st.inhibit = True  # the log is failing: nothing new is applied, the arm holds (then halts)
+            events["log_failed_tick"] = n
         if k < n_max:
             err_p[k] = st.err_pos_m
             err_r[k] = st.err_rot_rad

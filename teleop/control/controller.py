@@ -111,6 +111,7 @@ class ControllerState:
     err: np.ndarray = field(default_factory=lambda: np.zeros(6))  # task error e at q (v, w), ee frame; 0 when no IK step ran
     T_ee: pin.SE3 | None = None      # end-effector pose at this tick's measured q
     iterations: int = 0              # IK steps taken this tick
+    inhibit: bool = False            # set by the caller (e.g. the log failed): no target is fresh -> hold, halt
 
 
 def _se3(p, quat_xyzw) -> pin.SE3:
@@ -256,7 +257,7 @@ class Controller:
             status = Status.INTERPOLATED
         elif ref.kind == "extrapolated":
             status = Status.EXTRAPOLATED
-        fresh = ref.engaged and ref.age_s <= self.p.hold_after_s
+        fresh = ref.engaged and ref.age_s <= self.p.hold_after_s and not st.inhibit
         T_op = _se3(ref.position_m, ref.quat_xyzw)
         if ref.mode != "relative":
             st.engaged, st.clutch_ee = ref.engaged, None
