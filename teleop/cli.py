@@ -70,11 +70,27 @@ def cmd_ik(args) -> int:
 def cmd_bench(args) -> int:
     from teleop import bench
 
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
     if args.what == "ik":
         robot = _robot(args.robot, args.ee)
-        methods = args.methods.split(",") if args.methods else None
-        res = bench.bench_ik(robot, n=args.n, seed=args.seed, methods=methods, task=args.task, start=args.start)
+        res = bench.bench_ik(robot, n=1000 if args.n is None else args.n, seed=args.seed, methods=methods,
+                             task=args.task, start=args.start)
         _emit(args, res, bench.format_ik_table(res))
+        return 0
+    if args.what == "tick":
+        robot = _robot(args.robot, args.ee)
+        ticks = args.ticks if args.ticks is not None else args.n if args.n is not None else 20000
+        res = bench.bench_tick(robot, ticks=ticks, methods=methods, seed=args.seed, warmup=args.warmup,
+                               interleave=args.interleave)
+        _emit(args, res, bench.format_tick_table(res))
+        return 0
+    if args.what == "loop":
+        if methods and len(methods) != 1:
+            raise TeleopError(f"bench loop runs one method, got --methods {args.methods!r}")
+        res = bench.bench_loop(duration_s=args.duration, rate_hz=args.rate,
+                               method=methods[0] if methods else "dls", realtime=args.realtime, cpu=args.cpu,
+                               urdf=args.robot, ee=args.ee)
+        _emit(args, res, bench.format_loop_table(res))
         return 0
     raise TeleopError(f"unknown benchmark {args.what!r}")
 
@@ -224,15 +240,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_ik)
 
-    s = sub.add_parser("bench", help="benchmarks: ik")
-    s.add_argument("what", choices=["ik"])
-    s.add_argument("--robot")
-    s.add_argument("--ee")
-    s.add_argument("--n", type=int, default=1000)
+    s = sub.add_parser("bench", help="benchmarks: ik (offline IK), tick (controller tick vs placo's), "
+                                     "loop (the live loop's timing)")
+    s.add_argument("what", choices=["ik", "tick", "loop"])
+    s.add_argument("--robot", help="URDF path (default configs/robots/arm7.urdf)")
+    s.add_argument("--ee", help="end-effector frame (default 'ee')")
+    s.add_argument("--n", type=int, help="ik: number of poses (default 1000); tick: same as --ticks")
+    s.add_argument("--ticks", type=int, help="tick: timed ticks per method (default 20000)")
+    s.add_argument("--warmup", type=int, default=500, help="tick: untimed ticks before the timed ones")
+    s.add_argument("--interleave", choices=["pairs", "all"], default="pairs",
+                   help="tick: each method beside its own placo (pairs, default) or every lane in one pass (all)")
+    s.add_argument("--duration", type=float, default=60.0, help="loop: seconds per variant")
+    s.add_argument("--rate", type=float, default=1000.0, help="loop: Hz")
+    s.add_argument("--realtime", action="store_true", help="loop: try SCHED_FIFO (the result says what was obtained)")
+    s.add_argument("--cpu", type=int, help="loop: pin the loop to this CPU")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--methods", help="comma-separated (default: every method that fits)")
-    s.add_argument("--task", choices=["pose", "position"], default="pose")
-    s.add_argument("--start", choices=["middle", "near"], default="middle")
+    s.add_argument("--methods", help="comma-separated; ik: methods and/or placo (default: every method that "
+                                     "fits, and placo); tick: methods (default: every method that fits), placo "
+                                     "always runs beside them; loop: one method (default dls)")
+    s.add_argument("--task", choices=["pose", "position"], default="pose", help="ik")
+    s.add_argument("--start", choices=["middle", "near"], default="middle", help="ik")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_bench)
 
