@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -132,8 +133,20 @@ def cmd_run(args) -> int:
     say = sys.stderr if args.json else sys.stdout
     first = lambda: print(f"teleop run: first tick done; {cfg.loop.rate_hz:g} Hz, method {cfg.ik.method}, "  # noqa: E731
                           f"source {where}", file=say, flush=True)
-    summary = run(cfg, out_dir=_out_dir(cfg, args.out), on_first_tick=first, built=built)
+    summary = run(cfg, out_dir=_out_dir(cfg, args.out), on_first_tick=first, built=built, live_viewer=args.viewer)
     _emit(args, summary, format_summary(summary))
+    return 0
+
+
+# ------------------------------------------------------------------ teleop info
+def cmd_info(args) -> int:
+    from teleop.info import format_info, info
+
+    path = Path(args.log)
+    if not path.exists():
+        raise TeleopError(f"no such log: {path}")
+    d = info(path)
+    _emit(args, d, format_info(d))
     return 0
 
 
@@ -272,8 +285,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--alpha", type=float, help="partial-step factor (ik.alpha)")
     s.add_argument("--out", help="run folder (default logs/<timestamp>)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override any config key (repeatable)")
+    s.add_argument("--viewer", action="store_true", help="also stream the recording to a live Rerun viewer")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_run)
+
+    s = sub.add_parser("info", help="what a recorded run holds: ticks, channels, drops, statistics, fingerprint")
+    s.add_argument("log", help="a run folder or its run.mcap")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_info)
 
     s = sub.add_parser("stream", help="send targets over UDP: a scripted trajectory or the keyboard")
     s.add_argument("--to", required=True, help="udp://HOST:PORT")
@@ -311,6 +330,9 @@ def main(argv: list[str] | None = None) -> int:
     except TeleopError as exc:
         print(f"teleop: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. `teleop info LOG | head`
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":
