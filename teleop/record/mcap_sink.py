@@ -327,6 +327,8 @@ def _meta_json(v) -> str:
 class McapSink:
     """Writes batches of rows to an MCAP file (see the module docstring for channels and metadata)."""
 
+    accepts_stats = True  # the Recorder passes its counters (drops) to close(stats)
+
     def __init__(self, run_dir, meta: dict, filename: str = "run.mcap", tf_every: int = 10,
                  compression: str | None = "zstd", chunk_rows: int = 4096, fsync: bool = False):
         missing = [k for k in REQUIRED_META if k not in meta]

@@ -1,0 +1,509 @@
+"""Recorder: the tick puts one row into a shared-memory ring; a writer process hands batches to the sinks.
+
+    rec = Recorder(row_dtype(nq, nv), run_dir, [("teleop.record.raw_sink:RawSink", {})], meta={...})
+    with rec:                       # start(): spawn the writer, wait until its sinks are open
+        ok = rec.put(row)           # in the tick: O(1), never blocks, no allocation; False = dropped
+    report = rec.report             # stop(): drain, finalize the sinks, join, unlink; the writer's report
+
+Why a process: sink encoders cost tens of µs per message and a thread holding the GIL can delay the
+loop's wake-up by the 5 ms switch interval (docs: DESIGN.md, Recorder). The writer is started with the
+"spawn" context (the parent may have threads) and receives one JSON string (segment name, dtype
+description, run_dir, sink specs ("module:Class", kwargs), meta): nothing is unpickled that did not
+come from this code. Sinks are built in the writer as ``Class(run_dir=Path, meta=dict, **kwargs)`` and
+must have ``write(rows)`` (a contiguous structured array, tick order), ``flush()`` and ``close()``.
+
+Shared memory (one segment, named ``teleop_rec_<parent pid>_<random>``, in /dev/shm on Linux):
+    header  int64[512]  HEAD rows accepted by put, TAIL rows consumed by the writer, DROPS, HEARTBEAT
+                        (writer passes), STOP (set by stop()), STATUS (starting/running/draining/done/
+                        crashed), ERROR (errno of the first sink error, -1 for a non-OS error), SINK_ERRORS
+                        (failed sinks), REPORT_LEN; per sink: rows delivered, rows lost, failed, errno
+    report  64 KiB      the writer's final report (JSON), its length published last in REPORT_LEN
+    seq     int64[cap]  slot i's sequence number: the global row index + 1
+    slots   cap rows    the rows (written as raw bytes: a structured copy would go field by field)
+Single producer (the thread that calls put) and single consumer (the writer); every field has exactly one
+writing process, so no read-modify-write is ever shared.
+
+Protocol (cannot tear): put copies the row into slot head % cap, THEN stores seq = head + 1, THEN HEAD. It
+never overwrites a slot the writer has not consumed: when head - TAIL >= cap it counts a drop and returns
+False. The writer reads HEAD, then for each slot reads seq, copies the row bytes, reads seq again, and
+accepts the copy only when both reads equal the expected index + 1; it then advances TAIL (which frees
+the slots). A slot whose seq is not yet published ends the batch.
+
+Memory ordering. numpy's stores to shared memory are plain stores, and the stdlib has no memory fence
+(ctypes cannot emit one). Each step above is a separate opaque C call, so the compiler cannot reorder them.
+x86-64 (TSO) keeps stores in program order, loads in program order, and never moves a load after a later
+store: seq-last + read-seq/copy/read-seq is then exact (a published seq implies the row bytes are visible;
+the writer's copy is done before its TAIL store frees the slot). ARM64 gives no such guarantee for plain
+accesses; there the protocol ASSUMES that the distance between the copy and the seq store (many hundreds
+of instructions and calls through the interpreter) orders them in practice. The double read catches a slot
+rewritten during the copy; it cannot catch a reordered publication. Not proven for weakly ordered CPUs.
+
+Finalization (drain what is in the ring, flush + close every sink, write the report, unlink the segment):
+    stop()          STOP flag; the writer drains up to HEAD (read after the flag), finalizes, exits. After
+                    `timeout` stop() sends SIGTERM, after another `timeout` SIGKILL (then stop() unlinks).
+    SIGTERM/SIGHUP  handled in the writer: drain up to HEAD as read then, finalize, exit.
+    SIGINT          ignored by the writer (Ctrl-C reaches the whole process group, and the parent decides):
+                    the parent's handler or `with` block calls stop(); a parent that dies of it instead
+                    ends in one of the next two rows. A Ctrl-C before start() returns aborts the start
+                    (no row was put yet).
+    parent exit     the writer is a daemon: multiprocessing's atexit sends it SIGTERM (as above).
+    parent death    (SIGKILL, crash) os.getppid() is checked every pass (a few ms): the orphan is
+                    re-parented, so the pid changes. The writer drains every slot whose seq is published
+                    (the parent can no longer write; this includes a row whose HEAD store it did not live
+                    to make), finalizes, unlinks. (PR_SET_PDEATHSIG is not used: it fires when the parent
+                    THREAD that started the writer ends, which is not the parent's death.)
+The resource tracker of Python 3.11 registers the segment in both processes; both unregister it at once and
+unlink it themselves (no "leaked shared_memory" warning, no double unlink, nothing left after a SIGKILL of
+the parent). As for any "spawn" child, the parent's __main__ must be import-safe (``if __name__ ==
+"__main__":``): the writer re-imports it.
+
+A sink that raises (constructor, write, flush, close) is reported (stderr, header, report), closed best
+effort and given no further rows: its rows from the failing batch on are counted as lost; a failed flush
+or close also counts the rows since its last good flush as lost. Neither the writer nor the parent stops.
+The writer also writes its report to run_dir/recorder.json (best effort).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import json
+import multiprocessing as mp
+import os
+import secrets
+import signal
+import sys
+import time
+from multiprocessing import resource_tracker, shared_memory
+from pathlib import Path
+
+import numpy as np
+
+try:
+    import _posixshmem
+except ImportError:  # pragma: no cover - not POSIX
+    _posixshmem = None
+
+SEGMENT_PREFIX = "teleop_rec_"
+MAX_SINKS = 8
+HEAD, TAIL, DROPS, HEARTBEAT, STOP, STATUS, ERROR, SINK_ERRORS, REPORT_LEN, WRITER_PID = range(10)
+SINK0, SINK_FIELDS = 16, 4  # per sink: rows delivered, rows lost, failed (0/1), errno
+HEADER_LEN = 512
+REPORT_OFF, REPORT_BYTES = HEADER_LEN * 8, 1 << 16
+STATUSES = ("starting", "running", "draining", "done", "crashed")
+STARTING, RUNNING, DRAINING, DONE, CRASHED = range(5)
+
+
+# ---------------------------------------------------------------------------------------- shared helpers
+
+def dtype_to_json(dt: np.dtype) -> dict:
+    """A JSON-able description of a structured dtype (names, formats, shapes, offsets, itemsize, aligned)."""
+    dt = np.dtype(dt)
+    if dt.names is None or dt.hasobject:
+        raise TypeError(f"a structured dtype without Python objects is required, got {dt}")
+    fields = []
+    for name in dt.names:
+        f, off = dt.fields[name][:2]
+        fmt = dtype_to_json(f.base) if f.base.names is not None else f.base.str
+        fields.append([name, fmt, list(f.shape), off])
+    return {"fields": fields, "itemsize": dt.itemsize, "aligned": bool(dt.isalignedstruct)}
+
+
+def dtype_from_json(d: dict) -> np.dtype:
+    """Inverse of dtype_to_json (the same layout, byte for byte)."""
+    names, formats, offsets = [], [], []
+    for name, fmt, shape, off in d["fields"]:
+        base = dtype_from_json(fmt) if isinstance(fmt, dict) else np.dtype(fmt)
+        names.append(name)
+        formats.append((base, tuple(shape)) if shape else base)
+        offsets.append(int(off))
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets,
+                     "itemsize": int(d["itemsize"]), "aligned": bool(d["aligned"])})
+
+
+def _layout(capacity: int, itemsize: int) -> tuple[int, int, int]:
+    """(seq offset, slots offset, total size) of the segment, bytes."""
+    seq_off = REPORT_OFF + REPORT_BYTES
+    slots_off = -(-(seq_off + 8 * capacity) // 64) * 64
+    return seq_off, slots_off, slots_off + capacity * itemsize
+
+
+def _views(buf, capacity: int, itemsize: int):
+    seq_off, slots_off, _ = _layout(capacity, itemsize)
+    return (np.ndarray((HEADER_LEN,), np.int64, buf, 0), np.ndarray((capacity,), np.int64, buf, seq_off),
+            np.ndarray((capacity,), np.dtype((np.void, itemsize)), buf, slots_off))
+
+
+def _open_segment(name: str, size: int = 0) -> shared_memory.SharedMemory:
+    """Create (size > 0) or attach, without leaving the segment to the resource tracker: we unlink it."""
+    if sys.version_info >= (3, 13):
+        return shared_memory.SharedMemory(name, create=size > 0, size=size, track=False)
+    shm = shared_memory.SharedMemory(name, create=size > 0, size=size)
+    resource_tracker.unregister(shm._name, "shared_memory")  # 3.11 registers on create and on attach
+    return shm
+
+
+def _unlink(name: str) -> None:
+    """Remove the segment's name (idempotent; never through the resource tracker)."""
+    if _posixshmem is not None:
+        with contextlib.suppress(FileNotFoundError):
+            _posixshmem.shm_unlink("/" + name)
+
+
+def _close(shm: shared_memory.SharedMemory) -> None:
+    with contextlib.suppress(BufferError):  # a view still alive: the mapping goes with the process
+        shm.close()
+
+
+def take_rows(seq: np.ndarray, slots: np.ndarray, tail: int, limit: int) -> np.ndarray:
+    """Copy the rows tail, tail+1, ... (< limit, up to the ring's end) whose seq is published before and
+    after the copy; stops at the first slot that is not. Returns the accepted copies (slots' dtype)."""
+    cap = len(seq)
+    i0 = tail % cap
+    m = min(limit - tail, cap - i0)
+    if m <= 0:
+        return slots[:0].copy()
+    expected = np.arange(tail + 1, tail + m + 1, dtype=np.int64)
+    before = seq[i0:i0 + m] == expected
+    rows = slots[i0:i0 + m].copy()
+    ok = before & (seq[i0:i0 + m] == expected)  # read again after the copy: it was not being rewritten
+    k = m if ok.all() else int(np.argmin(ok))
+    return rows[:k]
+
+
+# ------------------------------------------------------------------------------------------ the producer
+
+class Recorder:
+    """Shared-memory ring + writer process (see the module docstring).
+
+    dtype: the row dtype (teleop.record.schema.row_dtype(nq, nv)); run_dir: the run folder (created by
+    the writer); sinks: [("module:Class" or a class, kwargs), ...] (kwargs JSON-able; at most 8 sinks);
+    capacity: ring rows (16384 = 16 s at 1 kHz); flush_s: the sinks' flush() period while rows arrive;
+    poll_s: the writer's sleep between passes; meta: JSON-able dict handed to every sink.
+    """
+
+    def __init__(self, dtype: np.dtype, run_dir, sinks, capacity: int = 16384, flush_s: float = 0.25,
+                 meta: dict | None = None, poll_s: float = 0.005):
+        self.dtype = np.dtype(dtype)
+        self._dtype_json = dtype_to_json(self.dtype)
+        if int(capacity) < 1:
+            raise ValueError(f"capacity must be >= 1 row, got {capacity!r}")
+        if not (flush_s > 0 and poll_s > 0):
+            raise ValueError(f"flush_s and poll_s must be > 0 s, got {flush_s!r}, {poll_s!r}")
+        self.capacity, self.flush_s, self.poll_s = int(capacity), float(flush_s), float(poll_s)
+        self.run_dir = Path(run_dir)
+        self.sinks = [(s if isinstance(s, str) else f"{s.__module__}:{s.__qualname__}", dict(kw or {}))
+                      for s, kw in sinks]
+        if len(self.sinks) > MAX_SINKS:
+            raise ValueError(f"at most {MAX_SINKS} sinks, got {len(self.sinks)}")
+        for spec, _ in self.sinks:
+            if ":" not in spec:
+                raise ValueError(f"a sink is 'module:Class', got {spec!r}")
+        self.meta = dict(meta or {})
+        json.dumps([self.sinks, self.meta])  # fail here, not in the writer, when not JSON-able
+        self.name: str | None = None
+        self.report: dict | None = None
+        self._proc = self._shm = None
+        self._vdt = np.dtype((np.void, self.dtype.itemsize))
+        self._hdr = np.zeros(HEADER_LEN, np.int64)  # until start() and after stop(): local, put() drops
+        self._seq = self._slots = None
+        self._cap = 0
+        self._head = 0
+        self._seen = None  # the last dtype object put() accepted (an identity check per put)
+
+    # hot path ------------------------------------------------------------------------------------
+    def put(self, row: np.ndarray) -> bool:
+        """Copy one row (a 0-d array, or np.void, of self.dtype) into the ring; False (and one drop
+        counted) when the ring is full, or before start() / after stop(). O(1), no allocation kept."""
+        if row.dtype is not self._seen or row.ndim:
+            self._check(row)
+        hdr = self._hdr
+        head = self._head
+        if head - hdr[TAIL] >= self._cap:
+            hdr[DROPS] += 1
+            return False
+        i = head % self._cap
+        self._slots[i] = row.view(self._vdt)
+        head += 1
+        self._seq[i] = head  # published after the row bytes: see "Memory ordering"
+        hdr[HEAD] = head
+        self._head = head
+        return True
+
+    def _check(self, row) -> None:
+        if not isinstance(row, (np.ndarray, np.void)) or row.ndim != 0 or row.dtype != self.dtype:
+            raise TypeError(f"put() takes a 0-d row of the recorder's dtype, got "
+                            f"{type(row).__name__} {getattr(row, 'shape', '')} {getattr(row, 'dtype', '')}")
+        self._seen = row.dtype
+
+    # counters --------------------------------------------------------------------------------------
+    drops = property(lambda self: int(self._hdr[DROPS]), doc="Rows put() refused (ring full, or not running).")
+    written = property(lambda self: int(self._hdr[TAIL]), doc="Rows the writer took from the ring.")
+    accepted = property(lambda self: int(self._hdr[HEAD]), doc="Rows put() stored in the ring.")
+    sink_errors = property(lambda self: int(self._hdr[SINK_ERRORS]), doc="Sinks that failed so far.")
+    status = property(lambda self: STATUSES[int(self._hdr[STATUS])], doc="The writer's state.")
+
+    @property
+    def writer_pid(self) -> int | None:
+        return None if self._proc is None else self._proc.pid
+
+    @property
+    def alive(self) -> bool:
+        return self._proc is not None and self._proc.is_alive()
+
+    # lifecycle -------------------------------------------------------------------------------------
+    def start(self, timeout: float = 60.0) -> Recorder:
+        """Create the segment, spawn the writer, and wait until its sinks are built (or it exited)."""
+        if self._proc is not None:
+            raise RuntimeError("Recorder.start(): already started")
+        self.name = f"{SEGMENT_PREFIX}{os.getpid()}_{secrets.token_hex(4)}"
+        size = _layout(self.capacity, self.dtype.itemsize)[2]
+        self._shm = _open_segment(self.name, size)
+        drops = self._hdr[DROPS]
+        self._hdr, self._seq, self._slots = _views(self._shm.buf, self.capacity, self.dtype.itemsize)
+        self._hdr[DROPS] = drops  # put() before start() counted drops too
+        config = {"shm": self.name, "capacity": self.capacity, "dtype": self._dtype_json,
+                  "run_dir": str(self.run_dir), "sinks": self.sinks, "meta": self.meta,
+                  "flush_s": self.flush_s, "poll_s": self.poll_s, "parent_pid": os.getpid()}
+        ctx = mp.get_context("spawn")
+        self._proc = ctx.Process(target=_writer_main, args=(json.dumps(config),), name="teleop-recorder",
+                                 daemon=True)
+        try:
+            self._proc.start()
+            t_end = time.monotonic() + timeout
+            while self._hdr[STATUS] == STARTING and self._proc.is_alive() and time.monotonic() < t_end:
+                time.sleep(0.001)
+        except BaseException:  # e.g. Ctrl-C while the writer starts: no row was put yet
+            self.stop(timeout=5.0)
+            raise
+        if self._hdr[STATUS] in (STARTING, CRASHED):
+            self.stop(timeout=5.0)
+            raise RuntimeError(f"the recorder's writer did not start (exit code {self._proc.exitcode})")
+        self._cap = self.capacity
+        return self
+
+    def stop(self, timeout: float = 30.0) -> dict:
+        """Stop the writer (drain, finalize the sinks), join it, unlink the segment; return its report:
+        exit reason, rows accepted / written, drops, sink errors, per sink rows and lost rows. Idempotent.
+        Call it from the producer's thread (or once the producer is done): put() and stop() never overlap."""
+        if self.report is not None or self._proc is None:
+            return self.report or {}
+        self._cap = 0  # from now on put() drops
+        hdr, p = self._hdr, self._proc
+        hdr[STOP] = 1
+        if p.pid is not None:
+            p.join(timeout)
+        if p.is_alive():
+            p.terminate()  # SIGTERM: the writer finalizes
+            p.join(timeout)
+        if p.is_alive():
+            p.kill()
+            p.join()
+        n = int(hdr[REPORT_LEN])
+        if 0 < n <= REPORT_BYTES:
+            report = json.loads(bytes(self._shm.buf[REPORT_OFF:REPORT_OFF + n]))
+        else:  # the writer died without a report: what the header says
+            report = {"exit": "writer lost", "accepted": int(hdr[HEAD]), "written": int(hdr[TAIL]),
+                      "drops": int(hdr[DROPS]), "sink_errors": int(hdr[SINK_ERRORS]), "sinks": []}
+        report["drops"] = int(hdr[DROPS])  # put() may have counted more after the writer's report
+        report["exitcode"] = p.exitcode
+        self.report = report
+        self._release()
+        return report
+
+    def _release(self) -> None:
+        self._cap = 0
+        self._hdr = self._hdr.copy()  # counters stay readable
+        self._seq = self._slots = None
+        if self._shm is not None:
+            _unlink(self.name)
+            _close(self._shm)
+            self._shm = None
+
+    def __enter__(self) -> Recorder:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+# ------------------------------------------------------------------------------------- the writer process
+
+_flags = {"signal": None, "parent_pid": None}
+
+
+def _on_signal(signum, frame) -> None:
+    _flags["signal"] = _flags["signal"] or signal.Signals(signum).name
+
+
+def writer_interrupted() -> bool:
+    """In the writer process: True once SIGTERM/SIGHUP arrived or the parent is gone. For a sink that
+    has to wait for something (it must not hold the writer forever)."""
+    return bool(_flags["signal"]) or (_flags["parent_pid"] is not None and os.getppid() != _flags["parent_pid"])
+
+
+def _writer_main(config_json: str) -> None:
+    """Entry point of the writer process (spawned; its one argument is a JSON string)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGHUP, _on_signal)
+    cfg = json.loads(config_json)
+    _flags["parent_pid"] = int(cfg["parent_pid"])
+    try:
+        w = _Writer(cfg)
+    except BaseException:
+        _unlink(cfg["shm"])
+        raise
+    try:
+        w.run()
+    except BaseException:
+        w.hdr[STATUS] = CRASHED
+        raise  # multiprocessing prints the traceback; the exit code is 1
+    finally:
+        w.release()
+
+
+class _Writer:
+    def __init__(self, cfg: dict):
+        self.cfg = cfg
+        self.parent_pid = int(cfg["parent_pid"])
+        self.dtype = dtype_from_json(cfg["dtype"])
+        self.cap = int(cfg["capacity"])
+        self.shm = _open_segment(cfg["shm"])
+        self.hdr, self.seq, self.slots = _views(self.shm.buf, self.cap, self.dtype.itemsize)
+        self.hdr[WRITER_PID] = os.getpid()
+        self.tail = int(self.hdr[TAIL])
+        self.run_dir = Path(cfg["run_dir"])
+        self.sinks: list[dict] = []
+
+    def parent_gone(self) -> bool:
+        return os.getppid() != self.parent_pid  # an orphan is re-parented (to init or a subreaper)
+
+    def stop_reason(self) -> str | None:
+        if self.hdr[STOP]:
+            return "stop"
+        if _flags["signal"]:
+            return _flags["signal"]
+        if self.parent_gone():
+            return "parent died"
+        return None
+
+    def run(self) -> None:
+        with contextlib.suppress(OSError):
+            self.run_dir.mkdir(parents=True, exist_ok=True)  # else the sinks fail and say why
+        for j, (spec, kwargs) in enumerate(self.cfg["sinks"]):
+            s = {"sink": spec, "obj": None, "rows": 0, "lost": 0, "unflushed": 0, "error": None,
+                 "errno": None, "index": j}
+            self.sinks.append(s)
+            try:
+                module, _, cls = spec.partition(":")
+                factory = importlib.import_module(module)
+                for part in cls.split("."):
+                    factory = getattr(factory, part)
+                s["obj"] = factory(run_dir=self.run_dir, meta=self.cfg["meta"], **kwargs)
+            except Exception as exc:
+                self.fail(s, exc, "open")
+        self.hdr[STATUS] = RUNNING
+        flush_s, poll_s = float(self.cfg["flush_s"]), float(self.cfg["poll_s"])
+        last_flush = time.monotonic()
+        while (reason := self.stop_reason()) is None:
+            n = self.drain(int(self.hdr[HEAD]))
+            self.hdr[HEARTBEAT] += 1
+            now = time.monotonic()
+            if now - last_flush >= flush_s:
+                self.flush_all()
+                last_flush = now
+            if n < max(1, self.cap // 4):  # not far behind: let a batch build up
+                time.sleep(poll_s)
+        self.hdr[STATUS] = DRAINING
+        # The parent can no longer write when it is gone: every published seq is a complete row
+        # (also one whose HEAD store it did not live to make).
+        self.drain(self.tail + self.cap if reason == "parent died" else int(self.hdr[HEAD]))
+        self.flush_all(close=True)
+        self.finish(reason)
+
+    def drain(self, limit: int) -> int:
+        total = 0
+        while True:
+            batch = take_rows(self.seq, self.slots, self.tail, limit)
+            k = len(batch)
+            if k == 0:
+                return total
+            self.tail += k
+            self.hdr[TAIL] = self.tail  # frees the slots: the copy is ours
+            total += k
+            rows = batch.view(self.dtype)
+            for s in self.sinks:
+                if s["obj"] is None:
+                    s["lost"] += k
+                    self.hdr[SINK0 + SINK_FIELDS * s["index"] + 1] = s["lost"]
+                    continue
+                try:
+                    s["obj"].write(rows)
+                except Exception as exc:
+                    s["lost"] += k
+                    self.fail(s, exc, "write")
+                    continue
+                s["rows"] += k
+                s["unflushed"] += k
+                self.hdr[SINK0 + SINK_FIELDS * s["index"]] = s["rows"]
+
+    def flush_all(self, close: bool = False) -> None:
+        for s in self.sinks:
+            if s["obj"] is None or not (close or s["unflushed"]):
+                continue
+            try:
+                s["obj"].flush()
+                s["unflushed"] = 0
+                if close:
+                    obj, s["obj"] = s["obj"], None
+                    if getattr(obj, "accepts_stats", False):  # e.g. McapSink records the ring's drops
+                        obj.close({"drops": int(self.hdr[DROPS]), "accepted": int(self.hdr[HEAD])})
+                    else:
+                        obj.close()
+            except Exception as exc:  # what was not known to be flushed is lost
+                s["rows"] -= s["unflushed"]
+                s["lost"] += s["unflushed"]
+                s["unflushed"] = 0
+                self.fail(s, exc, "close" if close else "flush")
+
+    def fail(self, s: dict, exc: Exception, where: str) -> None:
+        """A sink raised: report it, close it best effort, give it no more rows."""
+        obj, s["obj"] = s["obj"], None
+        if obj is not None:
+            with contextlib.suppress(Exception):
+                obj.close()
+        code = exc.errno if isinstance(exc, OSError) and exc.errno else -1
+        s["error"] = f"{where}: {type(exc).__name__}: {exc}"[:400]
+        s["errno"] = code
+        base = SINK0 + SINK_FIELDS * s["index"]
+        self.hdr[base:base + SINK_FIELDS] = (s["rows"], s["lost"], 1, code)
+        if not self.hdr[ERROR]:
+            self.hdr[ERROR] = code
+        self.hdr[SINK_ERRORS] += 1
+        print(f"teleop recorder: sink {s['sink']} failed ({s['error']}) after {s['rows']} rows; its later "
+              f"rows are counted as lost", file=sys.stderr, flush=True)
+
+    def finish(self, reason: str) -> None:
+        report = {"exit": reason, "accepted": max(int(self.hdr[HEAD]), self.tail), "written": self.tail,
+                  "drops": int(self.hdr[DROPS]), "sink_errors": int(self.hdr[SINK_ERRORS]),
+                  "sinks": [{k: s[k] for k in ("sink", "rows", "lost", "error", "errno")} for s in self.sinks]}
+        data = json.dumps(report).encode()
+        if len(data) > REPORT_BYTES:  # cannot happen with <= 8 sinks and 400-character errors
+            data = json.dumps({k: v for k, v in report.items() if k != "sinks"}).encode()
+        self.shm.buf[REPORT_OFF:REPORT_OFF + len(data)] = data
+        self.hdr[REPORT_LEN] = len(data)  # published after the bytes
+        with contextlib.suppress(OSError):
+            tmp = self.run_dir / ".recorder.json.tmp"
+            tmp.write_text(json.dumps(report, indent=2) + "\n")
+            os.replace(tmp, self.run_dir / "recorder.json")
+        self.hdr[STATUS] = DONE
+
+    def release(self) -> None:
+        for s in self.sinks:  # only after a crash of the writer itself
+            if s["obj"] is not None:
+                with contextlib.suppress(Exception):
+                    s["obj"].close()
+        _unlink(self.cfg["shm"])
+        self.hdr = self.seq = self.slots = None
+        _close(self.shm)
