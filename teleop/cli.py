@@ -135,7 +135,11 @@ def cmd_run(args) -> int:
                           f"source {where}", file=say, flush=True)
     summary = run(cfg, out_dir=_out_dir(cfg, args.out), on_first_tick=first, built=built, live_viewer=args.viewer)
     _emit(args, summary, format_summary(summary))
-    return 0
+    rec = summary.get("record") or {}
+    failed = summary.get("errors") or rec.get("lost") or rec.get("drops") or rec.get("sink_errors")
+    if failed:
+        print("teleop run: the log is incomplete (see 'record' / 'errors' in the summary)", file=sys.stderr)
+    return 1 if failed else 0
 
 
 # ------------------------------------------------------------------ teleop info

@@ -181,15 +181,29 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
             report = rec.stop()
     summary = _summary(r, stats, err_p, err_r, delays, status_counts, events, stop["signal"], rate)
     if report is not None:
+        sinks = report.get("sinks") or _read_json(out_dir / "recorder.json").get("sinks", [])
+        lost = sum(int(x.get("lost") or 0) for x in sinks)
         summary["record"] = {"rows": last["n"], "written": report.get("written"), "drops": report.get("drops"),
-                             "sink_errors": report.get("sink_errors"),
+                             "sink_errors": report.get("sink_errors"), "lost": lost,
+                             "sinks": [{"sink": x["sink"].rsplit(":", 1)[-1], "rows": x.get("rows"),
+                                        "lost": x.get("lost"), "error": x.get("error")} for x in sinks],
                              "files": [str(out_dir / f) for f in ("run.mcap", "run.rrd") if (out_dir / f).exists()]}
     if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        dump(cfg, out_dir / "config.toml")
-        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            dump(cfg, out_dir / "config.toml")
+            (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        except OSError as exc:
+            summary.setdefault("errors", []).append(f"cannot write the run folder {out_dir}: {exc}")
         summary["out"] = str(out_dir)
     return summary
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
 
 
 def _pct(a: np.ndarray, qs=(50, 99, 100)) -> dict:
@@ -247,6 +261,12 @@ def format_summary(s: dict) -> str:
     ev = s["events"]
     lines.append(f"events: hold {ev['hold']}  halt {ev['halt']}  resume {ev['resume']};  scheduler "
                  f"{s['scheduler']}, affinity {s['affinity']}")
+    rec = s.get("record")
+    if rec:
+        lines.append(f"record: {rec['rows']} rows, {rec['written']} written, {rec['drops']} dropped, {rec['lost']} lost"
+                     + "".join(f"; {x['sink']} FAILED: {x['error']}" for x in rec["sinks"] if x.get("error")))
+    for err in s.get("errors", []):
+        lines.append(f"error: {err}")
     if "out" in s:
-        lines.append(f"run folder: {s['out']}")
+        lines.append(f"run folder: {s['out']}" + "".join(f"\n  {f}" for f in (rec or {}).get("files", [])))
     return "\n".join(lines)

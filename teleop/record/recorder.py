@@ -344,6 +344,11 @@ def writer_interrupted() -> bool:
 
 def _writer_main(config_json: str) -> None:
     """Entry point of the writer process (spawned; its one argument is a JSON string)."""
+    # A process group of its own: a SIGKILL (or Ctrl-C) sent to the run's process group must not take
+    # the writer with it, or nobody would finalize the log and unlink the segment. It learns of the
+    # parent's death from os.getppid() instead, and of a stop from the STOP flag.
+    with contextlib.suppress(OSError):
+        os.setpgid(0, 0)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGHUP, _on_signal)
