@@ -318,6 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_stream)
 
+    from teleop.compare import add_compare_parser
+
+    add_compare_parser(sub)
+
     s = sub.add_parser("demo", help="the main job: a 60 Hz figure-8 streamed over UDP to a live run")
     s.add_argument("--duration", type=float, default=10.0, help="s of streaming")
     s.add_argument("--offline", action="store_true", help="offline IK on the 7-DoF arm instead")
