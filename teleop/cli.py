@@ -319,7 +319,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=cmd_stream)
 
     from teleop.compare import add_compare_parser
+    from teleop.replay import add_replay_parser
 
+    add_replay_parser(sub)
     add_compare_parser(sub)
 
     s = sub.add_parser("demo", help="the main job: a 60 Hz figure-8 streamed over UDP to a live run")

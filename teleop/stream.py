@@ -20,7 +20,7 @@ from teleop.sources.base import Target
 
 FORMAT_VERSION = 1
 MAX_DATAGRAM_BYTES = 1024  # larger datagrams are rejected as "oversized" before parsing
-MAX_SESSION_CHARS = 64
+MAX_SESSION_CHARS = 64  # UTF-8 bytes (the log keeps the id whole)
 MAX_FRAME_CHARS = 64
 MAX_SEQ = 2**63 - 1
 QUAT_NORM_TOL = 1e-3  # |‖q‖ − 1| above this is "bad-quaternion"; within it q is normalised
@@ -187,9 +187,9 @@ def _malformed(msg: str) -> StreamReject:
     return StreamReject("malformed", msg)
 
 
-def _check_name(key, value, max_chars, error):
-    if not isinstance(value, str) or not 1 <= len(value) <= max_chars:
-        raise error(f"'{key}' must be a string of 1..{max_chars} characters, got {value!r:.80}")
+def _check_name(key, value, max_bytes, error):
+    if not isinstance(value, str) or not value or len(value) > max_bytes or len(value.encode()) > max_bytes:
+        raise error(f"'{key}' must be a string of 1..{max_bytes} UTF-8 bytes, got {value!r:.80}")
     return value
 
 

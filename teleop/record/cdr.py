@@ -50,7 +50,7 @@ geometry_msgs/Pose goal     # the controller's goal (after the clutch), root fra
 INPUT_MSG = """\
 # teleop_msgs/msg/Input: one accepted operator target, logged at the tick that accepted it.
 std_msgs/Header header      # stamp = that tick's deadline (ns since the Unix epoch); frame_id = the URDF root link
-string session              # sender session id (UTF-8, at most 32 bytes)
+string session              # sender session id (UTF-8, at most 64 bytes)
 int64 seq                   # its sequence number
 float64 recv_s              # local receive time, monotonic s (the kernel's stamp for UDP)
 int64 recv_tick             # the executed tick that accepted it
@@ -359,7 +359,7 @@ class InputCodec:
 
     schema_name = "teleop_msgs/msg/Input"
 
-    def __init__(self, frame_id: str, max_session_bytes: int = 32):
+    def __init__(self, frame_id: str, max_session_bytes: int = 64):
         self.frame_id = frame_id
         self.max_session_bytes = max_session_bytes
         self._codecs: dict[int, Codec] = {}

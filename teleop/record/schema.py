@@ -13,7 +13,7 @@ Fields (nq, nv: the robot's configuration and tangent sizes):
     lateness_s      float64  wake time - deadline of this tick
     compute_s       float64  compute time of the PREVIOUS tick (this one is not over when its row is put)
     has_target      uint8    1 when a target was received (accepted) at this tick
-    session         S32      that target's session id (UTF-8, truncated to 32 bytes)
+    session         S64      that target's session id (UTF-8, at most 64 bytes, as the stream allows)
     seq             int64    its sequence number (-1 without a target)
     recv_s          float64  its local receive time (monotonic s; kernel stamp for UDP)
     target_mode     uint8    0 absolute, 1 relative
@@ -41,7 +41,7 @@ import numpy as np
 REF_KINDS = ("none", "interpolated", "extrapolated", "held")
 CTL_MODES = ("track", "hold", "halt")
 TARGET_MODES = ("absolute", "relative")
-SESSION_BYTES = 32
+SESSION_BYTES = 64  # the stream's limit: session ids are logged whole
 
 
 def row_dtype(nq: int, nv: int) -> np.dtype:

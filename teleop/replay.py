@@ -1,0 +1,1089 @@
+"""`teleop replay LOG`: re-run a recorded run offline, bit for bit, or as a what-if.
+
+    log = load_log("logs/RUN")                      # a run folder or its run.mcap (finalized or not)
+    r = replay(log)                                 # the recorded config: r["bit_identical"]
+    r = replay(log, ["ik.method=pinv"], out_dir="logs/RUN-pinv")   # a what-if, written as a run folder
+    print(format_report(r))
+
+Reading (``load_log``). The MCAP is read front to back with our own decoders (teleop.record.cdr's fixed
+layouts, numpy, no per-message Python): every complete chunk up to the end of the file, so a file whose
+writer died (not finalized, possibly cut in the middle of a record) gives every tick up to its last
+complete chunk. A chunk is read through its Message Index records, or walked record by record when they
+may be incomplete (the last chunk of an unfinalized file). The schemas must be ours
+(teleop.record.cdr.schema_text): replay reads logs written by teleop.record.mcap_sink only.
+What a Log holds: the "teleop" metadata (``meta``), the resolved config (``config_dict`` and ``config``,
+a teleop.config.Config), the URDF text (``/robot_description``, checked against ``urdf_sha256``), the
+initial q bit for bit (``q0_f64_hex``), the recorded fingerprint, and per recorded executed tick (arrays
+of length n, in tick order): tick, deadline_index, deadline_s, stamp_ns, status, ctl_mode, ref_kind,
+method, iterations, has_target, err_pos_m, err_rot_rad, goal_p, goal_quat (``/teleop/tick``), q and q_cmd
+as JointState positions (``q_joint``, ``q_cmd_joint``: one value per joint, atan2 angles for continuous
+joints, bit-exact float64) and as Pinocchio configurations (``q``, ``q_cmd``: the same arrays when every
+joint has one coordinate, else (cos, sin) rebuilt from the angle, not bit-exact), v_cmd, ee and reference
+poses, the task error (6); and ``inputs``: {tick: Target} rebuilt bit for bit from ``/teleop/input``
+(session, seq, mode, engaged, pose; receive_time_s = the recorded recv_s; sender_time_s = recv_s, the
+sender's clock is not recorded).
+
+Replaying (``replay``). Robot, Controller, SimulatedArm and Pipeline are built exactly as
+teleop.runner.Run.build does, from the log's URDF text, q0 and config (plus overrides); then for each
+recorded executed tick n: t = deadline_s[n], target = the n-th poll of teleop.sources.replay.ReplaySource
+(inputs.get(tick[n])), pipe.step(target, t) — no clock, no sleeping. The replayed q (the arm's measured
+configuration at the start of the tick), q_cmd and v_cmd are compared with the recorded ones in the
+JointState representation (bit for bit), and status, mode, iterations and error norms tick by tick. With
+``out_dir`` every replayed tick is recorded like a live run (teleop.runner.make_recorder and RowFiller:
+run.mcap and run.rrd with the recorded stamps; lateness and compute NaN), plus config.toml and
+replay.json (the report). The report (a dict, JSON-able apart from ``per_tick``'s numpy arrays):
+    ticks, first_tick, last_tick, contiguous, finalized, rate_hz, method {recorded, replayed}
+    bit_identical      q, q_cmd, v_cmd, status, ctl_mode, iterations and error norms all equal bit for bit
+    max_abs_dq_cmd, max_abs_dq, max_abs_dv_cmd   (rad or m; continuous joints wrapped into (-pi, pi])
+    first_diff_tick    the first tick where any compared field differs (None when none does)
+    fields             {field: {"differing_ticks", "first_tick"}} for each compared field
+    fingerprint        {"match", "differs" [field names], "details" {field: {recorded, current}},
+                        "ignored_differences"} (teleop.record.fingerprint: package versions, python,
+                        platform and kernel, machine, IK kernel, CPU model and flags, BLAS/LAPACK and
+                        numpy's SIMD; executable, cpu_count and cpu_affinity are ignored)
+    what_if            True when the config (or q0) differs from the recorded one; config_changes
+                       {key: [recorded, replayed]}
+    comparison         recorded vs replayed side by side: tracking error (position m, rotation rad; mean,
+                       p50, p99, max over the ticks with a goal, each run against its own goal),
+                       joint_distance (|q_replayed - q_recorded| per tick in joint space: max, mean, p99),
+                       iterations (total, mean, max), status_counts and ctl_mode_counts {label: count}
+    per_tick           numpy arrays: tick, err_pos_m / err_rot_rad {recorded, replayed}, status,
+                       iterations {recorded, replayed}, joint_distance, abs_dq_cmd (max over joints),
+                       q and q_cmd (replayed, nq)
+    warnings, speed {wall_s, ticks_per_s, x_realtime}, out (the run folder), strict_failed
+``strict=True`` raises ReplayMismatch (carrying the report, after writing out_dir) on any difference:
+joints or fields not bit-identical, a fingerprint mismatch, or a changed config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import mmap
+import struct
+import sys
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from teleop.errors import ConfigError, TeleopError
+from teleop.sources.base import Target
+
+MAGIC = b"\x89MCAP0\r\n"
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+OP_MESSAGE_INDEX, OP_METADATA, OP_DATA_END = 0x07, 0x0C, 0x0F
+MSG_HEADER = 31            # opcode u8, length u64, channel u16, sequence u32, log_time u64, publish_time u64
+PER_TICK_TOPICS = ("/teleop/tick", "/joint_states", "/joint_command", "/ee_pose", "/reference_pose", "/ik/error")
+INPUT_TOPIC = "/teleop/input"
+URDF_TOPIC = "/robot_description"
+READ_TOPICS = PER_TICK_TOPICS + (INPUT_TOPIC, URDF_TOPIC)
+TARGET_MODES = ("absolute", "relative")
+
+# fingerprint fields a bit-identical replay depends on; the others (paths, CPU count / affinity) do not
+FINGERPRINT_FIELDS = ("packages", "python", "python_implementation", "platform", "os_kernel", "machine",
+                      "ik_kernel", "cpu_model", "cpu_flags", "blas", "numpy_simd")
+FINGERPRINT_IGNORED = ("executable", "cpu_count", "cpu_affinity")
+_BLAS_KEYS = ("name", "version", "found", "openblas configuration")  # not the include / lib directories
+# config keys that do not change what the controller computes in a replay
+INERT_PREFIXES = ("source.", "run.", "record.")
+INERT_KEYS = ("loop.spin_margin_s", "loop.realtime", "loop.cpu")
+ROBOT_KEYS = ("robot.urdf", "robot.ee")
+
+
+class ReplayError(TeleopError):
+    """A log that cannot be replayed (not an MCAP, not teleop's layout, no ticks, bad overrides)."""
+
+
+class ReplayMismatch(Exception):
+    """strict replay found a difference; ``.report`` is the full report."""
+
+    def __init__(self, report: dict):
+        self.report = report
+        super().__init__("replay differs from the recording: " + ", ".join(_difference_reasons(report)))
+
+
+# =============================================================================================== reading
+@dataclass
+class Log:
+    """A recorded run, as read by load_log (see the module docstring)."""
+
+    path: Path
+    finalized: bool
+    truncated: bool
+    meta: dict                       # the "teleop" metadata, JSON values decoded
+    config_dict: dict                # the recorded resolved config
+    config: object                   # teleop.config.Config rebuilt from it
+    urdf_text: str
+    ee_frame: str
+    root_frame: str
+    freeze: list
+    joint_names: list
+    nq: int
+    nv: int
+    rate_hz: float
+    method: str
+    q0: np.ndarray                   # (nq,) float64, bit-exact
+    fingerprint: dict
+    recorder: dict | None            # the "recorder" metadata (None when not finalized)
+    # per recorded executed tick
+    tick: np.ndarray
+    deadline_index: np.ndarray
+    deadline_s: np.ndarray
+    stamp_ns: np.ndarray
+    lateness_s: np.ndarray
+    compute_s: np.ndarray
+    status: np.ndarray
+    ctl_mode: np.ndarray
+    ref_kind: np.ndarray
+    method_index: np.ndarray
+    iterations: np.ndarray
+    has_target: np.ndarray
+    err_pos_m: np.ndarray
+    err_rot_rad: np.ndarray
+    goal_p: np.ndarray
+    goal_quat: np.ndarray
+    q_joint: np.ndarray              # (n, joints) /joint_states positions, bit-exact
+    q_cmd_joint: np.ndarray          # (n, joints) /joint_command positions, bit-exact
+    v_cmd: np.ndarray                # (n, nv)
+    q: np.ndarray                    # (n, nq) Pinocchio q (bit-exact when nq == nv)
+    q_cmd: np.ndarray                # (n, nq)
+    ee_p: np.ndarray
+    ee_quat: np.ndarray
+    ref_p: np.ndarray
+    ref_quat: np.ndarray
+    err: np.ndarray                  # (n, 6)
+    inputs: dict                     # {tick: Target}
+    input_ticks: np.ndarray          # the ticks of /teleop/input, in order
+    q_exact: bool                    # nq == nv: q and q_cmd are the recorded bits
+    inhibit_tick: int | None = None  # summary.json: the tick after which the live run inhibited targets
+    chunks: int = 0
+    bad_chunks: int = 0
+    config_dropped: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+
+    @property
+    def ticks(self) -> int:
+        return int(len(self.tick))
+
+    @property
+    def contiguous(self) -> bool:
+        t = self.tick
+        return bool(len(t) == 0 or (t[0] == 0 and np.all(np.diff(t) == 1)))
+
+
+class _Reader:
+    """Schemas, channels, metadata and per-channel message payloads of an MCAP file."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.schemas: dict[int, tuple[str, str, bytes]] = {}
+        self.channels: dict[int, tuple[str, int]] = {}
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.blocks: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # cid -> [(order keys, payloads)]
+        self.finalized = self.truncated = False
+        self.chunks = self.bad_chunks = 0
+        self._order = 0
+
+    # ------------------------------------------------------------------ records
+    @staticmethod
+    def _str(mv, pos: int) -> tuple[str, int]:
+        (n,) = struct.unpack_from("<I", mv, pos)
+        return bytes(mv[pos + 4:pos + 4 + n]).decode("utf-8", "replace"), pos + 4 + n
+
+    def _record(self, op: int, body) -> None:
+        if op == OP_SCHEMA:
+            (sid,) = struct.unpack_from("<H", body, 0)
+            name, p = self._str(body, 2)
+            enc, p = self._str(body, p)
+            (n,) = struct.unpack_from("<I", body, p)
+            self.schemas[sid] = (name, enc, bytes(body[p + 4:p + 4 + n]))
+        elif op == OP_CHANNEL:
+            cid, sid = struct.unpack_from("<HH", body, 0)
+            topic, _ = self._str(body, 4)
+            self.channels[cid] = (topic, sid)
+        elif op == OP_METADATA:
+            name, p = self._str(body, 0)
+            (n,) = struct.unpack_from("<I", body, p)
+            end, p, d = p + 4 + n, p + 4, {}
+            while p < end:
+                k, p = self._str(body, p)
+                v, p = self._str(body, p)
+                d[k] = v
+            self.metadata[name] = d
+        elif op == OP_MESSAGE:  # a message outside any chunk (not ours, but legal)
+            (cid,) = struct.unpack_from("<H", body, 0)
+            data = np.frombuffer(bytes(body[22:]), np.uint8)[None]
+            self.blocks.setdefault(cid, []).append((np.array([self._order], np.int64), data))
+            self._order += 1
+
+    def _chunk(self, body, indexes: list[tuple[int, np.ndarray]] | None) -> None:
+        t0, t1, usize, crc = struct.unpack_from("<QQQI", body, 0)
+        compression, p = self._str(body, 28)
+        (n,) = struct.unpack_from("<Q", body, p)
+        raw = bytes(body[p + 8:p + 8 + n])
+        try:
+            data = _decompress(compression, raw, usize)
+        except Exception:
+            self.bad_chunks += 1
+            return
+        if len(data) != usize or (crc and zlib.crc32(data) != crc):
+            self.bad_chunks += 1
+            return
+        self.chunks += 1
+        arr = np.frombuffer(data, np.uint8)
+        if indexes is None:  # walk the records: message offsets per channel
+            offs: dict[int, list[int]] = {}
+            pos, size = 0, len(data)
+            unpack = struct.unpack_from
+            while pos + 9 <= size:
+                op, ln = unpack("<BQ", data, pos)
+                if pos + 9 + ln > size:
+                    break
+                if op == OP_MESSAGE:
+                    (cid,) = unpack("<H", data, pos + 9)
+                    offs.setdefault(cid, []).append(pos)
+                else:
+                    self._record(op, memoryview(data)[pos + 9:pos + 9 + ln])
+                pos += 9 + ln
+            indexes = [(cid, np.array(o, np.int64)) for cid, o in offs.items()]
+        else:
+            indexes = [(cid, e[:, 1].astype(np.int64)) for cid, e in indexes]
+        base = self._order
+        self._order += len(data) + 1
+        wanted = {cid for cid, (topic, _) in self.channels.items() if topic in READ_TOPICS}
+        for cid, offs in indexes:
+            if cid not in wanted or not len(offs):
+                continue
+            offs = np.sort(offs)
+            if offs[-1] + MSG_HEADER > len(arr):
+                raise ReplayError(f"{self.path}: a message index points outside its chunk")
+            lens = arr[offs[:, None] + 1 + np.arange(8)].copy().view("<u8")[:, 0].astype(np.int64) - (MSG_HEADER - 9)
+            for L in np.unique(lens):
+                sel = offs[lens == L]
+                if sel[-1] + MSG_HEADER + L > len(arr):
+                    raise ReplayError(f"{self.path}: a message runs past the end of its chunk")
+                payload = arr[sel[:, None] + MSG_HEADER + np.arange(L)]
+                self.blocks.setdefault(cid, []).append((base + sel, payload))
+
+    def read(self) -> "_Reader":
+        path = self.path
+        with open(path, "rb") as f:
+            if f.read(len(MAGIC)) != MAGIC:
+                raise ReplayError(f"{path}: not an MCAP file")
+            size = f.seek(0, 2)
+            mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        try:
+            mv = memoryview(mm)
+            pos = len(MAGIC)
+            pending = None            # (chunk body, [(cid, entries)])
+            while True:
+                if pos + 9 > size:
+                    self.truncated = pos != size
+                    break
+                op, ln = struct.unpack_from("<BQ", mv, pos)
+                if pos + 9 + ln > size:
+                    self.truncated = True
+                    break
+                body = mv[pos + 9:pos + 9 + ln]
+                pos += 9 + ln
+                if op == OP_MESSAGE_INDEX and pending is not None:
+                    cid, nbytes = struct.unpack_from("<HI", body, 0)
+                    pending[1].append((cid, np.frombuffer(bytes(body[6:6 + nbytes]), "<u8").reshape(-1, 2)))
+                    continue
+                if pending is not None:   # a record follows the chunk's indexes: they are complete
+                    self._chunk(pending[0], pending[1] or None)
+                    pending = None
+                if op == OP_CHUNK:
+                    pending = (body, [])
+                elif op == OP_FOOTER:
+                    self.finalized = bytes(mv[pos:pos + len(MAGIC)]) == MAGIC
+                    break
+                elif op in (OP_HEADER, OP_DATA_END):
+                    pass
+                else:
+                    self._record(op, body)
+            if pending is not None:  # the last chunk of an unfinalized file: its indexes may be cut short
+                self._chunk(pending[0], None)
+            pending = body = mv = None
+        finally:
+            try:
+                mm.close()
+            except BufferError:
+                pass
+        return self
+
+    # ------------------------------------------------------------------ channels
+    def cid(self, topic: str) -> int | None:
+        for cid, (t, _) in self.channels.items():
+            if t == topic:
+                return cid
+        return None
+
+    def check_schema(self, topic: str, expected_name: str) -> None:
+        from teleop.record import cdr
+
+        cid = self.cid(topic)
+        if cid is None:
+            return
+        name, enc, data = self.schemas.get(self.channels[cid][1], ("", "", b""))
+        if name != expected_name or data.decode("utf-8", "replace") != cdr.schema_text(expected_name):
+            raise ReplayError(f"{self.path}: channel {topic} has schema {name!r} ({enc}) that is not teleop's "
+                              f"{expected_name}: replay reads only logs written by teleop.record.mcap_sink")
+
+    def payloads(self, topic: str) -> list[tuple[np.ndarray, np.ndarray]]:
+        cid = self.cid(topic)
+        return [] if cid is None else self.blocks.get(cid, [])
+
+    def fixed(self, topic: str, codec) -> np.ndarray | None:
+        """The topic's messages, decoded with a fixed-layout codec, in file order (None: no channel)."""
+        blocks = self.payloads(topic)
+        if self.cid(topic) is None:
+            return None
+        if not blocks:
+            return np.zeros(0, codec.dtype)
+        for _, b in blocks:
+            if b.shape[1] != codec.width:
+                raise ReplayError(f"{self.path}: {topic} messages of {b.shape[1]} bytes, expected {codec.width} "
+                                  "(not teleop's layout for this robot)")
+        keys = np.concatenate([k for k, _ in blocks])
+        data = np.concatenate([b for _, b in blocks])
+        data = data[np.argsort(keys, kind="stable")]
+        return codec.decode(np.ascontiguousarray(data).tobytes()).copy()
+
+
+def _decompress(compression: str, data: bytes, usize: int) -> bytes:
+    if compression == "":
+        return data
+    if compression == "zstd":
+        import zstandard
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+    if compression == "lz4":
+        import lz4.frame
+        return lz4.frame.decompress(data)
+    raise ReplayError(f"unsupported chunk compression {compression!r}")
+
+
+def _json_values(d: dict[str, str]) -> dict:
+    out = {}
+    for k, v in d.items():
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            out[k] = v
+    return out
+
+
+def _flatten(cfg: dict) -> dict:
+    return {f"{s}.{k}": v for s, table in cfg.items() if isinstance(table, dict) for k, v in table.items()}
+
+
+def _config_from_dict(cfg: dict, extra: dict | None = None, where: str = "the log's config") -> tuple:
+    """(Config, dropped keys): the recorded resolved config (+ extra overrides), keys unknown to this
+    version of teleop dropped."""
+    from teleop.config import FIELDS, load
+
+    flat = _flatten(cfg)
+    dropped = sorted(k for k in flat if k not in FIELDS)
+    values = {k: v for k, v in flat.items() if k in FIELDS}
+    values.update(extra or {})
+    try:
+        return load(None, values), dropped
+    except ConfigError as exc:
+        raise ReplayError(f"{where}: {exc}") from None
+
+
+def _joint_layout(robot) -> tuple[np.ndarray, np.ndarray]:
+    """(q index of each joint's first coordinate, indices of the continuous (cos, sin) joints), as the
+    MCAP sink writes JointState positions."""
+    m = robot.model
+    pos_iq = np.array([m.joints[j].idx_q for j in range(1, m.njoints)], int)
+    cont = np.array([k for k, j in enumerate(range(1, m.njoints)) if m.joints[j].nq == 2], int)
+    return pos_iq, cont
+
+
+def joint_positions(robot, q: np.ndarray) -> np.ndarray:
+    """Pinocchio q (n, nq) -> JointState positions (n, joints), exactly as teleop.record.mcap_sink does."""
+    pos_iq, cont = _joint_layout(robot)
+    q = np.asarray(q, float)
+    pos = q[:, pos_iq]
+    if len(cont):
+        iq = pos_iq[cont]
+        pos[:, cont] = np.arctan2(q[:, iq + 1], q[:, iq])
+    return pos
+
+
+def _q_from_joints(robot, pos: np.ndarray) -> np.ndarray:
+    pos_iq, cont = _joint_layout(robot)
+    out = np.empty((len(pos), robot.nq))
+    out[:, pos_iq] = pos
+    if len(cont):
+        iq = pos_iq[cont]
+        out[:, iq] = np.cos(pos[:, cont])
+        out[:, iq + 1] = np.sin(pos[:, cont])
+    return out
+
+
+def _session_offset(root: str) -> int:
+    """Byte offset (payload, header included) of /teleop/input's session length field."""
+    from teleop.record.cdr import Layout
+
+    lay = Layout()
+    lay.header(root)
+    lay.align(4)
+    return 4 + lay.pos
+
+
+def _decode_inputs(rd: _Reader, root: str) -> np.ndarray:
+    """/teleop/input records (session as bytes of any length up to 32), in file order."""
+    from teleop.record.cdr import InputCodec
+
+    out_dtype = np.dtype([("session", "S32"), ("seq", "<i8"), ("recv_s", "<f8"), ("recv_tick", "<i8"),
+                          ("mode", "u1"), ("engaged", "u1"), ("p", "<f8", (3,)), ("q", "<f8", (4,)),
+                          ("_key", "<i8")])
+    blocks = rd.payloads(INPUT_TOPIC)
+    if not blocks:
+        return np.zeros(0, out_dtype)
+    codec = InputCodec(root)
+    soff = _session_offset(root)
+    parts = []
+    for keys, b in blocks:
+        if b.shape[1] < soff + 4:
+            raise ReplayError(f"{rd.path}: {INPUT_TOPIC} message too short ({b.shape[1]} bytes)")
+        nb = b[:, soff:soff + 4].copy().view("<u4")[:, 0].astype(np.int64) - 1
+        for k in np.unique(nb):
+            if not 0 <= k <= codec.max_session_bytes:
+                raise ReplayError(f"{rd.path}: {INPUT_TOPIC} session of {k} bytes (at most "
+                                  f"{codec.max_session_bytes}): not teleop's layout")
+            c = codec._codec(int(k))
+            sel = nb == k
+            if b.shape[1] != c.width:
+                raise ReplayError(f"{rd.path}: {INPUT_TOPIC} message of {b.shape[1]} bytes, expected {c.width}")
+            rec = c.decode(np.ascontiguousarray(b[sel]).tobytes())
+            o = np.zeros(len(rec), out_dtype)
+            for name in ("seq", "recv_s", "recv_tick", "mode", "engaged", "p", "q"):
+                o[name] = rec[name]
+            if k:
+                o["session"] = rec["session"]
+            o["_key"] = keys[sel]
+            parts.append(o)
+    allrec = np.concatenate(parts)
+    return allrec[np.argsort(allrec["_key"], kind="stable")]
+
+
+def _target(rec) -> Target:
+    p = np.array(rec["p"], dtype=np.float64)
+    q = np.array(rec["q"], dtype=np.float64)
+    p.flags.writeable = False
+    q.flags.writeable = False
+    recv = float(rec["recv_s"])
+    mode = int(rec["mode"])
+    return Target(session=bytes(rec["session"]).decode("utf-8", "replace"), seq=int(rec["seq"]),
+                  sender_time_s=recv, receive_time_s=recv,
+                  mode=TARGET_MODES[mode] if mode < len(TARGET_MODES) else "absolute",
+                  engaged=bool(rec["engaged"]), position_m=p, quat_xyzw=q)
+
+
+def _urdf(rd: _Reader, meta: dict, path: Path) -> str:
+    blocks = rd.payloads(URDF_TOPIC)
+    sha = meta.get("urdf_sha256")
+    if blocks:
+        b = blocks[0][1][0].tobytes()
+        (n,) = struct.unpack_from("<I", b, 4)
+        text = b[8:8 + n - 1].decode("utf-8")
+        if sha and hashlib.sha256(text.encode("utf-8")).hexdigest() != sha:
+            raise ReplayError(f"{path}: /robot_description does not match urdf_sha256 in the metadata")
+        return text
+    # no /robot_description (no chunk was flushed): the config's URDF file, if it is the same text
+    try:
+        from teleop.config import RobotConfig
+        p = RobotConfig(urdf=meta.get("config", {}).get("robot", {}).get("urdf", "")).urdf_path()
+        text = p.read_text()
+    except (TeleopError, OSError):
+        text = None
+    if text is not None and sha and hashlib.sha256(text.encode("utf-8")).hexdigest() == sha:
+        return text
+    raise ReplayError(f"{path}: the log has no /robot_description (no tick was flushed?) and the config's "
+                      "URDF file is missing or differs")
+
+
+def load_log(path) -> Log:
+    """Read a teleop run (a run folder holding run.mcap, or the .mcap file itself), finalized or not."""
+    from teleop.record import cdr
+    from teleop.robot import Robot
+
+    path = Path(path)
+    folder = path if path.is_dir() else path.parent
+    if path.is_dir():
+        path = path / "run.mcap"
+    if not path.is_file():
+        raise ReplayError(f"{path}: no such log (expected a run folder or a run.mcap)")
+    try:
+        rd = _Reader(path).read()
+    except (OSError, struct.error, ValueError) as exc:
+        if isinstance(exc, TeleopError):
+            raise
+        raise ReplayError(f"{path}: cannot read the MCAP log: {exc}") from None
+    if "teleop" not in rd.metadata:
+        raise ReplayError(f"{path}: no \"teleop\" metadata: not a log written by teleop run")
+    meta = _json_values(rd.metadata["teleop"])
+    for key in ("config", "nq", "nv", "joint_names", "ee_frame", "rate_hz"):
+        if key not in meta:
+            raise ReplayError(f"{path}: the \"teleop\" metadata lacks {key!r}")
+    fp = _json_values(rd.metadata.get("fingerprint", {}))
+    recorder = _json_values(rd.metadata["recorder"]) if "recorder" in rd.metadata else None
+    for topic, sname in (("/teleop/tick", "teleop_msgs/msg/Tick"), ("/joint_states", "sensor_msgs/msg/JointState"),
+                         ("/joint_command", "sensor_msgs/msg/JointState"), ("/teleop/input", "teleop_msgs/msg/Input"),
+                         ("/ee_pose", "geometry_msgs/msg/PoseStamped"),
+                         ("/reference_pose", "geometry_msgs/msg/PoseStamped"),
+                         ("/ik/error", "geometry_msgs/msg/TwistStamped")):
+        rd.check_schema(topic, sname)
+    urdf_text = _urdf(rd, meta, path)
+    freeze = list(meta.get("freeze") or [])
+    robot = Robot.from_urdf_string(urdf_text, meta["ee_frame"], freeze=tuple(freeze))
+    names = list(meta["joint_names"])
+    if (robot.nq, robot.nv, robot.joint_names) != (int(meta["nq"]), int(meta["nv"]), names):
+        raise ReplayError(f"{path}: the URDF's model (nq={robot.nq}, nv={robot.nv}) does not match the metadata "
+                          f"(nq={meta['nq']}, nv={meta['nv']})")
+    from teleop.record.mcap_sink import urdf_root_link
+    root = meta.get("root_frame") or urdf_root_link(urdf_text)
+    error_frame = meta.get("error_frame") or (meta["ee_frame"] if meta.get("task", "pose") == "pose" else root)
+
+    ticks = rd.fixed("/teleop/tick", cdr.TickCodec(root))
+    if ticks is None:
+        raise ReplayError(f"{path}: no /teleop/tick channel")
+    n = len(ticks)
+    js = rd.fixed("/joint_states", cdr.JointStateCodec(names))
+    jc = rd.fixed("/joint_command", cdr.JointStateCodec(names, with_velocity=True))
+    ee = rd.fixed("/ee_pose", cdr.PoseStampedCodec(root))
+    ref = rd.fixed("/reference_pose", cdr.PoseStampedCodec(root))
+    er = rd.fixed("/ik/error", cdr.TwistStampedCodec(error_frame))
+    for topic, arr in (("/joint_states", js), ("/joint_command", jc), ("/ee_pose", ee), ("/reference_pose", ref),
+                       ("/ik/error", er)):
+        if arr is None or len(arr) != n:
+            raise ReplayError(f"{path}: {topic} has {0 if arr is None else len(arr)} messages for {n} ticks")
+    tk = ticks["tick"].astype(np.int64)
+    if n and np.any(np.diff(tk) <= 0):
+        raise ReplayError(f"{path}: /teleop/tick is not in strictly increasing tick order")
+
+    # q0, bit for bit
+    if meta.get("q0_f64_hex"):
+        q0 = np.frombuffer(bytes.fromhex(meta["q0_f64_hex"]), "<f8").astype(np.float64)
+    else:
+        q0 = np.asarray(meta.get("q0"), np.float64)
+    if q0.shape != (robot.nq,):
+        raise ReplayError(f"{path}: q0 has {q0.size} entries, the robot nq={robot.nq}")
+
+    cfg, dropped = _config_from_dict(meta["config"], where=f"{path}: recorded config")
+    warnings = []
+    if dropped:
+        warnings.append(f"recorded config keys unknown to this teleop, ignored: {', '.join(dropped)}")
+
+    inp = _decode_inputs(rd, root)
+    inputs: dict[int, Target] = {}
+    for rec in inp:
+        k = int(rec["recv_tick"])
+        if k in inputs:
+            raise ReplayError(f"{path}: two /teleop/input messages for tick {k}")
+        inputs[k] = _target(rec)
+    has_t = ticks["has_target"].astype(bool)
+    if set(inputs) != set(int(k) for k in tk[has_t]):
+        warnings.append("the ticks of /teleop/input differ from the ticks with has_target in /teleop/tick")
+
+    q_joint = np.ascontiguousarray(js["position"]) if len(names) else np.zeros((n, 0))
+    q_cmd_joint = np.ascontiguousarray(jc["position"]) if len(names) else np.zeros((n, 0))
+    q_exact = robot.nq == robot.nv
+    inhibit = None
+    summ = folder / "summary.json"
+    if summ.is_file() and path.name == "run.mcap":  # the run folder's summary, written by teleop run
+        try:
+            inhibit = json.loads(summ.read_text()).get("events", {}).get("log_failed_tick")
+        except (OSError, ValueError, AttributeError):
+            inhibit = None
+    if not rd.finalized:
+        warnings.append(f"the log is not finalized (the run crashed or is still running): {n} ticks recovered"
+                        + (", the last record is cut short" if rd.truncated else ""))
+    if rd.bad_chunks:
+        warnings.append(f"{rd.bad_chunks} corrupt chunks skipped")
+    stamp = ticks["sec"].astype(np.int64) * 1_000_000_000 + ticks["nanosec"].astype(np.int64)
+    log = Log(
+        path=path, finalized=rd.finalized, truncated=rd.truncated, meta=meta, config_dict=meta["config"],
+        config=cfg, urdf_text=urdf_text, ee_frame=meta["ee_frame"], root_frame=root, freeze=freeze,
+        joint_names=names, nq=robot.nq, nv=robot.nv, rate_hz=float(meta["rate_hz"]),
+        method=str(meta.get("method", cfg.ik.method)), q0=q0, fingerprint=fp, recorder=recorder,
+        tick=tk, deadline_index=ticks["deadline_index"].astype(np.int64), deadline_s=ticks["deadline_s"].copy(),
+        stamp_ns=stamp, lateness_s=ticks["lateness_s"].copy(), compute_s=ticks["compute_s"].copy(),
+        status=ticks["status"].astype(np.int64), ctl_mode=ticks["ctl_mode"].astype(np.int64),
+        ref_kind=ticks["ref_kind"].astype(np.int64), method_index=ticks["method"].astype(np.int64),
+        iterations=ticks["iterations"].astype(np.int64), has_target=has_t,
+        err_pos_m=ticks["err_pos_m"].copy(), err_rot_rad=ticks["err_rot_rad"].copy(),
+        goal_p=np.ascontiguousarray(ticks["goal_p"]), goal_quat=np.ascontiguousarray(ticks["goal_q"]),
+        q_joint=q_joint, q_cmd_joint=q_cmd_joint, v_cmd=np.ascontiguousarray(jc["velocity"]) if len(names) else
+        np.zeros((n, 0)), q=q_joint.copy() if q_exact else _q_from_joints(robot, q_joint),
+        q_cmd=q_cmd_joint.copy() if q_exact else _q_from_joints(robot, q_cmd_joint),
+        ee_p=np.ascontiguousarray(ee["p"]), ee_quat=np.ascontiguousarray(ee["q"]),
+        ref_p=np.ascontiguousarray(ref["p"]), ref_quat=np.ascontiguousarray(ref["q"]),
+        err=np.concatenate([er["linear"], er["angular"]], axis=1) if n else np.zeros((0, 6)),
+        inputs=inputs, input_ticks=inp["recv_tick"].astype(np.int64), q_exact=q_exact,
+        inhibit_tick=None if inhibit is None else int(inhibit), chunks=rd.chunks, bad_chunks=rd.bad_chunks,
+        config_dropped=dropped, warnings=warnings)
+    return log
+
+
+# =============================================================================================== fingerprint
+def _fp_norm(name: str, v):
+    if name == "blas" and isinstance(v, dict):
+        return {lib: ({k: d.get(k) for k in _BLAS_KEYS} if isinstance(d, dict) else d) for lib, d in v.items()}
+    return v
+
+
+def compare_fingerprints(recorded: dict, current: dict | None = None) -> dict:
+    """Which fields that matter for a bit-identical replay differ between the log's fingerprint and this
+    process's (teleop.record.fingerprint.fingerprint()). Package versions are compared one by one
+    ("packages.numpy"); BLAS by name, version and configuration (not its paths)."""
+    from teleop.record.fingerprint import fingerprint
+
+    if current is None:
+        current = fingerprint()
+    current = json.loads(json.dumps(current, sort_keys=True, default=str))  # as the log stores it
+    recorded = recorded or {}
+    differs, details = [], {}
+    for name in FINGERPRINT_FIELDS:
+        a, b = _fp_norm(name, recorded.get(name)), _fp_norm(name, current.get(name))
+        if name == "packages" and isinstance(a, dict) and isinstance(b, dict):
+            for pkg in sorted(set(a) | set(b)):
+                if a.get(pkg) != b.get(pkg):
+                    differs.append(f"packages.{pkg}")
+                    details[f"packages.{pkg}"] = {"recorded": a.get(pkg), "current": b.get(pkg)}
+        elif a != b:
+            differs.append(name)
+            details[name] = {"recorded": a, "current": b}
+    ignored = [k for k in FINGERPRINT_IGNORED if recorded.get(k) != current.get(k)]
+    return {"match": not differs and bool(recorded), "recorded": bool(recorded), "differs": differs,
+            "details": details, "ignored_differences": ignored}
+
+
+# =============================================================================================== replay
+def resolve_config(log: Log, overrides=None, config_path=None):
+    """(Config, {key: [recorded, replayed]}): the recorded config, then the TOML file at config_path (its
+    keys only), then overrides (["key=value"] or {key: value})."""
+    from teleop.config import FIELDS, _read
+
+    extra: dict = {}
+    if config_path is not None:
+        table = _read(config_path)
+        for section, t in table.items():
+            if not isinstance(t, dict):
+                raise ReplayError(f"{config_path}: {section!r} must be a table ([{section}])")
+            for k, v in t.items():
+                key = f"{section}.{k}"
+                if key not in FIELDS:
+                    raise ReplayError(f"{config_path}: unknown key {key!r}")
+                extra[key] = v
+    if isinstance(overrides, dict):
+        extra.update(overrides)
+    elif overrides:
+        for item in overrides:
+            if "=" not in item:
+                raise ReplayError(f"--set {item}: expected key=value")
+            k, v = (s.strip() for s in item.split("=", 1))
+            if k not in FIELDS:
+                from teleop.config import _hint
+                raise ReplayError(f"--set {item}: unknown key {k!r}{_hint(k, FIELDS)}")
+            extra[k] = v
+    cfg, _ = _config_from_dict(log.config_dict, extra, where="replay config")
+    a, b = _flatten(log.config.to_dict()), _flatten(cfg.to_dict())
+    changes = {k: [a.get(k), b.get(k)] for k in b if a.get(k) != b.get(k)}
+    bad = [k for k in ROBOT_KEYS if k in changes]
+    if bad:
+        raise ReplayError(f"cannot replay on another robot ({', '.join(bad)} changed): the recorded inputs are "
+                          "for the recorded robot")
+    return cfg, changes
+
+
+def _effective(changes: dict) -> dict:
+    return {k: v for k, v in changes.items() if not k.startswith(INERT_PREFIXES) and k not in INERT_KEYS}
+
+
+def _stats(x: np.ndarray) -> dict:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if not len(x):
+        return {"mean": None, "p50": None, "p99": None, "max": None, "n": 0}
+    p = np.percentile(x, [50, 99])
+    return {"mean": float(x.mean()), "p50": float(p[0]), "p99": float(p[1]), "max": float(x.max()), "n": int(len(x))}
+
+
+def _counts(values: np.ndarray, names: dict) -> dict:
+    u, c = np.unique(np.asarray(values, np.int64), return_counts=True)
+    return {names.get(int(k), str(int(k))): int(n) for k, n in zip(u, c)}
+
+
+def _bits_differ(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per row: any element differs bit for bit (NaN == NaN when their bits are equal)."""
+    a = np.ascontiguousarray(a, np.float64)
+    b = np.ascontiguousarray(b, np.float64)
+    d = a.view(np.uint64) != b.view(np.uint64)
+    return d.reshape(len(d), -1).any(axis=1) if d.ndim > 1 else d
+
+
+def _first(mask: np.ndarray, ticks: np.ndarray):
+    i = np.flatnonzero(mask)
+    return None if not len(i) else int(ticks[i[0]])
+
+
+def _difference_reasons(r: dict) -> list[str]:
+    out = []
+    if not r.get("bit_identical"):
+        out.append(f"not bit-identical (max |dq_cmd| {r.get('max_abs_dq_cmd'):.3g}, first differing tick "
+                   f"{r.get('first_diff_tick')})")
+    fp = r.get("fingerprint") or {}
+    if not fp.get("match"):
+        out.append("fingerprint " + ("differs: " + ", ".join(fp.get("differs", [])) if fp.get("recorded")
+                                     else "missing from the log"))
+    if r.get("what_if"):
+        out.append("config changed: " + ", ".join(r.get("config_changes", {})))
+    return out
+
+
+def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=None) -> dict:
+    """Re-run the log's ticks through shaping, controller and simulated arm in simulated time and compare
+    with the recording (see the module docstring for the report). ``log``: a Log or a path."""
+    from teleop.config import dump
+    from teleop.control.controller import Controller, Status
+    from teleop.control.pipeline import Pipeline
+    from teleop.record.rows import RowFiller
+    from teleop.robot import Robot
+    from teleop.runner import Run, controller_params, make_recorder
+    from teleop.sim import SimulatedArm
+    from teleop.sources.replay import ReplaySource
+
+    if not isinstance(log, Log):
+        log = load_log(log)
+    n = log.ticks
+    if n == 0:
+        raise ReplayError(f"{log.path}: the log holds no tick to replay")
+    cfg, changes = resolve_config(log, overrides, config_path)
+    eff = _effective(changes)
+    robot = Robot.from_urdf_string(log.urdf_text, log.ee_frame, freeze=tuple(log.freeze))
+    # the initial q: bit for bit the recorded one, unless robot.q0 is changed (then as Run.build does)
+    if "robot.q0" in changes:
+        q0 = robot.middle() if not cfg.robot.q0 else robot.clamp(robot.check_q(cfg.robot.q0))
+    else:
+        q0 = log.q0.copy()
+    q_rest = cfg.ik.q_rest or q0  # as Run.build
+    try:
+        ctl = Controller(robot, controller_params(cfg), q_rest=np.asarray(q_rest, float))
+        sim = SimulatedArm(robot, q0, 1.0 / cfg.loop.rate_hz, cfg.sim.lag_tau_s)
+    except (TeleopError, ValueError) as exc:
+        raise ReplayError(f"cannot build the controller: {exc}") from None
+    src = ReplaySource(log)
+    built = Run(cfg, robot, ctl, sim, src, q0)
+    pipe = Pipeline(ctl, sim, cfg.shaping.to_shaping_config())
+
+    warnings = list(log.warnings)
+    fpc = compare_fingerprints(log.fingerprint)
+    if not fpc["recorded"]:
+        warnings.append("the log has no fingerprint: a bit-identical replay cannot be promised")
+    elif fpc["differs"]:
+        warnings.append("the environment differs from the recording's (" + ", ".join(fpc["differs"])
+                        + "): the replay may differ bit for bit")
+    if not log.contiguous:
+        warnings.append("executed ticks are missing from the log (lost rows): the targets of the missing ticks "
+                        "are unknown, so the replay diverges from the first gap")
+    if "loop.rate_hz" in changes:
+        warnings.append("loop.rate_hz changed: the controller's dt changes, the ticks stay at the recorded deadlines")
+    if log.inhibit_tick is not None:
+        warnings.append(f"the live run's log failed at tick {log.inhibit_tick} (summary.json): targets are "
+                        "inhibited after it, as live")
+
+    nq, nv = robot.nq, robot.nv
+    q_out = np.empty((n, nq))
+    qc_out = np.empty((n, nq))
+    v_out = np.empty((n, nv))
+    ep = np.empty(n)
+    er = np.empty(n)
+    status = np.empty(n, np.int64)
+    mode = np.empty(n, np.int64)
+    iters = np.empty(n, np.int64)
+    has_goal = np.empty(n, bool)
+    ctl_code = {"track": 0, "hold": 1, "halt": 2}
+
+    rec = filler = None
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        rec = make_recorder(built, out_dir)
+        if rec is not None:
+            rec.meta["t0_unix_ns"] = int(log.meta.get("t0_unix_ns", int(log.stamp_ns[0])))
+            rec.meta["seeds"] = log.meta.get("seeds", rec.meta.get("seeds"))
+            rec.meta["extra"] = {"replay_of": str(log.path), "replay_config_changes": changes,
+                                 "replay_recorded_method": log.method}
+            filler = RowFiller(nq, nv, cfg.ik.method, float(log.deadline_s[0]), int(log.stamp_ns[0]))
+    ticks = log.tick
+    deadlines = [float(t) for t in log.deadline_s]
+    dls = log.deadline_index
+    inhibit_after = log.inhibit_tick
+    nan = math.nan
+    t_wall = time.perf_counter()
+    rec_report = None
+    try:
+        if rec is not None:
+            rec.start()
+            cap = rec.capacity
+        for i in range(n):
+            target = src.poll()
+            q = pipe.q
+            t = deadlines[i]
+            ref, q_cmd, st_code = pipe.step(target, t)
+            st = pipe.state
+            q_out[i] = q
+            qc_out[i] = q_cmd
+            v_out[i] = st.v
+            ep[i] = st.err_pos_m
+            er[i] = st.err_rot_rad
+            status[i] = int(st_code)
+            mode[i] = ctl_code[st.mode]
+            iters[i] = st.iterations
+            has_goal[i] = st.goal is not None
+            if rec is not None:
+                while rec.accepted - rec.written >= cap:  # back-pressure: never drop a replayed row
+                    if not rec.alive:
+                        break
+                    time.sleep(0.0005)
+                rec.put(filler.fill(i, int(dls[i]), t, nan, nan, target, ref, st, q, q_cmd, st_code))
+            if inhibit_after is not None and int(ticks[i]) == inhibit_after and not st.inhibit:
+                st.inhibit = True
+    finally:
+        if rec is not None:
+            rec_report = rec.stop()
+    wall = time.perf_counter() - t_wall
+
+    # ---------------------------------------------------------------- comparison
+    qj = joint_positions(robot, q_out)
+    qcj = joint_positions(robot, qc_out)
+    _, cont = _joint_layout(robot)
+
+    def absdiff(a, b):
+        d = a - b
+        if len(cont):
+            d[:, cont] = (d[:, cont] + math.pi) % (2 * math.pi) - math.pi
+        return np.abs(d)
+
+    dq = absdiff(qj, log.q_joint)
+    dqc = absdiff(qcj, log.q_cmd_joint)
+    dv = np.abs(v_out - log.v_cmd)
+    masks = {
+        "q": _bits_differ(qj, log.q_joint),
+        "q_cmd": _bits_differ(qcj, log.q_cmd_joint),
+        "v_cmd": _bits_differ(v_out, log.v_cmd),
+        "status": status != log.status,
+        "ctl_mode": mode != log.ctl_mode,
+        "iterations": iters != log.iterations,
+        "err_pos_m": _bits_differ(ep, log.err_pos_m),
+        "err_rot_rad": _bits_differ(er, log.err_rot_rad),
+    }
+    fields = {k: {"differing_ticks": int(m.sum()), "first_tick": _first(m, ticks)} for k, m in masks.items()}
+    anyd = np.zeros(n, bool)
+    for m in masks.values():
+        anyd |= m
+    identical = not anyd.any()
+    dist = np.sqrt((dq ** 2).sum(axis=1))
+    status_names = {int(k): v for k, v in (log.meta.get("status_codes") or {}).items()} or \
+        {int(s): s.label for s in Status}
+    mode_names = dict(enumerate(log.meta.get("ctl_modes") or ("track", "hold", "halt")))
+    rec_goal = np.isfinite(log.goal_p[:, 0])
+
+    def side(err_p, err_r, goal, it, stt, md):
+        return {"error_pos_m": _stats(np.where(goal, err_p, np.nan)),
+                "error_rot_rad": _stats(np.where(goal, err_r, np.nan)),
+                "iterations": {"total": int(it.sum()), "mean": float(it.mean()), "max": int(it.max())},
+                "status_counts": _counts(stt, status_names), "ctl_mode_counts": _counts(md, mode_names)}
+
+    comparison = {
+        "recorded": side(log.err_pos_m, log.err_rot_rad, rec_goal, log.iterations, log.status, log.ctl_mode),
+        "replayed": side(ep, er, has_goal, iters, status, mode),
+        "joint_distance": {"max": float(dist.max()), "mean": float(dist.mean()),
+                           "p99": float(np.percentile(dist, 99))},
+    }
+    duration = float(log.deadline_s[-1] - log.deadline_s[0]) + 1.0 / log.rate_hz  # the recorded span
+    report = {
+        "log": str(log.path), "finalized": log.finalized, "ticks": n, "first_tick": int(ticks[0]),
+        "last_tick": int(ticks[-1]), "contiguous": log.contiguous, "inputs": len(log.inputs),
+        "rate_hz": cfg.loop.rate_hz,
+        "method": {"recorded": log.method, "replayed": cfg.ik.method},
+        "bit_identical": bool(identical),
+        "max_abs_dq_cmd": float(dqc.max()), "max_abs_dq": float(dq.max()), "max_abs_dv_cmd": float(dv.max()),
+        "first_diff_tick": _first(anyd, ticks), "fields": fields,
+        "fingerprint": fpc,
+        "what_if": bool(eff) or "robot.q0" in changes, "config_changes": changes,
+        "comparison": comparison,
+        "warnings": warnings,
+        "speed": {"wall_s": wall, "ticks_per_s": n / wall if wall > 0 else None,
+                  "x_realtime": duration / wall if wall > 0 else None},
+        "out": None if out_dir is None else str(out_dir),
+    }
+    if rec_report is not None:
+        report["record"] = {"written": rec_report.get("written"), "drops": rec_report.get("drops"),
+                            "sink_errors": rec_report.get("sink_errors"),
+                            "files": [str(out_dir / f) for f in ("run.mcap", "run.rrd") if (out_dir / f).exists()]}
+        if rec_report.get("drops") or rec_report.get("sink_errors"):
+            warnings.append(f"the replay's recording lost rows (drops {rec_report.get('drops')}, sink errors "
+                            f"{rec_report.get('sink_errors')})")
+    diff = _difference_reasons(report)
+    report["differences"] = diff
+    report["strict_failed"] = bool(strict and diff)
+    if out_dir is not None:
+        dump(cfg, out_dir / "config.toml")
+        (out_dir / "replay.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+    report["per_tick"] = {
+        "tick": ticks.copy(), "deadline_s": log.deadline_s.copy(),
+        "err_pos_m": {"recorded": log.err_pos_m.copy(), "replayed": ep},
+        "err_rot_rad": {"recorded": log.err_rot_rad.copy(), "replayed": er},
+        "status": {"recorded": log.status.copy(), "replayed": status},
+        "ctl_mode": {"recorded": log.ctl_mode.copy(), "replayed": mode},
+        "iterations": {"recorded": log.iterations.copy(), "replayed": iters},
+        "joint_distance": dist, "abs_dq_cmd": dqc.max(axis=1), "abs_dq": dq.max(axis=1),
+        "q": q_out, "q_cmd": qc_out, "v_cmd": v_out,
+    }
+    if strict and diff:
+        raise ReplayMismatch(report)
+    return report
+
+
+# =============================================================================================== report
+def _g(x, scale=1.0, fmt="{:.3g}") -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x * scale)
+
+
+def format_report(r: dict) -> str:
+    """A human-readable report of replay()."""
+    fp = r["fingerprint"]
+    m = r["method"]
+    lines = [f"replay of {r['log']}: {r['ticks']} ticks ({r['first_tick']}..{r['last_tick']}"
+             + ("" if r["contiguous"] else ", with gaps") + f"), {r['inputs']} inputs, "
+             + ("finalized" if r["finalized"] else "NOT finalized (recovered ticks)")
+             + f"; {r['rate_hz']:g} Hz, method {m['recorded']}"
+             + (f" -> {m['replayed']}" if m["replayed"] != m["recorded"] else "")]
+    if r["bit_identical"]:
+        lines.append(f"bit-identical: yes — max |Δq_cmd| = 0, max |Δq| = 0 over all {r['ticks']} ticks")
+    else:
+        lines.append(f"bit-identical: NO — max |Δq_cmd| = {r['max_abs_dq_cmd']:.3g}, max |Δq| = "
+                     f"{r['max_abs_dq']:.3g}, first differing tick {r['first_diff_tick']}")
+        bad = [f"{k} {v['differing_ticks']}" for k, v in r["fields"].items() if v["differing_ticks"]]
+        lines.append("  differing ticks per field: " + ", ".join(bad))
+    if fp["match"]:
+        lines.append("fingerprint: matches the recording (packages, python, kernel, CPU, BLAS)")
+    elif not fp["recorded"]:
+        lines.append("fingerprint: WARNING: none in the log")
+    else:
+        det = []
+        for k in fp["differs"]:
+            d = fp["details"][k]
+            a, b = d["recorded"], d["current"]
+            det.append(f"{k} ({a} -> {b})" if isinstance(a, (str, int, float, type(None))) and
+                       isinstance(b, (str, int, float, type(None))) and len(str(a)) + len(str(b)) < 80 else k)
+        lines.append("fingerprint: WARNING: differs from the recording: " + ", ".join(det))
+    if r["config_changes"]:
+        lines.append("config: " + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in r["config_changes"].items())
+                     + (" (what-if)" if r["what_if"] else " (no effect on the replay)"))
+    if r["what_if"] or not r["bit_identical"]:
+        c = r["comparison"]
+        rec, rep = c["recorded"], c["replayed"]
+        lines.append(f"{'':28s} {'recorded':>22s}   {'replayed':>22s}")
+
+        def row(label, a, b):
+            lines.append(f"{label:28s} {a:>22s}   {b:>22s}")
+
+        for key, label, scale in (("error_pos_m", "position error mm", 1e3), ("error_rot_rad", "rotation error mrad", 1e3)):
+            for s in ("mean", "p99", "max"):
+                row(f"{label} {s}", _g(rec[key][s], scale), _g(rep[key][s], scale))
+        row("iterations total / mean", f"{rec['iterations']['total']} / {rec['iterations']['mean']:.3g}",
+            f"{rep['iterations']['total']} / {rep['iterations']['mean']:.3g}")
+        labels = list(dict.fromkeys([*rec["status_counts"], *rep["status_counts"]]))
+        for lb in labels:
+            row(f"status {lb}", str(rec["status_counts"].get(lb, 0)), str(rep["status_counts"].get(lb, 0)))
+        for lb in dict.fromkeys([*rec["ctl_mode_counts"], *rep["ctl_mode_counts"]]):
+            row(f"mode {lb}", str(rec["ctl_mode_counts"].get(lb, 0)), str(rep["ctl_mode_counts"].get(lb, 0)))
+        jd = c["joint_distance"]
+        lines.append(f"joint-space distance from the recorded run: max {jd['max']:.3g}  mean {jd['mean']:.3g}  "
+                     f"p99 {jd['p99']:.3g} (rad/m)")
+    sp = r["speed"]
+    lines.append(f"speed: {r['ticks']} ticks in {sp['wall_s']:.3g} s ({_g(sp['ticks_per_s'], 1, '{:.0f}')} ticks/s, "
+                 f"{_g(sp['x_realtime'], 1, '{:.2f}')}x real time)")
+    if r.get("out"):
+        lines.append(f"run folder: {r['out']}")
+    for w in r["warnings"]:
+        lines.append(f"warning: {w}")
+    if r.get("strict_failed"):
+        lines.append("strict: FAILED (" + "; ".join(r["differences"]) + ")")
+    return "\n".join(lines)
+
+
+def report_json(r: dict, per_tick: bool = False) -> dict:
+    """The report as JSON-able values (per_tick arrays as lists only when asked)."""
+    out = {k: v for k, v in r.items() if k != "per_tick"}
+    if per_tick and "per_tick" in r:
+        out["per_tick"] = json.loads(json.dumps(r["per_tick"], default=lambda a: np.asarray(a).tolist()))
+    return json.loads(json.dumps(out, default=str))
+
+
+# =============================================================================================== CLI
+def add_replay_parser(sub) -> argparse.ArgumentParser:
+    """`teleop replay` on an argparse subparsers object (cli.build_parser)."""
+    s = sub.add_parser("replay", help="re-run a recorded log offline (bit-identical check, or a what-if)",
+                       description="Re-run a recorded run's shaping, controller and simulated arm in simulated "
+                                   "time from its MCAP log and compare with the recording.")
+    s.add_argument("log", help="run folder or run.mcap")
+    s.add_argument("--method", help="what-if: IK method (ik.method)")
+    s.add_argument("--alpha", type=float, help="what-if: partial-step factor (ik.alpha)")
+    s.add_argument("--config", help="what-if: TOML whose keys override the recorded config")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="what-if: override a config key (repeatable)")
+    s.add_argument("--out", help="write the replay as a run folder (run.mcap, run.rrd, config.toml, replay.json)")
+    s.add_argument("--strict", action="store_true", help="exit 1 on any difference (joints, fingerprint, config)")
+    s.add_argument("--per-tick", action="store_true", help="--json: include the per-tick arrays")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_replay)
+    return s
+
+
+def cmd_replay(args) -> int:
+    """0: replayed (and, with --strict, no difference); 1: --strict and a difference; 2: bad input."""
+    sets = list(args.set or [])
+    if args.method is not None:
+        sets.append(f"ik.method={args.method}")
+    if args.alpha is not None:
+        sets.append(f"ik.alpha={args.alpha}")
+    code = 0
+    try:
+        log = load_log(args.log)
+        try:
+            r = replay(log, sets, out_dir=args.out, strict=args.strict, config_path=args.config)
+        except ReplayMismatch as exc:
+            r, code = exc.report, 1
+    except (TeleopError, OSError) as exc:
+        print(f"teleop replay: error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(report_json(r, per_tick=args.per_tick)))
+    else:
+        print(format_report(r))
+    if r["warnings"] and args.json:
+        for w in r["warnings"]:
+            print(f"teleop replay: warning: {w}", file=sys.stderr)
+    return code
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="teleop")
+    add_replay_parser(p.add_subparsers(dest="cmd", required=True))
+    args = p.parse_args(["replay", *(sys.argv[1:] if argv is None else argv)])
+    return args.fn(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
