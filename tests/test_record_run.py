@@ -104,8 +104,8 @@ def test_sigkill_leaves_a_recoverable_log(tmp_path, group):
     assert not (_segments() - before), "shared memory left behind"
     info = json.loads(subprocess.run(TELEOP + ["info", str(mcap), "--json"], capture_output=True,
                                      text=True).stdout)
-    assert info["ticks"] >= 2000, info["ticks"]                 # >= 2.5 s of ticks at 1 kHz minus misses
-    assert info["ticks_missing"] == 0 if "ticks_missing" in info else True
+    assert info["duration_s"] >= 2.5, info["duration_s"]       # >= 2.5 s of ticks recovered
+    assert info.get("ticks_missing", 0) == 0                    # contiguous, nothing garbled
     if not group:                                                # the writer survived: a finalized file
         assert info["finalized"]
         assert subprocess.run([RERUN, "mcap", "check", str(mcap)], capture_output=True).returncode == 0
