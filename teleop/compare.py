@@ -14,7 +14,9 @@ Each method. Our whole chain, as live (teleop.control.pipeline.Pipeline: shaping
 SimulatedArm) in simulated time, with the config's parameters and ``ik.method`` = the method.
 
 placo. ``PlacoReference(robot, posture_weight=ik.posture_weight, q_rest=<our q_rest>, dt=<our dt>,
-regularization=ik.damping**2)``: one QP per tick, ``step(q, T_goal)`` with the velocity limits
+regularization=ik.damping**2, posture_mapping="null-space")`` (its joints task weighted so that it pulls
+toward q_rest by the same fraction per step in the null space as our posture term, and so barely biases
+the tracking: see teleop.ik.reference, "Posture mapping"): one QP per tick, ``step(q, T_goal)`` with the velocity limits
 |dq| <= v_max dt (v_max = the URDF's limits times safety.velocity_scale, as our controller's) and the
 joint limits; T_goal is the shaped reference of that tick (the shaping run once on the stream, with the
 config's shaping parameters); placo's q goes through its own SimulatedArm (same lag, same velocity,
@@ -40,7 +42,21 @@ calls); gc is collected then disabled during a pass. ``median_vs_placo``: the me
 median in the same pass (> 1: slower than placo). placo's row pools its passes (every pass computes the
 same trajectory: ``placo.identical_passes`` checks it).
 
-Outputs: ``out_plots`` (a folder): PNGs with matplotlib's Agg backend (position error, rotation error and
+Outputs: ``out_dir`` (``--out DIR``, a folder): every lane's ticks as a run folder DIR/NAME (run.mcap
+written by teleop.record.mcap_sink.McapSink from teleop.record.rows rows, exactly as ``teleop run`` records,
+plus config.toml), for each method and for placo (the first pass's), and DIR/compare.json (the result
+dict, with ``logs``: {name: folder}) and DIR/compare.txt (the table); ``teleop info`` and
+teleop.replay.load_log read them. A method's log holds its Pipeline's rows (targets, shaped reference,
+goal, measured q, q_cmd, status, iterations; deadline_s = the stream's t, lateness NaN, compute_s = the
+previous tick's Controller.tick time); its err_pos_m / err_rot_rad are the Controller's own, the same
+formula on the same measured q and goal as compare's measure (bit for bit, absolute mode), and ``teleop
+replay`` of it is bit-identical (the lanes are the live chain). placo's log: its measured q, its command
+q_cmd (v_cmd = the step / dt), compare's measure as err_pos_m / err_rot_rad, the goal, pin.log6 of the
+error as err, iterations 1 (0 when its QP failed), method index PLACO_METHOD_INDEX (255) with "method":
+"placo" in the metadata, and its codes as teleop statuses (ok, velocity-clamped, joint-limit; qp-failed ->
+halted); its config.toml is the stream's (placo's parameters under "compare_placo" in the metadata). The
+table's error statistics over ticks >= ``settle_ticks`` and joint distances recompute from these logs.
+``out_plots`` (a folder): PNGs with matplotlib's Agg backend (position error, rotation error and
 joint distance to placo over time, one line per method; tick-time distributions as a box plot).
 ``rrd_path``: a Rerun recording of one method (``rrd_method``, default dls) written by
 teleop.record.rerun_sink.RerunSink (the robot, its /tf, frames, series) plus placo's arm as a ghost: the
@@ -62,6 +78,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 
 from teleop.bench import PLACO, _stats_or_none, machine_info
 from teleop.config import TRAJECTORY_NAMES, Config, load as load_config
@@ -85,6 +102,8 @@ PLOT_FILES = ("position_error.png", "rotation_error.png", "joint_distance.png", 
 CLAMPS = ("velocity-clamped", "joint-limit")
 _VEL_TOL = 1e-6                   # placo's |dq_i| >= (1 - tol) v_max dt counts as velocity-bound
 _LIM_TOL = 1e-9                   # q_i within this of a limit counts as at the limit (rad or m)
+POSTURE_MAPPING = "null-space"    # PlacoReference's posture: the same null-space pull per step as ours
+PLACO_METHOD_INDEX = 255          # the /teleop/tick "method" of placo's log (not an index into METHODS)
 
 
 # ---------------------------------------------------------------------------- the stream
@@ -164,8 +183,9 @@ def scripted_stream(name: str, config=None, duration_s: float | None = None, see
     n = max(1, int(round(duration / dt)))
     now = [0.0]
     sc = cfg.source
+    loss = float(getattr(sc, "loss", 0.0))  # a source.loss key, once the config has one (ScriptedSource's loss)
     src = ScriptedSource(scripted_trajectory(cfg, robot.fk(q0)), rate_hz=sc.rate_hz, jitter_s=sc.jitter_s,
-                         clock=lambda: now[0], seed=seed)
+                         clock=lambda: now[0], seed=seed, loss=loss)
     t = np.arange(n) * dt
     inputs = {}
     for k in range(n):
@@ -177,7 +197,7 @@ def scripted_stream(name: str, config=None, duration_s: float | None = None, see
               for p in TRAJ_PARAM.get(name, ())}
     desc = {"kind": "scripted", "trajectory": name, **params, "rate_hz": sc.rate_hz, "jitter_s": sc.jitter_s,
             "seed": seed, "duration_s": n * dt, "placed": "centred on the initial ee pose (absolute mode)",
-            "targets": len(inputs)}
+            "targets": len(inputs), **({"loss": loss, "lost": src.counters.lost} if loss else {})}
     return Stream(robot, cfg, q0, q_rest, t, inputs, desc, time.time_ns())
 
 
@@ -317,14 +337,17 @@ class _OurLane(_Lane):
 class _PlacoLane(_Lane):
     VEL, LIM, FAIL, OK = 1, 2, 3, 0
     LABELS = {0: "ok", 1: "velocity-clamped", 2: "joint-limit", 3: "qp-failed"}
+    # placo's codes as teleop Status values in its written log (qp-failed: the arm was told to stay)
+    AS_STATUS = {0: Status.OK, 1: Status.VELOCITY_CLAMPED, 2: Status.JOINT_LIMIT, 3: Status.HALTED}
 
-    def __init__(self, stream: Stream, goal_ctl: Controller):
+    def __init__(self, stream: Stream, goal_ctl: Controller, rows: bool = False):
         from teleop.ik.reference import PlacoReference
 
         super().__init__(PLACO, stream, goal_ctl)
         cfg, robot = stream.cfg, stream.robot
         self.placo = pr = PlacoReference(robot, task="pose", posture_weight=cfg.ik.posture_weight,
-                                         q_rest=stream.q_rest, dt=stream.dt, regularization=cfg.ik.damping ** 2)
+                                         q_rest=stream.q_rest, dt=stream.dt, regularization=cfg.ik.damping ** 2,
+                                         posture_mapping=POSTURE_MAPPING)
         self.v_max = robot.velocity_limit * cfg.safety.velocity_scale  # as our controller's
         if cfg.safety.velocity_scale != 1.0:
             m = robot.model
@@ -336,10 +359,23 @@ class _PlacoLane(_Lane):
         self.arm = SimulatedArm(robot, stream.q0, stream.dt, cfg.sim.lag_tau_s)
         self.hold = robot.fk(stream.q0)  # placo's target before the first goal
         self.errors: list[str] = []
+        self.rows = self.filler = self._st = None
+        if rows:
+            from types import SimpleNamespace
+
+            from teleop.control.controller import TRACK
+            from teleop.record.rows import RowFiller
+            from teleop.record.schema import row_dtype
+
+            self.rows = np.zeros(stream.n, row_dtype(robot.nq, robot.nv))
+            self.filler = RowFiller(robot.nq, robot.nv, "dls", float(stream.t[0]), stream.t0_unix_ns)
+            self.filler.f["method"][...] = PLACO_METHOD_INDEX
+            self._st = SimpleNamespace(goal=None, v=np.zeros(robot.nv), T_ee=None, err=np.zeros(6),
+                                       err_pos_m=math.nan, err_rot_rad=math.nan, iterations=1, mode=TRACK)
 
     def tick(self, k: int, t: float, target, ref) -> None:
         q = self.arm.q
-        _, goal = self.measure(k, q, ref)
+        T_ee, goal = self.measure(k, q, ref)
         T = self.hold if goal is None else goal
         clock = time.perf_counter_ns
         try:
@@ -362,6 +398,21 @@ class _PlacoLane(_Lane):
         self.times[k] = t1 - t0
         self.status[k] = code
         self.arm.step(q_next)
+        if self.rows is not None:
+            self._row(k, t, target, ref, goal, T_ee, q, q_next, code)
+
+    def _row(self, k, t, target, ref, goal, T_ee, q, q_next, code) -> None:
+        """The tick as a record row: compare's measure (err_pos_m / err_rot_rad, the table's), placo's
+        command, its goal, and its code as a teleop Status (AS_STATUS)."""
+        st = self._st
+        st.goal, st.T_ee = goal, T_ee
+        st.err_pos_m, st.err_rot_rad = float(self.err_p[k]), float(self.err_r[k])
+        st.err = np.zeros(6) if goal is None else pin.log6(T_ee.actInv(goal)).vector
+        st.v = self.robot.difference(q, q_next) / self.arm.dt if code != self.FAIL else np.zeros(self.robot.nv)
+        st.iterations = 0 if code == self.FAIL else 1
+        prev = self.times[k - 1] * 1e-9 if k else math.nan
+        self.rows[k] = self.filler.fill(k, k, t, math.nan, prev, target, ref, st, q, q_next,
+                                        self.AS_STATUS[code])
 
 
 def _run_pass(stream: Stream, refs: list, lanes: list, say=None) -> None:
@@ -430,7 +481,7 @@ def _method_names(robot: Robot, methods) -> list[str]:
 def compare(source, methods=None, config=None, out_plots=None, rrd_path=None, *, duration_s: float | None = None,
             settle_s: float = SETTLE_S, rrd_method: str | None = None, seed: int = 0,
             tf_every: int | None = None, ghost_offset_m=(0.0, 0.0, 0.0), overrides=None,
-            progress: bool = False) -> dict:
+            out_dir=None, progress: bool = False) -> dict:
     """Run the stream `source` ("scripted:NAME", or a run folder / run.mcap) through every method's chain
     and through placo (see the module docstring); returns a JSON-able dict (``format_table`` prints it).
 
@@ -440,7 +491,8 @@ def compare(source, methods=None, config=None, out_plots=None, rrd_path=None, *,
     distances count from t >= settle_s; out_plots: a folder for the PNGs (needs matplotlib); rrd_path: the
     Rerun recording of ``rrd_method`` (default dls when run, else the first method) with placo's ghost;
     tf_every: transforms every this many ticks in it (default cfg.record.tf_every); seed: scripted jitter;
-    overrides: ["key=value", ...] applied on top of the config (as `--set`).
+    overrides: ["key=value", ...] applied on top of the config (as `--set`); out_dir: a folder for the
+    per-lane logs (NAME/run.mcap, NAME/config.toml, compare.json; see the module docstring).
     """
     if not (math.isfinite(settle_s) and settle_s >= 0):
         raise InputError(f"settle_s must be >= 0 s, got {settle_s!r}")
@@ -468,8 +520,10 @@ def compare(source, methods=None, config=None, out_plots=None, rrd_path=None, *,
     goal_ctl = Controller(robot, controller_params(cfg), q_rest=stream.q_rest)
     settle = min(stream.n, int(np.searchsorted(stream.t - stream.t[0], settle_s - 1e-9)))
 
-    passes = [[_OurLane(name, stream, goal_ctl, rows=rrd_path is not None and name == rrd_method),
-               _PlacoLane(stream, goal_ctl)] for name in names] or [[_PlacoLane(stream, goal_ctl)]]
+    logs = out_dir is not None
+    passes = [[_OurLane(name, stream, goal_ctl, rows=logs or (rrd_path is not None and name == rrd_method)),
+               _PlacoLane(stream, goal_ctl, rows=logs and i == 0)] for i, name in enumerate(names)] \
+        or [[_PlacoLane(stream, goal_ctl, rows=logs)]]
     for i, lanes in enumerate(passes):
         what = ", ".join(lane.name for lane in lanes)
         say(f"pass {i + 1}/{len(passes)} ({what}), {stream.n} ticks")
@@ -523,6 +577,8 @@ def compare(source, methods=None, config=None, out_plots=None, rrd_path=None, *,
          "controller": "teleop.control.pipeline.Pipeline (shaping -> Controller.tick -> SimulatedArm), "
                        "the config's parameters, ik.method varied",
          "placo": {"posture_weight": ik.posture_weight, "regularization": ik.damping ** 2,
+                   "posture_mapping": placo.placo.posture_mapping,
+                   "posture_task_weight": placo.placo.posture_task_weight,
                    "q_rest": [float(x) for x in stream.q_rest], "dt_s": stream.dt,
                    "velocity_scale": sf.velocity_scale,
                    "how": "PlacoReference.step(q, T_goal) per tick, |dq| <= v_max dt, joint limits; its q "
@@ -535,12 +591,19 @@ def compare(source, methods=None, config=None, out_plots=None, rrd_path=None, *,
     if out_plots is not None:
         d["plots"] = write_plots(series, out_plots, d)
         say(f"plots in {out_plots}")
+    if out_dir is not None:
+        d["logs"] = write_logs(out_dir, stream, [lanes[0] for lanes in passes if len(lanes) > 1] + [placo],
+                               tf_every or cfg.record.tf_every, d)
+        say(f"logs in {out_dir}")
     if rrd_path is not None:
         lane = next(lanes[0] for lanes in passes if lanes[0].name == rrd_method)
         pl = next(lanes[1] for lanes in passes if lanes[0].name == rrd_method)
         d["rrd"] = write_rrd(rrd_path, stream, lane, pl, tf_every or cfg.record.tf_every, ghost_offset_m)
         d["rrd_method"] = rrd_method
         say(f"Rerun recording {d['rrd']}")
+    if out_dir is not None:
+        (Path(out_dir) / "compare.json").write_text(json.dumps(d, indent=1) + "\n")
+        (Path(out_dir) / "compare.txt").write_text(format_table(d) + "\n")
     return d
 
 
@@ -561,7 +624,9 @@ def format_table(d: dict) -> str:
     lines = [
         f"Compare: {what}; {d['ticks']} ticks at {d['rate_hz']:g} Hz over {src['duration_s']:.4g} s; "
         f"{d['robot']} ({d['ee']}); errors and joint distances from t >= {d['settle_s']:g} s",
-        f"placo: one QP per tick, posture weight {p['posture_weight']:g} toward q_rest, regularization "
+        f"placo: one QP per tick, posture weight {p['posture_weight']:g} toward q_rest"
+        + (f" (as a null-space pull: joints task weight {p['posture_task_weight']:.3g})"
+           if p.get("posture_mapping") == "null-space" and p['posture_weight'] > 0 else "") + ", regularization "
         f"{p['regularization']:.3g}, |dq| <= v_max dt (x{p['velocity_scale']:g}), joint limits, its q through the "
         f"same simulated arm",
         f"timer: perf_counter_ns around Controller.tick / placo's step only, each method beside its own placo, "
@@ -597,6 +662,41 @@ def format_table(d: dict) -> str:
     if d.get("rrd"):
         notes.append(f"Rerun: {d['rrd']} ({d['rrd_method']}; placo's arm as the ghost under /{GHOST_PREFIX})")
     return "\n".join(lines + notes)
+
+
+# ---------------------------------------------------------------------------- logs
+def write_logs(out_dir, stream: Stream, lanes: list, tf_every: int, d: dict) -> dict:
+    """Every lane's ticks as a run folder OUT/NAME (run.mcap through teleop.record.mcap_sink.McapSink, as
+    ``teleop run`` writes it, and config.toml); returns {name: folder}. See the module docstring."""
+    from teleop.config import dump
+    from teleop.record.fingerprint import fingerprint
+    from teleop.record.mcap_sink import McapSink
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    robot, fp, paths = stream.robot, fingerprint(), {}
+    for lane in lanes:
+        cfg = stream.cfg if lane.name == PLACO else \
+            dataclasses.replace(stream.cfg, ik=dataclasses.replace(stream.cfg.ik, method=lane.name))
+        folder = out / lane.name
+        extra = {"compare_lane": lane.name, "compare_source": stream.source, "compare_settle_ticks":
+                 d["settle_ticks"], "compare_settle_s": d["settle_s"]}
+        if lane.name == PLACO:
+            extra["compare_placo"] = {k: d["placo"][k] for k in ("posture_weight", "posture_mapping",
+                                                                "posture_task_weight", "regularization")}
+        meta = {"urdf_text": robot.urdf_text, "urdf_path": str(robot.urdf_path or ""),
+                "joint_names": robot.joint_names, "nq": robot.nq, "nv": robot.nv, "ee_frame": robot.ee_frame,
+                "rate_hz": cfg.loop.rate_hz, "method": lane.name, "config": cfg.to_dict(),
+                "q0": [float(x) for x in stream.q0], "seeds": {"scripted_jitter": int(stream.source.get("seed", 0))},
+                "t0_unix_ns": int(stream.t0_unix_ns), "task": "pose", "fingerprint": fp, "extra": extra}
+        sink = McapSink(folder, meta, tf_every=tf_every)
+        try:
+            sink.write(lane.rows)
+        finally:
+            sink.close()
+        dump(cfg, folder / "config.toml")
+        paths[lane.name] = str(folder)
+    return paths
 
 
 # ---------------------------------------------------------------------------- plots
@@ -794,6 +894,8 @@ def add_compare_parser(sub) -> argparse.ArgumentParser:
     s.add_argument("--plots", metavar="DIR", help="write PNG plots (matplotlib) into DIR")
     s.add_argument("--rrd", metavar="PATH", help="write a Rerun recording: one method's arm, placo's as a ghost")
     s.add_argument("--rrd-method", help="the method in --rrd (default dls)")
+    s.add_argument("--out", metavar="DIR", help="write every lane's ticks as DIR/NAME/run.mcap (+ config.toml; "
+                                                "placo too) and DIR/compare.json, DIR/compare.txt")
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.set_defaults(fn=cmd_compare)
     return s
@@ -807,6 +909,6 @@ def cmd_compare(args) -> int:
     cfg = load_config(args.config) if args.config else None
     d = compare(args.source or args.log, methods=args.methods, config=cfg, out_plots=args.plots,
                 rrd_path=args.rrd, duration_s=args.duration, settle_s=args.settle, rrd_method=args.rrd_method,
-                seed=args.seed, overrides=args.set, progress=True)
+                seed=args.seed, overrides=args.set, out_dir=args.out, progress=True)
     print(json.dumps(d) if args.json else format_table(d))
     return 0

@@ -111,6 +111,7 @@ class SourceConfig(_Section):
     trajectory: str = _f("figure8", "", doc="scripted trajectory, centred on the initial ee pose", choices=TRAJECTORY_NAMES)
     rate_hz: float = _f(60.0, "Hz", 0, 10000, "scripted target rate", lo_open=True)
     jitter_s: float = _f(0.003, "s", 0, 1, "scripted send-time jitter (uniform, +-); < 0.5 / rate_hz")
+    loss: float = _f(0.0, "", 0, 1, "fraction of scripted targets lost (seeded), as on a lossy link", hi_open=True)
     radius_m: float = _f(0.1, "m", 0, 10, "circle radius", lo_open=True)
     period_s: float = _f(8.0, "s", 0, 3600, "trajectory period", lo_open=True)
     amplitude_m: float = _f(0.1, "m", 0, 10, "figure8 / line amplitude", lo_open=True)

@@ -187,3 +187,134 @@ def test_same_stream_for_everyone():
     assert d["methods"]["dls"]["joint_dist_to_placo_rad"]["max"] < 1e-3
     assert np.isclose(d["methods"]["dls"]["pos_err_m"]["mean"], d["methods"]["placo"]["pos_err_m"]["mean"],
                       rtol=0.05)
+
+
+# ---------------------------------------------------------------------------- the slow circle, full period
+SLOW_CIRCLE = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / "slow_circle.toml"
+FULL_S, SETTLE_S = 11.0, 1.0  # one 10 s period after 1 s of settling
+
+
+@pytest.fixture(scope="module")
+def slow_circle(tmp_path_factory):
+    out = tmp_path_factory.mktemp("slow_circle")
+    d = compare("scripted:circle", methods="pinv,dls", config=SLOW_CIRCLE, duration_s=FULL_S, settle_s=SETTLE_S,
+                out_dir=out / "logs")
+    return d, out / "logs"
+
+
+def test_slow_circle_is_the_issue_s_stream(slow_circle):
+    d, _ = slow_circle
+    src = d["source"]
+    assert (src["trajectory"], src["radius"], src["period_s"], src["rate_hz"]) == ("circle", 0.1, 10.0, 60.0)
+    assert d["ticks"] == 11000 and d["settle_ticks"] == 1000 and d["rate_hz"] == 1000.0
+    assert src["targets"] == 660  # 60 Hz for 11 s
+
+
+def test_slow_circle_every_solver_tracks_within_2_mm_and_10_mrad(slow_circle):
+    d, _ = slow_circle
+    for name in NAMES:
+        r = d["methods"][name]
+        assert r["error_samples"] == 10000, name
+        assert r["pos_err_m"]["max"] <= 2e-3, (name, r["pos_err_m"])
+        assert r["rot_err_rad"]["max"] <= 0.01, (name, r["rot_err_rad"])
+    # the fair posture: placo rests where we rest, its arm stays on ours
+    for name in ("pinv", "dls"):
+        assert d["methods"][name]["joint_dist_to_placo_rad"]["max"] < 1e-3, name
+
+
+def test_placo_posture_is_the_null_space_mapping(slow_circle):
+    d, _ = slow_circle
+    p = d["placo"]
+    assert p["posture_mapping"] == "null-space"
+    r = p["regularization"] + 1e-8  # + placo's internal regularisation
+    assert p["posture_task_weight"] == pytest.approx(r * 1e-3 / (1 - 1e-3), rel=1e-12)
+
+
+def _recomputed(e: np.ndarray) -> dict:
+    e = e[np.isfinite(e)]
+    return {"mean": float(e.mean()), "p99": float(np.percentile(e, 99)), "max": float(e.max())}
+
+
+def test_slow_circle_table_equals_its_written_logs(slow_circle):
+    """Every number of the error and joint-distance columns, recomputed from the MCAP logs compare wrote
+    (one run folder per method and placo), is the table's, bit for bit; so are the status counts."""
+    from teleop.replay import load_log
+    from teleop.robot import Robot
+
+    d, out = slow_circle
+    assert set(d["logs"]) == set(NAMES)
+    assert json.loads((out / "compare.json").read_text())["methods"] == d["methods"]
+    logs = {name: load_log(d["logs"][name]) for name in NAMES}
+    s = d["settle_ticks"]
+    robot = Robot.from_urdf_string(logs["placo"].urdf_text, logs["placo"].ee_frame)
+    table = {line.split()[0]: line.split()[1:] for line in format_table(d).splitlines() if line.split()}
+    for name, log in logs.items():
+        r = d["methods"][name]
+        assert log.ticks == d["ticks"] and log.finalized and log.method == name and log.warnings == []
+        assert len(log.inputs) == d["source"]["targets"]
+        assert np.array_equal(log.deadline_s, np.arange(d["ticks"]) * (1.0 / 1000.0))  # the stream's t
+        pos, rot = _recomputed(log.err_pos_m[s:]), _recomputed(log.err_rot_rad[s:])
+        assert pos == r["pos_err_m"] and rot == r["rot_err_rad"], name
+        dist = np.linalg.norm([robot.difference(a, b) for a, b in zip(log.q[s:], logs["placo"].q[s:])], axis=1)
+        assert {"mean": float(dist.mean()), "max": float(dist.max())} == r["joint_dist_to_placo_rad"], name
+        labels = {int(st): st.label for st in Status}
+        codes, counts = np.unique(log.status, return_counts=True)
+        got = {labels[int(c)]: int(n) for c, n in zip(codes, counts)}
+        if name == "placo":  # placo's own codes, written as teleop statuses (qp-failed -> halted)
+            got = {{"halted": "qp-failed"}.get(k, k): v for k, v in got.items()}
+        assert got == r["status"], name
+        # ... and the printed row shows those numbers
+        printed = table[name][:8]
+        want = [f"{x * 1e3:.3g}" for x in (*pos.values(), *rot.values())] + \
+            [f"{r['joint_dist_to_placo_rad'][k]:.3g}" for k in ("mean", "max")]
+        assert printed == want, (name, printed, want)
+
+
+def test_slow_circle_lane_logs_replay_bit_identically(slow_circle):
+    """A method's log is its lane's Pipeline, exactly as teleop run records one: replay re-runs it bit for bit."""
+    from teleop.replay import replay
+
+    d, _ = slow_circle
+    rep = replay(d["logs"]["dls"])
+    assert rep["bit_identical"] and rep["max_abs_dq"] == 0.0 and rep["ticks"] == d["ticks"], rep["differences"]
+    assert not rep["what_if"] and rep["method"] == {"recorded": "dls", "replayed": "dls"}
+
+
+def test_compare_cli_writes_logs(tmp_path, capsys):
+    from teleop.replay import load_log
+
+    args = _cli("--source", "scripted:circle", "--methods", "dls", "--duration", "0.3", "--settle", "0.1",
+                "--json", "--out", str(tmp_path / "cmp"))
+    assert cmd_compare(args) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["logs"] == {"dls": str(tmp_path / "cmp" / "dls"), "placo": str(tmp_path / "cmp" / "placo")}
+    for name in ("dls", "placo"):
+        assert (tmp_path / "cmp" / name / "config.toml").is_file()
+        assert load_log(tmp_path / "cmp" / name).ticks == 300
+    assert (tmp_path / "cmp" / "compare.txt").read_text().startswith("Compare: scripted circle")
+
+
+def test_null_space_posture_mapping_pulls_as_ours(arm7):
+    """One placo QP at a reached target (e = 0): in the null space of J it moves exactly the fraction w of
+    the way to q_rest, as our pinv / dls posture term (I - J+ J) w (q_rest - q) does."""
+    from teleop.ik.reference import PlacoReference, posture_task_weight
+
+    rng = np.random.default_rng(3)
+    q_rest = arm7.middle()
+    q = q_rest + rng.uniform(-0.3, 0.3, arm7.nq)
+    _, J = arm7.fk_jacobian(q)
+    N = np.eye(arm7.nv) - np.linalg.pinv(J) @ J
+    for w in (1e-3, 0.1, 0.5):
+        ref = PlacoReference(arm7, posture_weight=w, q_rest=q_rest, regularization=9e-6, posture_mapping="null-space")
+        assert ref.posture_task_weight == posture_task_weight(w, 9e-6 + 1e-8)
+        ref.set_q(q)
+        ref.set_target(arm7.fk(q))
+        ref.solver.solve(True)
+        dq = ref.get_q() - q
+        ours = w * N @ (q_rest - q)
+        assert np.linalg.norm(N @ dq - ours) <= 1e-8 * np.linalg.norm(ours), w
+        assert np.linalg.norm(dq - ours) <= 0.01 * np.linalg.norm(ours), w  # the task part: a small effect
+    raw = PlacoReference(arm7, posture_weight=1e-3, q_rest=q_rest)
+    assert raw.posture_mapping == "weight" and raw.posture_task_weight == 1e-3  # the default, unchanged
+    with pytest.raises(InputError, match="posture_mapping"):
+        PlacoReference(arm7, posture_weight=1e-3, posture_mapping="soft")

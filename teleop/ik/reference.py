@@ -12,10 +12,30 @@ The QP (placo's soft tasks; cost ``weight * |A dq - b|^2``):
   the end-effector frame); both vanish at the same solutions, and every result is measured our way.
 - "position": a position task (world axes).
 - regularisation ``regularization * |dq|^2``; the default, ``StepState().damping**2``, is our dls's lambda^2;
-- posture (``posture_weight > 0``): a joints task ``posture_weight * |dq - (q_rest - q)|^2``, our dls's
-  posture term, toward ``q_rest`` (default ``robot.middle()``); continuous joints have no posture target.
+- posture (``posture_weight > 0``): a soft joints task ``w_p * |dq - d|^2``, d = q_rest - q, toward
+  ``q_rest`` (default ``robot.middle()``; continuous joints have no posture target), its weight w_p chosen
+  by ``posture_mapping`` ("null-space": so that it pulls as our posture term does; see "Posture mapping").
 - joint limits: hard ``lower <= q + dq <= upper`` (placo's default; unbounded joints get +-1e10);
 - velocity limits (``step`` only): hard ``|dq| <= dt * v_max`` with ``robot.velocity_limit``.
+
+Posture mapping. Our posture_weight w is a null-space pull: pinv / dls add (I - J# J) w d, i.e. in a
+direction n of the null space of J (J n = 0) a step of w d_n, the fraction w of the way to rest per IK step,
+and in a task direction of singular value s (dls, damping lambda) lambda^2 / (s^2 + lambda^2) w d_s, nearly
+nothing. placo's QP per step (its Problem: cost weight * |A dq - b|^2 per soft task, plus its internal
+isotropic eps |dq|^2, eps = ``solver.problem.regularization`` = 1e-8) is, in the SVD basis of J (e the
+task error, r = lambda^2 + eps the whole regularisation, w_p the joints task weight),
+    min_dq  |J dq - e|^2 + r |dq|^2 + w_p |dq - d|^2   =>   dq_s = (s e_s + w_p d_s) / (s^2 + r + w_p).
+In the null space (s = 0) it moves w_p / (r + w_p) of the way to rest; equal to ours when
+    w_p = r w / (1 - w)                                                     (``posture_task_weight``)
+(w = 1e-3, lambda = 3e-3: w_p = 9.0e-9). Then in a task direction the pull is w_p / (s^2 + r + w_p) d_s ~=
+r w / (s^2 + r) d_s, dls's own to first order in w, and the task part s e_s / (s^2 + r + w_p) is dls's with
+lambda^2 grown by w_p (a relative change of w / (1 - w)): placo tracks as we do and rests where we rest. The
+former mapping w_p = w (1e-3, about 1e5 times more) pulls a task direction of s^2 ~ 1e-3 half-way to rest
+every step, against the frame task: on the 0.1 m, 10 s circle placo then lagged by up to 3.75 mm (0.82 mrad)
+where dls lags 0.07 mm; with this mapping placo's error is dls's (0.07 mm) and its arm stays within 1e-4 rad.
+w >= 1 (a full projection for us) is capped at w_p = r / POSTURE_MIN_REST (placo's soft task cannot be
+infinite). ``posture_mapping="null-space"`` selects this mapping (teleop compare does); the default,
+"weight", keeps the raw w_p = w (a posture that competes with the task) for existing callers.
 
 Configuration mapping: placo always adds a floating base (7 leading q entries, 6 v entries; masked with
 ``mask_fbase(True)``) and keeps every joint of the URDF (a joint named like a link is renamed, see
@@ -38,6 +58,8 @@ from teleop.ik.tasks import make_task
 from teleop.pose import pose_errors
 from teleop.robot import Robot, strip_urdf
 
+POSTURE_MAPPINGS = ("null-space", "weight")
+POSTURE_MIN_REST = 1e-9  # w >= 1 is capped at 1 - this in the null-space mapping
 UNBOUNDED_LIMIT = 1e10  # placo needs finite bounds; a joint our Robot leaves unbounded gets these (rad or m)
 JOINT_SUFFIX = "__joint"
 
@@ -64,20 +86,37 @@ def placo_urdf(text: str) -> tuple[str, dict[str, str]]:
     return ET.tostring(root, encoding="unicode"), rename
 
 
+def posture_task_weight(posture_weight: float, regularization: float, mapping: str = "null-space") -> float:
+    """placo's joints task weight for our posture_weight w: "null-space": r w / (1 - w), r = the QP's whole
+    |dq|^2 weight (regularisation task + placo's internal one), so that the null-space pull per step is w
+    (module docstring); "weight": w itself."""
+    w = float(posture_weight)
+    if mapping == "weight" or w <= 0.0:
+        return w
+    return float(regularization) * min(w, 1.0 - POSTURE_MIN_REST) / max(1.0 - w, POSTURE_MIN_REST)
+
+
 class PlacoReference:
     """placo's KinematicsSolver for one Robot and its end-effector frame.
 
     Parameters: `task` "pose" (target a pin.SE3, T_world_target) or "position" (a 3-vector in m, world
-    axes, or a pin.SE3 whose translation is used); `posture_weight` and `q_rest` as in our dls;
-    `dt` the control period in s, needed by `step` (velocity limits); `regularization` the weight of |dq|^2.
+    axes, or a pin.SE3 whose translation is used); `posture_weight` and `q_rest` as in our dls (with
+    posture_mapping="null-space");
+    `dt` the control period in s, needed by `step` (velocity limits); `regularization` the weight of |dq|^2;
+    `posture_mapping` "null-space" (the joints task weight that pulls as our posture term does, see the
+    module docstring; what teleop compare uses) or "weight" (the default, kept for existing callers: the
+    joints task weight is posture_weight itself); ``posture_task_weight`` holds the weight used.
     """
 
     def __init__(self, robot: Robot, task: str = "pose", posture_weight: float = 0.0, q_rest=None,
-                 dt: float | None = None, regularization: float | None = None):
+                 dt: float | None = None, regularization: float | None = None,
+                 posture_mapping: str = "weight"):
         import placo  # optional dependency: only the comparison needs it
 
         if task not in ("pose", "position"):
             raise InputError(f"PlacoReference supports the tasks 'pose' and 'position', not {task!r}")
+        if posture_mapping not in POSTURE_MAPPINGS:
+            raise InputError(f"posture_mapping must be one of {', '.join(POSTURE_MAPPINGS)}, got {posture_mapping!r}")
         self.robot, self.task = robot, make_task(task)
         text, rename = placo_urdf(robot.urdf_text)
         self.wrapper = w = placo.RobotWrapper("", 0, text)  # a path is needed, even unused: ""
@@ -119,12 +158,16 @@ class PlacoReference:
         reg = StepState().damping ** 2 if regularization is None else float(regularization)
         self.regularization_task = s.add_regularization_task(reg) if reg > 0 else None
         self.posture_task = None
+        self.posture_mapping = posture_mapping
+        self.posture_task_weight = 0.0
         if posture_weight > 0.0:
             q_rest = robot.middle() if q_rest is None else robot.check_q(q_rest)
+            self.posture_task_weight = posture_task_weight(posture_weight, reg + float(s.problem.regularization),
+                                                           posture_mapping)
             self.posture_task = s.add_joints_task()
             self.posture_task.set_joints({self.placo_names[j - 1]: float(q_rest[ours.joints[j].idx_q])
                                           for j in range(1, ours.njoints) if ours.joints[j].nq == 1})
-            self.posture_task.configure("posture", "soft", float(posture_weight))
+            self.posture_task.configure("posture", "soft", self.posture_task_weight)
         self.dt = None
         if dt is not None:
             if not (dt > 0 and np.isfinite(dt)):

@@ -232,11 +232,13 @@ def make_trajectory(name: str, **params) -> Trajectory:
 
 @dataclass
 class ScriptedCounters:
-    """emitted == returned + superseded (an emission overtaken before a poll saw it)."""
+    """emitted == returned + superseded (an emission overtaken before a poll saw it) + lost (dropped by
+    the simulated loss, never seen)."""
 
     emitted: int = 0
     returned: int = 0
     superseded: int = 0
+    lost: int = 0
 
 
 class ScriptedSource:
@@ -248,16 +250,24 @@ class ScriptedSource:
     sender_time_s is t_k = k / rate_hz + u_k (seconds since start). If several fell due since the
     last poll only the newest is returned (the others count as superseded). Same clock readings and
     seed give the same targets. The clock is never read anywhere else.
+
+    Loss (a lossy link): with ``loss`` > 0 each emission is dropped with that probability (counted in
+    ``counters.lost``; its seq k is never handed out), drawn from a second generator seeded with
+    (seed, LOSS_STREAM), so the jitter, and with loss = 0 everything, is as without it.
     """
+
+    LOSS_STREAM = 1  # the loss generator's seed is (seed, LOSS_STREAM)
 
     def __init__(self, trajectory, rate_hz: float = 60.0, jitter_s: float = 0.003,
                  clock=time.monotonic, seed: int = 0, session: str = "scripted",
                  mode: str = "absolute", engaged: bool = True, frame: str = "world",
-                 start_time_s: float | None = None):
+                 start_time_s: float | None = None, loss: float = 0.0):
         rate_hz = _positive("rate_hz", rate_hz)
         if not (math.isfinite(jitter_s) and 0.0 <= jitter_s < 0.5 / rate_hz):
             raise InputError(f"jitter_s must be in [0, {0.5 / rate_hz:.4g}) at {rate_hz} Hz, "
                              f"got {jitter_s!r}")
+        if not (isinstance(loss, (int, float)) and math.isfinite(loss) and 0.0 <= loss < 1.0):
+            raise InputError(f"loss must be a probability in [0, 1), got {loss!r}")
         if mode not in ("absolute", "relative"):
             raise InputError(f"mode must be 'absolute' or 'relative', got {mode!r}")
         self.trajectory = trajectory
@@ -266,6 +276,8 @@ class ScriptedSource:
         self.counters = ScriptedCounters()
         self._clock = clock
         self._rng = np.random.default_rng(seed)
+        self.loss = float(loss)
+        self._loss_rng = np.random.default_rng((seed, self.LOSS_STREAM)) if self.loss > 0.0 else None
         self._start = start_time_s
         self._k = 0                        # next emission index
         self._next_t = self._draw(0)       # its time since start, seconds
@@ -278,12 +290,18 @@ class ScriptedSource:
         now = self._clock()
         if self._start is None:
             self._start = now
-        due, n_due = None, 0
+        due, n_due, n_lost = None, 0, 0
         while self._start + self._next_t <= now:  # absolute deadline: no float drift in now - start
-            due = (self._k, self._next_t)
-            n_due += 1
+            if self._loss_rng is not None and self._loss_rng.random() < self.loss:
+                n_lost += 1
+            else:
+                due = (self._k, self._next_t)
+                n_due += 1
             self._k += 1
             self._next_t = self._draw(self._k)
+        if n_lost:
+            self.counters.emitted += n_lost
+            self.counters.lost += n_lost
         if due is None:
             return None
         self.counters.emitted += n_due
