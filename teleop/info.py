@@ -74,7 +74,7 @@ class _Buf:
         return out
 
 
-def _decompress(compression: str, data: bytes, usize: int) -> bytes:
+def decompress_chunk(compression: str, data: bytes, usize: int) -> bytes:
     if compression == "":
         return data
     if compression == "zstd":
@@ -86,7 +86,7 @@ def _decompress(compression: str, data: bytes, usize: int) -> bytes:
     raise ValueError(f"unsupported chunk compression {compression!r}")
 
 
-def _json_values(d: dict[str, str]) -> dict:
+def json_values(d: dict[str, str]) -> dict:
     """Metadata values are JSON texts (teleop.record.mcap_sink); a value that is not stays a string."""
     out = {}
     for k, v in d.items():
@@ -159,7 +159,7 @@ class _Scan:
         t0, t1, usize, crc = b.u64(), b.u64(), b.u64(), b.u32()
         compression = b.str()
         n = b.u64()
-        data = _decompress(compression, bytes(body[b.pos:b.pos + n]), usize)
+        data = decompress_chunk(compression, bytes(body[b.pos:b.pos + n]), usize)
         if len(data) != usize or (crc and zlib.crc32(data) != crc):
             self.bad_chunks += 1
             return
@@ -283,9 +283,9 @@ def info(path) -> dict:
     if path.is_dir():
         path = path / "run.mcap"
     sc = _scan(path)
-    teleop = _json_values(sc.metadata.get("teleop", {}))
-    recorder = _json_values(sc.metadata["recorder"]) if "recorder" in sc.metadata else None
-    fingerprint = _json_values(sc.metadata.get("fingerprint", {}))
+    teleop = json_values(sc.metadata.get("teleop", {}))
+    recorder = json_values(sc.metadata["recorder"]) if "recorder" in sc.metadata else None
+    fingerprint = json_values(sc.metadata.get("fingerprint", {}))
     channels = {}
     for cid in sorted(sc.channels):
         topic, sid, _ = sc.channels[cid]

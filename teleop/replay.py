@@ -72,6 +72,7 @@ from pathlib import Path
 import numpy as np
 
 from teleop.errors import ConfigError, TeleopError
+from teleop.info import decompress_chunk, json_values
 from teleop.sources.base import Target
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -227,7 +228,7 @@ class _Reader:
         (n,) = struct.unpack_from("<Q", body, p)
         raw = bytes(body[p + 8:p + 8 + n])
         try:
-            data = _decompress(compression, raw, usize)
+            data = decompress_chunk(compression, raw, usize)
         except Exception:
             self.bad_chunks += 1
             return
@@ -354,28 +355,6 @@ class _Reader:
         data = np.concatenate([b for _, b in blocks])
         data = data[np.argsort(keys, kind="stable")]
         return codec.decode(np.ascontiguousarray(data).tobytes()).copy()
-
-
-def _decompress(compression: str, data: bytes, usize: int) -> bytes:
-    if compression == "":
-        return data
-    if compression == "zstd":
-        import zstandard
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
-    if compression == "lz4":
-        import lz4.frame
-        return lz4.frame.decompress(data)
-    raise ReplayError(f"unsupported chunk compression {compression!r}")
-
-
-def _json_values(d: dict[str, str]) -> dict:
-    out = {}
-    for k, v in d.items():
-        try:
-            out[k] = json.loads(v)
-        except ValueError:
-            out[k] = v
-    return out
 
 
 def _flatten(cfg: dict) -> dict:
@@ -530,12 +509,12 @@ def load_log(path) -> Log:
         raise ReplayError(f"{path}: cannot read the MCAP log: {exc}") from None
     if "teleop" not in rd.metadata:
         raise ReplayError(f"{path}: no \"teleop\" metadata: not a log written by teleop run")
-    meta = _json_values(rd.metadata["teleop"])
+    meta = json_values(rd.metadata["teleop"])
     for key in ("config", "nq", "nv", "joint_names", "ee_frame", "rate_hz"):
         if key not in meta:
             raise ReplayError(f"{path}: the \"teleop\" metadata lacks {key!r}")
-    fp = _json_values(rd.metadata.get("fingerprint", {}))
-    recorder = _json_values(rd.metadata["recorder"]) if "recorder" in rd.metadata else None
+    fp = json_values(rd.metadata.get("fingerprint", {}))
+    recorder = json_values(rd.metadata["recorder"]) if "recorder" in rd.metadata else None
     for topic, sname in (("/teleop/tick", "teleop_msgs/msg/Tick"), ("/joint_states", "sensor_msgs/msg/JointState"),
                          ("/joint_command", "sensor_msgs/msg/JointState"), ("/teleop/input", "teleop_msgs/msg/Input"),
                          ("/ee_pose", "geometry_msgs/msg/PoseStamped"),
