@@ -4,7 +4,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: demo test bench setup clean
+.PHONY: demo test bench soak setup clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -23,6 +23,15 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/teleop bench ik
+
+# The long reliability variants (docs/RELIABILITY.md): a 10-minute hostile stream against `teleop run`
+# and a 2-minute flood at 100 x the loop rate, every tick checked from the log. SOAK_S / SOAK_FLOOD_S
+# override the lengths (seconds).
+SOAK_S       ?= 600
+SOAK_FLOOD_S ?= 120
+soak: $(STAMP)
+	TELEOP_SOAK_S=$(SOAK_S) TELEOP_SOAK_FLOOD_S=$(SOAK_FLOOD_S) $(BIN)/python -m pytest -q -s \
+		tests/test_reliability.py -k "hostile or soak"
 
 clean:
 	rm -rf $(VENV) logs

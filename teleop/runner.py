@@ -3,6 +3,9 @@
 The tick does no I/O beyond the source's non-blocking poll and allocates little; statistics go into
 preallocated arrays. Ctrl-C and SIGTERM stop the loop cleanly; the summary is returned (and printed by the
 CLI), the resolved config and the summary are written to the run folder.
+A controller fault (an exception in the IK part of a tick: the controller halts the arm and keeps the
+traceback, see teleop.control.controller) is printed to stderr once, at the tick it first appears, and
+reported in the summary: ``faults`` (ticks that raised), ``fault`` (the first traceback), ``fault_tick``.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import signal
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,7 +83,7 @@ class Run:
             src = UdpSource.from_url(sc.url, max_per_poll=sc.max_per_poll, clock=clock, session=sc.session or None)
         else:
             src = ScriptedSource(scripted_trajectory(cfg, robot.fk(q0)), rate_hz=sc.rate_hz, jitter_s=sc.jitter_s,
-                                 clock=clock)
+                                 clock=clock, loss=sc.loss)
         return cls(cfg, robot, ctl, sim, src, q0)
 
 
@@ -130,7 +134,7 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     stop = {"flag": False, "signal": None}
     pipe = Pipeline(r.controller, r.sim, cfg.shaping.to_shaping_config())
     src = r.source
-    last = {"mode": HALT, "n": 0}
+    last = {"mode": HALT, "n": 0, "fault_tick": None}
     rec = make_recorder(r, out_dir, live_viewer) if out_dir is not None else None
     filler = RowFiller(r.robot.nq, r.robot.nv, cfg.ik.method, 0.0, 0)
     put = rec.put if rec is not None else None
@@ -149,6 +153,10 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
                 filler.t0_mono, filler.t0_ns = loop.t0_monotonic_s, int(round(loop.t0_wall_s * 1e9))
             put(filler.fill(n, k, t, loop.last_lateness_s, loop.last_compute_s, target, ref, st, q, q_cmd, status))
         status_counts[status] += 1
+        if st.faults and last["fault_tick"] is None:  # once: the first fault's traceback, never swallowed
+            last["fault_tick"] = n
+            print(f"teleop run: controller fault at tick {n}, the arm is halted:\n{st.fault}", file=sys.stderr,
+                  end="" if st.fault.endswith("\n") else "\n", flush=True)
         if put is not None and n % 64 == 0 and rec.sink_errors and not st.inhibit:
             st.inhibit = True  # the log is failing: nothing new is applied, the arm holds (then halts)
             events["log_failed_tick"] = n
@@ -180,6 +188,9 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
         if rec is not None:
             report = rec.stop()
     summary = _summary(r, stats, err_p, err_r, delays, status_counts, events, stop["signal"], rate)
+    summary["faults"] = int(pipe.state.faults)
+    summary["fault"] = pipe.state.fault
+    summary["fault_tick"] = last["fault_tick"]
     if report is not None:
         sinks = report.get("sinks") or _read_json(out_dir / "recorder.json").get("sinks", [])
         lost = sum(int(x.get("lost") or 0) for x in sinks)
@@ -261,6 +272,10 @@ def format_summary(s: dict) -> str:
     ev = s["events"]
     lines.append(f"events: hold {ev['hold']}  halt {ev['halt']}  resume {ev['resume']};  scheduler "
                  f"{s['scheduler']}, affinity {s['affinity']}")
+    if s.get("faults"):
+        first = (s.get("fault") or "").strip().splitlines()
+        lines.append(f"controller faults: {s['faults']} ticks halted by an exception in the IK, first at tick "
+                     f"{s.get('fault_tick')}: {first[-1] if first else '?'}")
     rec = s.get("record")
     if rec:
         lines.append(f"record: {rec['rows']} rows, {rec['written']} written, {rec['drops']} dropped, {rec['lost']} lost"

@@ -28,11 +28,19 @@ Each tick, working from the MEASURED q:
    command is replaced by braking).
    The acceleration limit comes after the scalings (which all shrink v), so every limit holds at once.
 5. Status: one code per tick, the most important that applied (see Status).
+Faults: an exception raised anywhere in the IK part of the tick (the method's step, the task, the
+kinematics, the condition number) is never swallowed silently: the tick halts (mode HALT, v_des = 0, so
+the safety layer brakes within the acceleration limit; status HALTED), the step memory is reset, and the
+traceback text is kept in ControllerState.fault (the first one) with ControllerState.faults counting them;
+the caller (teleop.runner) prints it. The halt is not left before the arm has come to rest (v = 0); then
+the HALT rules above apply (a fresh target near the end-effector, or re-engaging in relative mode); a
+method that keeps raising keeps the arm halted.
 """
 
 from __future__ import annotations
 
 import math
+import traceback
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -112,6 +120,9 @@ class ControllerState:
     T_ee: pin.SE3 | None = None      # end-effector pose at this tick's measured q
     iterations: int = 0              # IK steps taken this tick
     inhibit: bool = False            # set by the caller (e.g. the log failed): no target is fresh -> hold, halt
+    fault: str | None = None         # traceback text of the first exception raised in the IK part of a tick
+    faults: int = 0                  # ticks whose IK part raised (each one halted the arm)
+    fault_braking: bool = False      # a fault halted the arm: no resume before it has come to rest
 
 
 def _se3(p, quat_xyzw) -> pin.SE3:
@@ -161,7 +172,11 @@ class Controller:
         age = reference.age_s if reference is not None and reference.kind != "none" else math.inf
         rejected = False
         if st.mode == HALT:
-            if fresh and goal is not None:
+            if st.fault_braking:  # after a fault the brake to rest completes before any resume
+                st.fault_braking = bool(np.any(st.v))
+            if st.fault_braking:
+                pass
+            elif fresh and goal is not None:
                 dp, dr = _distance(T_ee, goal)
                 if reference.mode == "relative" or (dp <= p.resume_distance_m and dr <= p.resume_angle_rad):
                     st.mode = TRACK
@@ -185,29 +200,41 @@ class Controller:
             st.err_pos_m, st.err_rot_rad = _distance(T_ee, st.goal)
         st.err[:] = 0.0  # filled below when an IK step runs
         if st.mode != HALT and st.goal is not None:
-            q_ik = q
-            for k in range(p.steps_per_tick):
-                if k:
-                    T_ee_k, J_local = robot.fk_jacobian(q_ik)
-                else:
-                    T_ee_k = T_ee
-                e, J = self.task.evaluate(T_ee_k, J_local, st.goal)
-                if k == 0:
-                    st.err[:] = e
-                st.iterations = k + 1
-                n = math.sqrt(float(e[:3] @ e[:3]))
-                if n > p.max_error_m:
-                    e = e * (p.max_error_m / n)
-                if k == 0:
-                    cond = _cond(J)
-                d_post = robot.difference(q_ik, self.q_rest) if p.posture_weight > 0 else None
-                dq = self.method.step(J, e, st.step, d_post)
-                q_next = robot.integrate(q_ik, self.alpha * dq)
-                st.step.took_step(robot.difference(q_ik, q_next))
-                q_ik = q_next
-            v_des = robot.difference(q, q_ik) / p.dt
-            if st.mode == HOLD:
-                status = max(status, Status.STALE_HOLD)
+            try:
+                q_ik = q
+                for k in range(p.steps_per_tick):
+                    if k:
+                        T_ee_k, J_local = robot.fk_jacobian(q_ik)
+                    else:
+                        T_ee_k = T_ee
+                    e, J = self.task.evaluate(T_ee_k, J_local, st.goal)
+                    if k == 0:
+                        st.err[:] = e
+                    st.iterations = k + 1
+                    n = math.sqrt(float(e[:3] @ e[:3]))
+                    if n > p.max_error_m:
+                        e = e * (p.max_error_m / n)
+                    if k == 0:
+                        cond = _cond(J)
+                    d_post = robot.difference(q_ik, self.q_rest) if p.posture_weight > 0 else None
+                    dq = self.method.step(J, e, st.step, d_post)
+                    q_next = robot.integrate(q_ik, self.alpha * dq)
+                    st.step.took_step(robot.difference(q_ik, q_next))
+                    q_ik = q_next
+                v_des = robot.difference(q, q_ik) / p.dt
+                if st.mode == HOLD:
+                    status = max(status, Status.STALE_HOLD)
+            except Exception:  # a bug or a numerical failure in the IK part: halt, never swallow it
+                st.faults += 1
+                if st.fault is None:
+                    st.fault = traceback.format_exc()
+                st.mode = HALT
+                st.fault_braking = True
+                st.step.reset()
+                st.iterations = 0
+                v_des = np.zeros(robot.nv)
+                cond = st.cond_prev
+                status = max(status, Status.HALTED)
         else:
             status = max(status, Status.HALTED)
 
