@@ -6,7 +6,11 @@
   placo's per-tick QP step, on the same moving target with the same limits, interleaved tick by tick in
   one run, with the tracking error beside the time (speed is not bought with accuracy).
 - ``bench_loop``: the real live loop (``teleop.runner.run``, scripted figure-8) and the loop alone (an
-  empty tick), as FixedRateLoop measured them: missed deadlines, wake lateness, compute time.
+  empty tick), as FixedRateLoop measured them: missed deadlines, wake lateness, compute time; with
+  ``record=True`` the live loop records (both sinks, a temporary run folder) and the result adds the
+  records written, dropped and lost.
+- ``bench_record``: the recording path: ``Recorder.put`` per call (time, net allocation) with the writer
+  running both sinks, and the sinks' offline throughput (ticks/s, bytes per tick) on smooth rows.
 
 Progress goes to stderr; stdout is left to the caller (the CLI prints the table or the JSON).
 """
@@ -14,12 +18,16 @@ Progress goes to stderr; stdout is left to the caller (the CLI prints the table 
 from __future__ import annotations
 
 import gc
+import importlib
 import importlib.metadata
 import math
 import os
 import platform
+import resource
 import sys
+import tempfile
 import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +43,7 @@ from teleop.ik.tasks import make_task
 from teleop.linalg import shape_kind
 from teleop.pose import pose_errors
 from teleop.robot import Robot
-from teleop.runner import controller_params, run as run_live, scripted_trajectory
+from teleop.runner import Run, controller_params, make_recorder, run as run_live, scripted_trajectory
 from teleop.sim import SimulatedArm
 from teleop.sources.scripted import ScriptedSource
 
@@ -50,6 +58,16 @@ TICK_RADIUS_M, TICK_PERIOD_S = 0.1, 8.0   # bench_tick's target: a circle from t
 TICK_SETTLE_S = 1.0            # tracking errors count from this time on (the arm first reaches the stream)
 LOOP_GOAL_MISSED = 0           # bench_loop's goal: no missed deadline ...
 LOOP_GOAL_P999_US = 100.0      # ... and wake lateness p99.9 <= 100 us (1 kHz, 60 s, idle machine)
+LOOP_GOAL_DROPS = 0            # ... and, recording, no dropped (or lost) record
+RECORD_PUTS = 100_000          # bench_record: Recorder.put calls timed (and as many again under tracemalloc)
+RECORD_PACED_PUTS = 10_000     # bench_record: puts timed at the loop's rate (10 s at 1 kHz)
+RECORD_ROWS = 60_000           # bench_record: rows written through the sinks offline (60 s at 1 kHz)
+RECORD_BATCHES = ((5, 250), (250, 250), (4096, 4096))  # (rows per write, rows per flush): the live writer
+#   at 1 kHz (a pass every 5 ms, a flush every 250 ms); a 250 ms batch flushed at once; bulk 4096-row chunks
+ALLOC_WARMUP = 1000               # traced puts before the counted ones (see _bench_put)
+RECORD_GOAL_PUT_MEDIAN_US = 2.0    # Recorder.put median <= 2 us ...
+RECORD_GOAL_NET_BYTES = 0          # ... and no net allocation over the puts
+RECORD_GOAL_TICKS_PER_S = 50_000.0  # offline writer throughput (both sinks, bulk chunks)
 
 
 # ---------------------------------------------------------------------------- machine
@@ -481,30 +499,53 @@ def _loop_goal(missed: int, p999_us) -> bool:
     return missed <= LOOP_GOAL_MISSED and p999_us is not None and p999_us <= LOOP_GOAL_P999_US
 
 
+def _record_goal(rec: dict) -> bool:
+    """Every row put was written by every sink: no drop, nothing lost, no sink error."""
+    return (rec.get("drops") == LOOP_GOAL_DROPS and not rec.get("lost") and not rec.get("sink_errors")
+            and rec.get("written") == rec.get("rows"))
+
+
 def _nan_none(x):
     return None if x is None or (isinstance(x, float) and math.isnan(x)) else x
 
 
-def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = "dls", *,
+def _children_cpu_s() -> float:
+    """CPU time (user + system, s) of this process's children that have ended and been waited for."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def _file_sizes(folder: Path, names=("run.mcap", "run.rrd")) -> dict:
+    return {n: (folder / n).stat().st_size for n in names if (folder / n).is_file()}
+
+
+def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = "dls", *, record: bool = False,
                realtime: bool = False, cpu: int | None = None, urdf: str | None = None, ee: str | None = None,
                progress: bool = True) -> dict:
     """The real live loop, then the loop alone, each for duration_s at rate_hz, as FixedRateLoop measured them.
 
     1. "controller": ``teleop.runner.run`` with the `teleop run` defaults, a scripted figure-8 source, the
        IK `method`, no run folder: source poll, shaping, Controller.tick and the simulated arm every tick.
+       With `record`, "recorded" instead: the same with a run folder in a temporary directory and both sinks
+       on (record.mcap, record.rerun; the other record.* defaults), so every tick also fills a row and puts
+       it into the Recorder's ring, and the writer process encodes MCAP and Rerun meanwhile.
     2. "empty": ``FixedRateLoop.run`` with a no-op tick and the same loop settings (spin margin, realtime,
        cpu): the loop's own floor (sleep, spin, wake-up on this machine).
     Per variant: executed ticks, deadlines, missed deadlines (executed + missed == deadlines), wake
     lateness p50/p99/p99.9/max (us), compute p50/p99/p99.9/max (us), the scheduler and CPU affinity
     obtained, the 1-minute load average before it ran, and whether the goal (0 missed deadlines and
-    lateness p99.9 <= 100 us) was met. `realtime` asks for SCHED_FIFO, `cpu` pins to a CPU (both fall back
-    quietly; the result says what was obtained).
+    lateness p99.9 <= 100 us; recording, also 0 dropped records and every row written by every sink) was
+    met. "recorded" adds ``record``: rows put, rows written, drops, lost, sink errors, per sink rows, the
+    files' sizes and bytes per tick, and the writer process's CPU time. `realtime` asks for SCHED_FIFO,
+    `cpu` pins to a CPU (both fall back quietly; the result says what was obtained).
     """
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise InputError(f"duration_s must be a positive number of seconds, got {duration_s!r}")
     sets = {"source.kind": "scripted", "source.trajectory": "figure8", "run.duration_s": float(duration_s),
             "loop.rate_hz": float(rate_hz), "ik.method": method, "loop.realtime": bool(realtime),
             "loop.cpu": -1 if cpu is None else int(cpu)}
+    if record:
+        sets |= {"record.mcap": True, "record.rerun": True}
     if urdf:
         sets["robot.urdf"] = str(urdf)
     if ee:
@@ -516,19 +557,37 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
             print(f"bench loop: {msg}", file=sys.stderr, flush=True)
 
     variants = {}
+    name = "recorded" if record else "controller"
     load1 = os.getloadavg()[0]
-    say(f"controller loop ({method}, scripted figure8) at {rate_hz:g} Hz for {duration_s:g} s "
-        f"(load {load1:.2f}) ...")
-    s = run_live(cfg, out_dir=None)
-    variants["controller"] = {
+    say(f"{name} loop ({method}, scripted figure8{', MCAP + Rerun recording' if record else ''}) at "
+        f"{rate_hz:g} Hz for {duration_s:g} s (load {load1:.2f}) ...")
+    if record:
+        with tempfile.TemporaryDirectory(prefix="teleop-bench-loop-") as tmp:
+            out = Path(tmp) / "run"
+            cpu0 = _children_cpu_s()
+            s = run_live(cfg, out_dir=out)
+            writer_cpu_s = _children_cpu_s() - cpu0  # the writer is joined by Recorder.stop()
+            sizes = _file_sizes(out)
+    else:
+        s = run_live(cfg, out_dir=None)
+    v = variants[name] = {
         "ticks": s["ticks"], "deadlines": s["deadlines"], "missed_deadlines": s["missed_deadlines"],
         "lateness_us": {k: _nan_none(x) for k, x in s["lateness_us"].items()},
         "compute_us": {k: _nan_none(x) for k, x in s["compute_us"].items()},
         "scheduler": s["scheduler"], "affinity": s["affinity"], "stopped_by": s["stopped_by"],
         "load1_before": load1, "tracking_error_m": s["tracking_error_m"], "status_counts": s["status_counts"],
         "source": s["source"]}
-    say(f"controller loop: {s['ticks']} ticks of {s['deadlines']} deadlines, {s['missed_deadlines']} missed, "
+    say(f"{name} loop: {s['ticks']} ticks of {s['deadlines']} deadlines, {s['missed_deadlines']} missed, "
         f"lateness p99.9 {s['lateness_us']['p99.9']:.1f} us")
+    if record:
+        rec = s.get("record") or {}
+        rows = int(rec.get("rows") or 0)
+        v["record"] = {"rows": rec.get("rows"), "written": rec.get("written"), "drops": rec.get("drops"),
+                       "lost": rec.get("lost"), "sink_errors": rec.get("sink_errors"), "sinks": rec.get("sinks"),
+                       "bytes": sizes, "bytes_per_tick": {f: b / rows for f, b in sizes.items()} if rows else {},
+                       "writer_cpu_s": writer_cpu_s, "errors": s.get("errors", [])}
+        say(f"recorded: {rec.get('rows')} rows put, {rec.get('written')} written, {rec.get('drops')} dropped, "
+            f"{rec.get('lost')} lost")
 
     load1 = os.getloadavg()[0]
     say(f"empty loop (no-op tick) at {rate_hz:g} Hz for {duration_s:g} s (load {load1:.2f}) ...")
@@ -547,29 +606,43 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
         f"missed, lateness p99.9 {st.lateness_p999_us:.1f} us")
     for v in variants.values():
         v["goal_met"] = _loop_goal(v["missed_deadlines"], v["lateness_us"]["p99.9"])
+        if "record" in v:
+            v["goal_met"] = v["goal_met"] and _record_goal(v["record"])
 
+    goal = {"missed_deadlines": LOOP_GOAL_MISSED, "lateness_p999_us_max": LOOP_GOAL_P999_US}
+    if record:
+        goal["dropped_records"] = LOOP_GOAL_DROPS
     return {"benchmark": "loop", "rate_hz": float(rate_hz), "duration_s": float(duration_s), "method": method,
-            "robot": str(cfg.robot.urdf), "ee": cfg.robot.ee, "source": "scripted figure8",
+            "robot": str(cfg.robot.urdf), "ee": cfg.robot.ee, "source": "scripted figure8", "record": bool(record),
+            "record_settings": {k: getattr(cfg.record, k) for k in ("mcap", "rerun", "tf_every", "ring_rows",
+                                                                    "flush_s")} if record else None,
             "spin_margin_s": cfg.loop.spin_margin_s, "realtime_requested": bool(realtime),
-            "cpu_requested": cpu,
-            "goal": {"missed_deadlines": LOOP_GOAL_MISSED, "lateness_p999_us_max": LOOP_GOAL_P999_US},
-            "machine": machine_info(), "variants": variants}
+            "cpu_requested": cpu, "goal": goal, "machine": machine_info(), "variants": variants}
+
+
+def _mb(b) -> str:
+    return f"{b / 1e6:.1f} MB"
 
 
 def format_loop_table(d: dict) -> str:
-    """A text table of a bench_loop result: one row per variant, times in us."""
+    """A text table of a bench_loop result: one row per variant, times in us (and, recording, the records)."""
     m, v = d["machine"], d["machine"]["versions"]
 
     def f(x, fmt="{:.1f}"):
         return "-" if x is None else fmt.format(x)
 
     g = d["goal"]
+    rs = d.get("record_settings")
     lines = [
         f"Loop benchmark: {d['rate_hz']:g} Hz for {d['duration_s']:g} s per variant, method {d['method']}, "
         f"source {d['source']}, spin margin {1e6 * d['spin_margin_s']:g} us, realtime "
         f"{'requested' if d['realtime_requested'] else 'not requested'}, cpu "
-        f"{'-' if d['cpu_requested'] is None else d['cpu_requested']}; goal: {g['missed_deadlines']} "
-        f"missed deadlines and wake lateness p99.9 <= {g['lateness_p999_us_max']:g} us",
+        f"{'-' if d['cpu_requested'] is None else d['cpu_requested']}"
+        + (f", recording MCAP + Rerun (tf_every {rs['tf_every']}, ring {rs['ring_rows']} rows, flush "
+           f"{rs['flush_s']:g} s)" if rs else "")
+        + f"; goal: {g['missed_deadlines']} missed deadlines and wake lateness p99.9 <= "
+          f"{g['lateness_p999_us_max']:g} us"
+        + (f" and {g['dropped_records']} dropped records" if "dropped_records" in g else ""),
         f"machine: {m['cpu']} x{m['cpu_count']}, {m['platform']}; python {m['python']}, numpy {v['numpy']}, "
         f"pin {v['pin']}",
         "",
@@ -584,4 +657,423 @@ def format_loop_table(d: dict) -> str:
                      f"{'met' if r['goal_met'] else 'MISSED':<6} {r['scheduler']}, {r['affinity']}")
     lines.append("late: wake time - deadline, us; compute: wake to end of tick, us; load1: 1-min load average "
                  "before the variant")
+    for name, r in d["variants"].items():
+        rec = r.get("record")
+        if rec is None:
+            continue
+        files = "; ".join(f"{fn} {_mb(b)} ({rec['bytes_per_tick'].get(fn, float('nan')):.0f} B/tick)"
+                          for fn, b in rec["bytes"].items())
+        sinks = ", ".join(f"{x['sink']} {x['rows']} rows, {x['lost']} lost" + (f", FAILED {x['error']}"
+                                                                              if x.get("error") else "")
+                          for x in rec.get("sinks") or [])
+        cpu = rec.get("writer_cpu_s")
+        share = f" ({100 * cpu / d['duration_s']:.0f} % of a core)" if cpu is not None else ""
+        lines.append(f"{name}: {rec['rows']} rows put, {rec['written']} written by the writer, {rec['drops']} "
+                     f"dropped, {rec['lost']} lost, {rec['sink_errors']} sink errors ({sinks}); {files}; writer "
+                     f"process CPU {f(cpu)} s{share}")
+        for err in rec.get("errors") or []:
+            lines.append(f"{name}: error: {err}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- bench_record
+def _sink_class(spec: str):
+    """The class named by a Recorder sink spec "module:Class" (imported as the writer does)."""
+    module, _, cls = spec.partition(":")
+    obj = importlib.import_module(module)
+    for part in cls.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def record_rows(robot: Robot, n: int, rate_hz: float = 1000.0, method: str = "dls", t0_unix_ns: int = 0,
+                seed: int = 0, target_hz: float = 60.0) -> np.ndarray:
+    """n realistic, smoothly varying record rows (teleop.record.schema.row_dtype) of a run at rate_hz.
+
+    q(t): each tangent coordinate a sinusoid about robot.middle() (a quarter of the joint's half range,
+    0.5 rad for unbounded or multi-coordinate joints; frequencies 0.1 + 0.037 j Hz, seeded phases),
+    integrated and clamped into the limits; q_cmd = q of the next tick, v_cmd = dq/dt; ee pose = fk(q);
+    the reference and the goal = the ee pose of the next tick; err = (R_ee^T dp, log3(R_ee^T R_ref)) and its
+    norms. A target (session "bench", seq counting up, the reference pose) every 1/target_hz s; status
+    interpolated, mode track, one IK iteration. Lateness and compute time are what they are in a run, small
+    noise (seeded: exponential, 5 us and 200 + 30 us). Stamps: t0_unix_ns + k / rate_hz, deadline_s 100 + k /
+    rate_hz. Not random poses: random noise does not compress, a run's signals do.
+    """
+    import pinocchio as pin
+
+    from teleop.ik.methods import METHODS
+    from teleop.record.schema import empty_row, row_dtype
+
+    if n < 1:
+        raise InputError(f"n must be at least 1 row, got {n}")
+    rng = np.random.default_rng(seed)
+    nq, nv = robot.nq, robot.nv
+    dt = 1.0 / rate_hz
+    mid = robot.middle()
+    if nq == nv:
+        half = 0.5 * (robot.upper - robot.lower)
+        amp = np.where(robot.bounded & np.isfinite(half), 0.25 * np.where(np.isfinite(half), half, 0.0), 0.5)
+    else:
+        amp = np.full(nv, 0.5)
+    w = 2 * np.pi * (0.1 + 0.037 * np.arange(nv))
+    phase = rng.uniform(0, 2 * np.pi, nv)
+    t = np.arange(n + 1) * dt
+    dq = amp * np.sin(np.outer(t, w) + phase)
+    vel = amp * w * np.cos(np.outer(t, w) + phase)
+    q = np.empty((n + 1, nq))
+    p = np.empty((n + 1, 3))
+    quat = np.empty((n + 1, 4))
+    R = np.empty((n + 1, 3, 3))
+    for k in range(n + 1):
+        q[k] = robot.clamp(robot.integrate(mid, dq[k]))
+        T = robot.fk(q[k])
+        p[k], R[k] = T.translation, T.rotation
+        quat[k] = pin.Quaternion(T.rotation).coeffs()
+    rot_err = np.array([pin.log3(R[k].T @ R[k + 1]) for k in range(n)]).reshape(n, 3)
+    pos_err = np.einsum("nji,nj->ni", R[:n], p[1:] - p[:n])
+
+    rows = np.zeros(n, row_dtype(nq, nv))
+    rows[:] = empty_row(nq, nv)
+    k = np.arange(n)
+    rows["tick"] = k
+    rows["deadline_index"] = k
+    rows["deadline_s"] = 100.0 + k * dt
+    rows["stamp_ns"] = t0_unix_ns + np.round(k * dt * 1e9).astype(np.int64)
+    rows["lateness_s"] = rng.exponential(5e-6, n)
+    rows["compute_s"] = 200e-6 + rng.exponential(30e-6, n)
+    slot = np.floor(k * dt * target_hz + 1e-9).astype(np.int64)
+    has = np.ones(n, bool)
+    has[1:] = slot[1:] != slot[:-1]
+    rows["has_target"] = has
+    rows["session"] = np.where(has, b"bench", b"")
+    rows["seq"] = np.where(has, np.cumsum(has) - 1, -1)
+    rows["recv_s"] = np.where(has, rows["deadline_s"] - 3e-4, np.nan)
+    rows["engaged"] = has
+    rows["target_p"][has] = p[1:][has]
+    rows["target_quat"][has] = quat[1:][has]
+    rows["ref_kind"] = 1
+    rows["ref_p"], rows["ref_quat"] = p[1:], quat[1:]
+    rows["goal_p"], rows["goal_quat"] = p[1:], quat[1:]
+    rows["q"], rows["q_cmd"], rows["v_cmd"] = q[:n], q[1:], vel[:n]
+    rows["ee_p"], rows["ee_quat"] = p[:n], quat[:n]
+    rows["err"][:, :3], rows["err"][:, 3:] = pos_err, rot_err
+    rows["err_pos_m"] = np.linalg.norm(pos_err, axis=1)
+    rows["err_rot_rad"] = np.linalg.norm(rot_err, axis=1)
+    rows["iterations"] = 1
+    rows["method"] = list(METHODS).index(method)
+    rows["status"] = int(Status.INTERPOLATED)
+    rows["ctl_mode"] = 0
+    return rows
+
+
+def _put_stats(ns: np.ndarray) -> dict:
+    us = ns * 1e-3
+    p50, p99, p999 = (float(x) for x in np.percentile(us, (50, 99, 99.9)))
+    return {"median": p50, "p99": p99, "p99.9": p999, "mean": float(us.mean()), "max": float(us.max())}
+
+
+def _bench_put(dtype, run_dir: Path, sinks, meta: dict, data: np.ndarray, puts: int, paced_puts: int,
+               flush_s: float, rate_hz: float, spin_s: float, say) -> dict:
+    """Recorder.put timed per call, back to back then paced, then puts under tracemalloc (see bench_record)."""
+    import ctypes
+
+    from teleop.record.recorder import Recorder
+
+    cap = max(puts, paced_puts) + ALLOC_WARMUP + 1024
+    rec = Recorder(dtype, run_dir, sinks, capacity=cap, flush_s=flush_s, meta=meta)
+    row = np.zeros((), dtype)                      # the loop's row: one 0-d array, refilled every tick
+    src = np.ascontiguousarray(data)
+    f_tick, f_dl, f_dls, f_stamp = (row[k] for k in ("tick", "deadline_index", "deadline_s", "stamp_ns"))
+    n_src, period_ns, t0_ns = len(data), int(round(1e9 / rate_hz)), int(data["stamp_ns"][0])
+    dst_addr, src_addr, size, memmove = row.ctypes.data, src.ctypes.data, dtype.itemsize, ctypes.memmove
+
+    def fill(i: int) -> None:  # untimed: the next row of the smooth data (a raw copy: no numpy view, so
+        memmove(dst_addr, src_addr + (i % n_src) * size, size)  # nothing of the harness's own stays allocated)
+        f_tick[...] = f_dl[...] = i
+        f_dls[...] = 100.0 + i / rate_hz
+        f_stamp[...] = t0_ns + i * period_ns
+
+    def wait_drained(n: int, timeout: float = 600.0) -> None:  # the writer has taken n rows from the ring
+        t_end = time.monotonic() + timeout
+        while rec.written < n and rec.alive and time.monotonic() < t_end:
+            time.sleep(0.005)
+
+    clock = time.perf_counter_ns
+    times = np.empty(puts, np.int64)
+    paced = np.empty(paced_puts, np.int64)
+    noop_ns = np.empty(paced_puts, np.int64)
+
+    def noop(r) -> bool:  # the reference for the paced puts: a Python call that does nothing
+        return True
+
+    floor = np.empty(10_000, np.int64)
+    say(f"starting the writer (both sinks); {puts} timed puts back to back ...")
+    rec.start()
+    gc_was = gc.isenabled()
+    try:
+        gc.collect()
+        gc.disable()
+        for i in range(len(floor)):
+            t0 = clock()
+            t1 = clock()
+            floor[i] = t1 - t0
+        put = rec.put
+        w0 = time.perf_counter()
+        for i in range(puts):
+            fill(i)
+            t0 = clock()
+            put(row)
+            t1 = clock()
+            times[i] = t1 - t0
+        w1 = time.perf_counter()
+        n_put = puts
+        wait_drained(n_put)
+        if paced_puts:
+            say(f"{puts} puts in {w1 - w0:.2f} s; {paced_puts} timed puts at {rate_hz:g} Hz ...")
+            now, period = time.perf_counter, 1.0 / rate_hz
+            next_t = now()
+            for j in range(paced_puts):
+                next_t += period  # wait as FixedRateLoop does: sleep to spin_s before the deadline, then spin
+                pause = next_t - spin_s - now()
+                if pause > 0:
+                    time.sleep(pause)
+                while now() < next_t:
+                    pass
+                t0 = clock()
+                noop(row)
+                t1 = clock()
+                noop_ns[j] = t1 - t0
+                fill(n_put + j)
+                t0 = clock()
+                put(row)
+                t1 = clock()
+                paced[j] = t1 - t0
+            n_put += paced_puts
+            wait_drained(n_put)
+        say(f"{ALLOC_WARMUP} + {puts} puts under tracemalloc ...")
+        tracemalloc.start()
+        i0 = n_put + ALLOC_WARMUP
+        for i in range(n_put, i0):  # traced, not counted: objects that each put replaces (the head counter
+            fill(i)                 # int) were allocated untraced before; from here on they are traced
+            put(row)
+        span, marks = range(i0, i0 + puts), np.zeros(3, np.int64)  # made before the first mark: the
+        snap0 = tracemalloc.take_snapshot()                          # harness adds no object of its own
+        tracemalloc.reset_peak()
+        marks[0] = tracemalloc.get_traced_memory()[0]
+        for i in span:
+            fill(i)
+            put(row)
+        marks[1:] = tracemalloc.get_traced_memory()
+        snap1 = tracemalloc.take_snapshot()
+        tracemalloc.stop()
+        rec_file = sys.modules[Recorder.__module__].__file__
+        diff = [st for st in snap1.compare_to(snap0, "filename") if st.traceback[0].filename == rec_file]
+        wait_drained(i0 + puts)
+        drops_before_stop = rec.drops
+    finally:
+        if gc_was:
+            gc.enable()
+        s0 = time.perf_counter()
+        report = rec.stop()
+        stop_s = time.perf_counter() - s0
+    net, peak = int(marks[1] - marks[0]), int(marks[2] - marks[0])
+    stats = _put_stats(times)
+    res = {"puts": puts, "capacity": cap, "row_bytes": dtype.itemsize, "put_us": stats,
+           "timer_floor_us": float(np.median(floor)) * 1e-3, "put_loop_s": w1 - w0,
+           "paced": {"puts": paced_puts, "rate_hz": float(rate_hz), "spin_s": spin_s,
+                     "put_us": _put_stats(paced) if paced_puts else None,
+                     "noop_call_us": _put_stats(noop_ns) if paced_puts else None},
+           "alloc": {"puts": puts, "warmup": ALLOC_WARMUP, "net_bytes": net, "peak_bytes": peak,
+                     "net_bytes_recorder_py": int(sum(st.size_diff for st in diff)),
+                     "net_blocks_recorder_py": int(sum(st.count_diff for st in diff))},
+           "accepted": report.get("accepted"), "written": report.get("written"), "drops": drops_before_stop,
+           "sink_errors": report.get("sink_errors"),
+           "sinks": [{"sink": x["sink"].rsplit(":", 1)[-1], "rows": x.get("rows"), "lost": x.get("lost"),
+                      "error": x.get("error")} for x in report.get("sinks", [])],
+           "stop_s": stop_s, "files": _file_sizes(run_dir)}
+    res["goal_met"] = (stats["median"] <= RECORD_GOAL_PUT_MEDIAN_US and net <= RECORD_GOAL_NET_BYTES
+                       and res["drops"] == 0)
+    return res
+
+
+def _bench_writers(data: np.ndarray, sinks, meta: dict, batches, tmp: Path, say) -> list:
+    """Each sink alone and both, in each (rows per write, rows per flush) pattern: wall and CPU time, sizes."""
+    by_class = {spec.rsplit(":", 1)[-1]: (spec, kw) for spec, kw in sinks}
+    mcap, rerun = by_class["McapSink"], by_class["RerunSink"]
+    n = len(data)
+    out = []
+    for write_rows, flush_rows in batches:
+        for label, chosen in (("mcap", [mcap]), ("rerun", [rerun]), ("both", [mcap, rerun])):
+            folder = tmp / f"writer-{label}-{write_rows}-{flush_rows}"
+            objs = [_sink_class(spec)(run_dir=folder, meta=meta, **kw) for spec, kw in chosen]
+            gc.collect()
+            w0, c0 = time.perf_counter(), time.process_time()
+            since = 0
+            for i in range(0, n, write_rows):
+                batch = data[i:i + write_rows]
+                for o in objs:
+                    o.write(batch)
+                since += len(batch)
+                if since >= flush_rows:
+                    for o in objs:
+                        o.flush()
+                    since = 0
+            for o in objs:  # as the writer finalizes: flush, then close
+                o.flush()
+                if getattr(o, "accepts_stats", False):
+                    o.close({"drops": 0, "accepted": n})
+                else:
+                    o.close()
+            wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+            sizes = {o.path.name: o.path.stat().st_size for o in objs}
+            r = {"sinks": label, "write_rows": write_rows, "flush_rows": flush_rows, "rows": n, "wall_s": wall,
+                 "cpu_s": cpu, "ticks_per_s": n / wall, "cpu_us_per_tick": 1e6 * cpu / n, "bytes": sizes,
+                 "bytes_per_tick": {f: b / n for f, b in sizes.items()},
+                 "rows_written": {type(o).__name__: int(o.rows_written) for o in objs}}
+            mc = next((o for o in objs if hasattr(o, "messages_written")), None)
+            if mc is not None:
+                r["mcap_messages"], r["mcap_chunks"] = int(mc.messages_written), int(mc.chunks_written)
+            r["goal_met"] = r["ticks_per_s"] >= RECORD_GOAL_TICKS_PER_S
+            out.append(r)
+            say(f"writer {label:<5} {write_rows}-row writes, flush every {flush_rows}: {r['ticks_per_s']:.0f} "
+                f"ticks/s, " + ", ".join(f"{f} {b / n:.0f} B/tick" for f, b in sizes.items()))
+    return out
+
+
+def bench_record(puts: int = RECORD_PUTS, rows: int = RECORD_ROWS, batches=RECORD_BATCHES, *,
+                 paced_puts: int = RECORD_PACED_PUTS,
+                 rate_hz: float = 1000.0, method: str = "dls", urdf: str | None = None, ee: str | None = None,
+                 seed: int = 0, progress: bool = True) -> dict:
+    """The recording path, as `teleop run` records (teleop.runner.make_recorder: both sinks, the record.*
+    defaults, the run's meta), in a temporary directory.
+
+    1. ``Recorder.put``: a Recorder with both sinks and a ring of max(puts, paced_puts) + 2024 rows (nothing
+       can drop), its writer process running; `puts` puts of the loop's one 0-d row (row_dtype for the
+       robot), refilled before each put (untimed) from ``record_rows`` with tick index i, back to back
+       (faster than 1 kHz: the writer is busy the whole time on the other core); time.perf_counter_ns
+       around each put (the timer's own floor, reported, is included); gc disabled. Then `paced_puts` puts
+       at rate_hz, one per period after waiting as FixedRateLoop waits (sleep to the spin margin, then spin
+       to the deadline), each after a timed no-op Python call (``noop_call_us``, the reference: what any
+       call costs right after the wait); reported beside, the goal is judged on the back-to-back puts.
+       Then, once the writer has drained the ring, 1000 traced puts (not counted: what a put replaces, e.g.
+       the head counter's int, was allocated before tracing began and would show as a constant +32 B per
+       such object) and `puts` more, counted: net traced memory after - before (``net_bytes``), the peak
+       meanwhile, and the net of what was allocated from recorder.py's lines. Goal: median <= 2 us, net
+       0 bytes (and no drop). ``stop_s``: how long Recorder.stop() took (drain, finalize both files, join).
+    2. Offline writer throughput: `rows` rows of ``record_rows`` (smooth, as a run's) through McapSink
+       alone, RerunSink alone and both (as the writer calls them: one after the other on each batch), for
+       each (rows per write, rows per flush) in `batches` (default RECORD_BATCHES: 5-row writes flushed
+       every 250 rows, as the live writer's passes at 1 kHz; 250-row writes flushed each, a 250 ms batch;
+       and 4096-row bulk chunks, McapSink's chunk_rows), then flush and close. Wall time from the first
+       write to the end of close (constructors excluded), ticks/s = rows / that; CPU time of the process
+       (Rerun encodes in its own threads: their CPU is included); bytes per tick = file size / rows.
+       Goal: >= 50 000 ticks/s (both sinks, bulk chunks: the largest pattern in `batches`).
+    """
+    if puts < 1:
+        raise InputError(f"puts must be at least 1, got {puts}")
+    if rows < 1:
+        raise InputError(f"rows must be at least 1, got {rows}")
+    if paced_puts < 0:
+        raise InputError(f"paced_puts must be >= 0, got {paced_puts}")
+    batches = [(int(w), int(f)) for w, f in batches]
+    if not batches or any(w < 1 or f < 1 for w, f in batches):
+        raise InputError(f"batches are (rows per write, rows per flush) pairs of positive ints, got {batches!r}")
+    sets = {"loop.rate_hz": float(rate_hz), "ik.method": method, "source.kind": "scripted",
+            "record.mcap": True, "record.rerun": True}
+    if urdf:
+        sets["robot.urdf"] = str(urdf)
+    if ee:
+        sets["robot.ee"] = ee
+    cfg = load_config(None, sets)
+
+    def say(msg: str) -> None:
+        if progress:
+            print(f"bench record: {msg}", file=sys.stderr, flush=True)
+
+    built = Run.build(cfg)
+    robot = built.robot
+    load1 = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory(prefix="teleop-bench-record-") as tmp:
+        tmp = Path(tmp)
+        proto = make_recorder(built, tmp / "put")  # not started: its sinks and meta, as `teleop run` has them
+        sinks, meta = proto.sinks, proto.meta
+        say(f"{max(rows, 1)} smooth rows for {robot.model.name} (load {load1:.2f}) ...")
+        data = record_rows(robot, rows, rate_hz, method, int(meta["t0_unix_ns"]), seed)
+        put = _bench_put(proto.dtype, tmp / "put", sinks, meta, data, puts, paced_puts, cfg.record.flush_s,
+                         rate_hz, cfg.loop.spin_margin_s, say)
+        load1_w = os.getloadavg()[0]
+        writers = _bench_writers(data, sinks, meta, batches, tmp, say)
+    bulk = max(batches)
+    goal_row = next((r for r in writers if r["sinks"] == "both" and (r["write_rows"], r["flush_rows"]) == bulk),
+                    None)
+    return {"benchmark": "record", "robot": robot.model.name, "urdf": str(cfg.robot.urdf), "ee": robot.ee_frame,
+            "nq": robot.nq, "nv": robot.nv, "rate_hz": float(rate_hz), "method": method, "seed": seed,
+            "row_bytes": proto.dtype.itemsize,
+            "sinks": [[spec, kw] for spec, kw in sinks],
+            "record_settings": {k: getattr(cfg.record, k) for k in ("tf_every", "ring_rows", "flush_s")},
+            "data": "record_rows: sinusoidal q about mid-range within limits, fk ee pose, reference = next "
+                    "tick's pose, 60 Hz targets",
+            "goal": {"put_median_us_max": RECORD_GOAL_PUT_MEDIAN_US, "put_net_bytes_max": RECORD_GOAL_NET_BYTES,
+                     "writer_ticks_per_s_min": RECORD_GOAL_TICKS_PER_S,
+                     "writer_goal_on": {"sinks": "both", "write_rows": bulk[0], "flush_rows": bulk[1]}},
+            "load1_before": load1, "load1_before_writers": load1_w, "machine": machine_info(), "put": put,
+            "writers": writers, "writer_goal_met": None if goal_row is None else goal_row["goal_met"]}
+
+
+def format_record_table(d: dict) -> str:
+    """Text tables of a bench_record result: Recorder.put, then the offline writer throughput."""
+    m, v = d["machine"], d["machine"]["versions"]
+    g, p, a = d["goal"], d["put"], d["put"]["alloc"]
+    gw = g["writer_goal_on"]
+    rs = d["record_settings"]
+    t = p["put_us"]
+    lines = [
+        f"Record benchmark: {d['robot']} ({d['ee']}), rows of {d['row_bytes']} B at {d['rate_hz']:g} Hz, method "
+        f"{d['method']}; sinks as `teleop run` records (MCAP + Rerun, tf_every {rs['tf_every']}); goals: "
+        f"Recorder.put median <= {g['put_median_us_max']:g} us and {g['put_net_bytes_max']} B net allocation; "
+        f"offline writer >= {g['writer_ticks_per_s_min']:g} ticks/s ({gw['sinks']} sinks, {gw['write_rows']}-row "
+        f"chunks)",
+        f"machine: {m['cpu']} x{m['cpu_count']}, {m['platform']}; python {m['python']}, numpy {v['numpy']}, "
+        f"pin {v['pin']}; load1 {d['load1_before']:.2f} before, {d['load1_before_writers']:.2f} before the "
+        f"offline writers",
+        "",
+        f"Recorder.put: writer process running both sinks, ring {p['capacity']} rows; perf_counter_ns per put "
+        f"(timer floor {1e3 * p['timer_floor_us']:.0f} ns included), gc off; net allocation over "
+        f"{a['puts']} more puts under tracemalloc (after {a['warmup']} traced, uncounted)",
+        f"{'puts':<22} {'median us':>10} {'p99 us':>7} {'p99.9 us':>9} {'max us':>8} {'net alloc B':>12} "
+        f"{'recorder.py B':>14} {'peak B':>7} {'dropped':>8} {'written':>8}  goal",
+        f"{str(p['puts']) + ' back to back':<22} {t['median']:>10.2f} {t['p99']:>7.2f} {t['p99.9']:>9.2f} "
+        f"{t['max']:>8.1f} {a['net_bytes']:>12} {a['net_bytes_recorder_py']:>14} {a['peak_bytes']:>7} "
+        f"{p['drops']:>8} {p['written']:>8}  {'met' if p['goal_met'] else 'MISSED'}",
+        *([f"{str(pc['puts']) + ' at ' + format(pc['rate_hz'], 'g') + ' Hz':<22} {pt['median']:>10.2f} "
+             f"{pt['p99']:>7.2f} {pt['p99.9']:>9.2f} {pt['max']:>8.1f}  (paced as the loop waits; for comparison)",
+            f"{'  no-op call, paced':<22} {pn['median']:>10.2f} {pn['p99']:>7.2f} {pn['p99.9']:>9.2f} "
+            f"{pn['max']:>8.1f}  (the reference: a Python call that does nothing, just before each paced put)"]
+          if (pt := (pc := p["paced"])["put_us"]) and (pn := pc["noop_call_us"]) else []),
+        f"{p['accepted']} rows put in all, {p['written']} written; Recorder.stop() (drain, finalize) "
+        f"{p['stop_s']:.2f} s; sinks: "
+        + ", ".join(f"{x['sink']} {x['rows']} rows, {x['lost']} lost" + (f", FAILED {x['error']}" if x["error"]
+                                                                          else "") for x in p["sinks"]),
+        "",
+        f"Offline writer: {d['writers'][0]['rows'] if d['writers'] else 0} rows of smooth data (sinusoidal q "
+        f"within limits, fk ee pose), written as the writer does (each sink in turn per batch), flush + close "
+        f"included",
+        f"{'sinks':<6} {'write rows':>10} {'flush rows':>10} {'ticks/s':>9} {'cpu us/tick':>12} "
+        f"{'mcap B/tick':>12} {'rrd B/tick':>11} {'mcap MB':>8} {'rrd MB':>7}  goal",
+    ]
+    for r in d["writers"]:
+        b, bt = r["bytes"], r["bytes_per_tick"]
+
+        def col(x: dict, name: str, scale: float, fmt: str) -> str:
+            return fmt.format(x[name] * scale) if name in x else "-"
+
+        is_goal = (r["sinks"], r["write_rows"], r["flush_rows"]) == (gw["sinks"], gw["write_rows"], gw["flush_rows"])
+        verdict = ("met" if r["goal_met"] else "MISSED") if is_goal else ("(>= goal)" if r["goal_met"] else "(< goal)")
+        lines.append(f"{r['sinks']:<6} {r['write_rows']:>10} {r['flush_rows']:>10} {r['ticks_per_s']:>9.0f} "
+                     f"{r['cpu_us_per_tick']:>12.1f} {col(bt, 'run.mcap', 1, '{:.0f}'):>12} "
+                     f"{col(bt, 'run.rrd', 1, '{:.0f}'):>11} {col(b, 'run.mcap', 1e-6, '{:.2f}'):>8} "
+                     f"{col(b, 'run.rrd', 1e-6, '{:.2f}'):>7}  {verdict}")
+    lines.append("ticks/s: rows / wall time from the first write to the end of close; cpu: the process's CPU "
+                 "time (Rerun's own threads included) per tick; goal judged on the "
+                 f"{gw['sinks']} / {gw['write_rows']}-row line, the others shown against the same threshold")
     return "\n".join(lines)

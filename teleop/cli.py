@@ -89,9 +89,19 @@ def cmd_bench(args) -> int:
         if methods and len(methods) != 1:
             raise TeleopError(f"bench loop runs one method, got --methods {args.methods!r}")
         res = bench.bench_loop(duration_s=args.duration, rate_hz=args.rate,
-                               method=methods[0] if methods else "dls", realtime=args.realtime, cpu=args.cpu,
-                               urdf=args.robot, ee=args.ee)
+                               method=methods[0] if methods else "dls", record=args.record, realtime=args.realtime,
+                               cpu=args.cpu, urdf=args.robot, ee=args.ee)
         _emit(args, res, bench.format_loop_table(res))
+        return 0
+    if args.what == "record":
+        if methods and len(methods) != 1:
+            raise TeleopError(f"bench record uses one method, got --methods {args.methods!r}")
+        res = bench.bench_record(puts=bench.RECORD_PUTS if args.puts is None else args.puts,
+                                 rows=bench.RECORD_ROWS if args.rows is None else args.rows,
+                                 paced_puts=bench.RECORD_PACED_PUTS if args.paced_puts is None else args.paced_puts,
+                                 rate_hz=args.rate, method=methods[0] if methods else "dls", urdf=args.robot,
+                                 ee=args.ee, seed=args.seed)
+        _emit(args, res, bench.format_record_table(res))
         return 0
     raise TeleopError(f"unknown benchmark {args.what!r}")
 
@@ -258,8 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=cmd_ik)
 
     s = sub.add_parser("bench", help="benchmarks: ik (offline IK), tick (controller tick vs placo's), "
-                                     "loop (the live loop's timing)")
-    s.add_argument("what", choices=["ik", "tick", "loop"])
+                                     "loop (the live loop's timing), record (Recorder.put, the sinks' throughput)")
+    s.add_argument("what", choices=["ik", "tick", "loop", "record"])
     s.add_argument("--robot", help="URDF path (default configs/robots/arm7.urdf)")
     s.add_argument("--ee", help="end-effector frame (default 'ee')")
     s.add_argument("--n", type=int, help="ik: number of poses (default 1000); tick: same as --ticks")
@@ -268,13 +278,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--interleave", choices=["pairs", "all"], default="pairs",
                    help="tick: each method beside its own placo (pairs, default) or every lane in one pass (all)")
     s.add_argument("--duration", type=float, default=60.0, help="loop: seconds per variant")
-    s.add_argument("--rate", type=float, default=1000.0, help="loop: Hz")
+    s.add_argument("--rate", type=float, default=1000.0, help="loop: Hz; record: the rows' rate and the paced puts'")
+    s.add_argument("--record", action="store_true",
+                   help="loop: record the live loop (MCAP + Rerun, a temporary folder); report drops, rows written")
+    s.add_argument("--puts", type=int, help="record: Recorder.put calls timed back to back (default 100000)")
+    s.add_argument("--paced-puts", type=int, help="record: puts timed at --rate, as the loop waits (default 10000)")
+    s.add_argument("--rows", type=int, help="record: rows through the sinks offline (default 60000)")
     s.add_argument("--realtime", action="store_true", help="loop: try SCHED_FIFO (the result says what was obtained)")
     s.add_argument("--cpu", type=int, help="loop: pin the loop to this CPU")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--methods", help="comma-separated; ik: methods and/or placo (default: every method that "
                                      "fits, and placo); tick: methods (default: every method that fits), placo "
-                                     "always runs beside them; loop: one method (default dls)")
+                                     "always runs beside them; loop, record: one method (default dls)")
     s.add_argument("--task", choices=["pose", "position"], default="pose", help="ik")
     s.add_argument("--start", choices=["middle", "near"], default="middle", help="ik")
     s.add_argument("--json", action="store_true")

@@ -1,4 +1,4 @@
-"""bench_tick and bench_loop: structure and counts of the results on tiny runs (never timing)."""
+"""bench_tick, bench_loop and bench_record: structure and counts of the results on tiny runs (never timing)."""
 
 import json
 
@@ -95,3 +95,81 @@ def test_cli_bench_tick_and_loop(capsys):
     assert all(v["ticks"] + v["missed_deadlines"] == v["deadlines"] for v in d["variants"].values())
     assert main(["bench", "loop", "--duration", "0.05", "--methods", "dls,pinv"]) == 2
     assert main(["bench", "tick", "--ticks", "5", "--methods", "left-pinv"]) == 2
+
+
+RECORD_KEYS = {"benchmark", "robot", "ee", "nq", "nv", "rate_hz", "method", "row_bytes", "sinks", "record_settings",
+               "goal", "machine", "put", "writers", "writer_goal_met", "load1_before"}
+WRITER_KEYS = {"sinks", "write_rows", "flush_rows", "rows", "wall_s", "cpu_s", "ticks_per_s", "cpu_us_per_tick",
+               "bytes", "bytes_per_tick", "rows_written", "goal_met"}
+
+
+def test_record_rows_are_a_smooth_run(arm7):
+    rows = bench.record_rows(arm7, 400, rate_hz=1000.0, t0_unix_ns=10**18)
+    assert list(rows["tick"]) == list(range(400)) and list(rows["deadline_index"]) == list(range(400))
+    assert np.all(np.diff(rows["stamp_ns"]) == 1_000_000) and rows["stamp_ns"][0] == 10**18
+    assert all(arm7.within_limits(q) for q in rows["q"])
+    np.testing.assert_array_equal(rows["q_cmd"][:-1], rows["q"][1:])   # the command is the next tick's q
+    for k in (0, 199, 399):
+        np.testing.assert_allclose(rows["ee_p"][k], arm7.fk(rows["q"][k]).translation, atol=1e-12)
+    assert np.max(np.abs(np.diff(rows["q"], axis=0))) < 2e-3          # smooth: < 2 mrad per tick
+    has = rows["has_target"].astype(bool)
+    assert 24 <= int(has.sum()) <= 25 and has[0]  # 60 Hz over 0.4 s
+    assert list(rows["seq"][has]) == list(range(int(has.sum()))) and np.all(rows["seq"][~has] == -1)
+    np.testing.assert_array_equal(rows["target_p"][has], rows["ref_p"][has])
+    assert np.all(np.isfinite(rows["ref_p"])) and np.all(rows["err_pos_m"] < 1e-3)
+
+
+def test_bench_record_structure_and_counts():
+    d = bench.bench_record(puts=300, rows=300, paced_puts=20, batches=((50, 100), (300, 300)), progress=False)
+    assert RECORD_KEYS <= set(d) and d["benchmark"] == "record" and d["nq"] == 7
+    p = d["put"]
+    assert p["puts"] == 300 and p["paced"]["puts"] == 20 and p["alloc"]["puts"] == 300
+    total = 300 + 20 + p["alloc"]["warmup"] + 300
+    assert p["accepted"] == p["written"] == total and p["drops"] == 0 and p["sink_errors"] == 0
+    assert [x["sink"] for x in p["sinks"]] == ["McapSink", "RerunSink"]
+    assert all(x["rows"] == total and x["lost"] == 0 for x in p["sinks"])
+    assert set(p["put_us"]) == {"median", "p99", "p99.9", "mean", "max"} and set(p["files"]) == {"run.mcap", "run.rrd"}
+    assert isinstance(p["alloc"]["net_bytes"], int) and isinstance(p["goal_met"], bool)
+    w = d["writers"]
+    assert [(r["sinks"], r["write_rows"], r["flush_rows"]) for r in w] == [
+        (s, b, f) for b, f in ((50, 100), (300, 300)) for s in ("mcap", "rerun", "both")]
+    for r in w:
+        assert WRITER_KEYS <= set(r) and r["rows"] == 300
+        assert set(r["rows_written"].values()) == {300}
+        files = {"mcap": {"run.mcap"}, "rerun": {"run.rrd"}, "both": {"run.mcap", "run.rrd"}}[r["sinks"]]
+        assert set(r["bytes"]) == files and all(b > 0 for b in r["bytes"].values())
+        if "mcap" in (r["sinks"], "both") and r["sinks"] != "rerun":
+            assert r["mcap_messages"] >= 6 * 300  # six per-tick channels at least
+    assert d["goal"]["writer_goal_on"] == {"sinks": "both", "write_rows": 300, "flush_rows": 300}
+    assert d["writer_goal_met"] == w[-1]["goal_met"]
+    json.dumps(d, allow_nan=False)
+    table = bench.format_record_table(d)
+    assert "back to back" in table and "McapSink" in table and table.count("\nboth ") == 2
+    with pytest.raises(InputError):
+        bench.bench_record(puts=0, progress=False)
+    with pytest.raises(InputError):
+        bench.bench_record(puts=10, rows=10, batches=((0, 10),), progress=False)
+
+
+def test_bench_loop_records_every_tick():
+    d = bench.bench_loop(duration_s=0.2, record=True, progress=False)
+    assert list(d["variants"]) == ["recorded", "empty"] and d["record"] is True
+    assert d["goal"]["dropped_records"] == 0
+    v = d["variants"]["recorded"]
+    rec = v["record"]
+    assert rec["rows"] == v["ticks"] and rec["written"] == rec["rows"] and rec["drops"] == 0 and rec["lost"] == 0
+    assert set(rec["bytes"]) == {"run.mcap", "run.rrd"} and rec["writer_cpu_s"] >= 0
+    assert all(x["rows"] == rec["rows"] for x in rec["sinks"])
+    assert v["goal_met"] == (v["missed_deadlines"] == 0 and v["lateness_us"]["p99.9"] <= 100.0)
+    json.dumps(d, allow_nan=False)
+    assert "recorded:" in bench.format_loop_table(d) and "dropped records" in bench.format_loop_table(d)
+
+
+def test_cli_bench_record_and_loop_record(capsys):
+    assert main(["bench", "record", "--puts", "50", "--paced-puts", "5", "--rows", "60", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["put"]["drops"] == 0 and len(d["writers"]) == 3 * len(bench.RECORD_BATCHES)
+    assert main(["bench", "loop", "--record", "--duration", "0.05", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["variants"]["recorded"]["record"]["written"] == d["variants"]["recorded"]["ticks"]
+    assert main(["bench", "record", "--puts", "5", "--methods", "dls,pinv"]) == 2

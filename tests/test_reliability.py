@@ -11,7 +11,8 @@ the run's own summary and its recorded MCAP log (teleop.replay.load_log), never 
    task error non-increasing while an unreachable target is held.
 4. An exception inside a method's step: the arm brakes within the acceleration limit and stays halted,
    the traceback is kept (ControllerState.fault) and printed once by the runner.
-Known defects found here are pinned by strict xfail tests (see docs/RELIABILITY.md).
+Two defects these tests found in relative mode (a restart or a halt made the goal jump) are fixed; their
+tests are at the end (see docs/RELIABILITY.md).
 
 `make soak` runs the long variants: TELEOP_SOAK_S (seconds of hostile stream, default off) and
 TELEOP_SOAK_FLOOD_S (seconds of flood, default off).
@@ -810,15 +811,12 @@ def test_runner_prints_a_fault_traceback_once(raising_method, capsys):
              status_counts=summary["status_counts"])
 
 
-# ============================================================================ known defects (strict xfail)
+# ============================================================================ relative mode: restarts and halts (defects found here, fixed)
 def _rel(seq, t, p, quat=(0.0, 0.0, 0.0, 1.0), session="s", engaged=True):
     return Target(session, seq, t - 0.0004, t - 0.0004, "relative", engaged, np.asarray(p, float),
                   np.asarray(quat, float))
 
 
-@pytest.mark.xfail(strict=True, reason="defect: on a sender restart in relative mode the clutch is captured "
-                   "against the shaped reference, which is still near the OLD session's device pose and then "
-                   "slides to the new one: the goal jumps by the distance between the two devices (9.6 m here)")
 def test_relative_restart_recaptures_without_lurch(robot):
     q0 = robot.middle()
     pipe = Pipeline(Controller(robot, ControllerParams(dt=DT)), SimulatedArm(robot, q0, DT))
@@ -835,9 +833,6 @@ def test_relative_restart_recaptures_without_lurch(robot):
     assert worst <= 1e-3, f"the goal moved {worst:.3f} m from the arm after the restart"
 
 
-@pytest.mark.xfail(strict=True, reason="defect: after a halt in relative mode any fresh engaged target resumes "
-                   "with the OLD clutch, so the device's motion during the loss burst is applied at once (a "
-                   "lurch); the loop issue says it resumes only on re-engage (re-capture)")
 def test_relative_halt_resumes_only_on_re_engage(robot):
     q0 = robot.middle()
     pipe = Pipeline(Controller(robot, ControllerParams(dt=DT)), SimulatedArm(robot, q0, DT))

@@ -119,6 +119,7 @@ class ControllerState:
     err: np.ndarray = field(default_factory=lambda: np.zeros(6))  # task error e at q (v, w), ee frame; 0 when no IK step ran
     T_ee: pin.SE3 | None = None      # end-effector pose at this tick's measured q
     iterations: int = 0              # IK steps taken this tick
+    captured: bool = False           # relative mode: the clutch was (re)captured at this tick
     inhibit: bool = False            # set by the caller (e.g. the log failed): no target is fresh -> hold, halt
     fault: str | None = None         # traceback text of the first exception raised in the IK part of a tick
     faults: int = 0                  # ticks whose IK part raised (each one halted the arm)
@@ -178,7 +179,8 @@ class Controller:
                 pass
             elif fresh and goal is not None:
                 dp, dr = _distance(T_ee, goal)
-                if reference.mode == "relative" or (dp <= p.resume_distance_m and dr <= p.resume_angle_rad):
+                # relative mode: a (re-)engage re-captured the clutch at the ee this tick: goal == ee
+                if st.captured or (dp <= p.resume_distance_m and dr <= p.resume_angle_rad):
                     st.mode = TRACK
                 elif reference.new_target:
                     rejected = True  # a fresh target too far from the arm to resume on
@@ -278,6 +280,7 @@ class Controller:
     # ------------------------------------------------------------------ helpers
     def _goal(self, st: ControllerState, ref, T_ee: pin.SE3, status: Status):
         """(goal pose or None, fresh, status) from the reference, updating the clutch."""
+        st.captured = False
         if ref is None or ref.kind == "none" or ref.position_m is None:
             return None, False, status
         if ref.kind == "interpolated":
@@ -292,6 +295,7 @@ class Controller:
         # relative mode: (re)capture on engage or on a new session
         if ref.engaged and (not st.engaged or st.clutch_ee is None or ref.session != st.session):
             st.clutch_ee, st.clutch_op = T_ee, T_op
+            st.captured = True
             st.step.reset()
         st.engaged, st.session = ref.engaged, ref.session
         if not ref.engaged or st.clutch_ee is None:

@@ -196,8 +196,14 @@ class RerunSink:
 
     def __init__(self, run_dir, meta: dict, filename: str = "run.rrd", live: bool = False, *,
                  viewer_url: str | None = None, port: int = 9876, transform_every: int = 1,
-                 recording_id: str | None = None):
+                 recording_id: str | None = None, batch_rows: int = 250):
         self.run_dir = Path(run_dir)
+        # Rows are buffered and sent in batches of at least batch_rows (and at every flush): the live
+        # writer hands over ~5 rows every 5 ms, and Rerun's per-call cost then dominates (measured:
+        # ~490 us of CPU and ~3 KB per tick with 5-row batches, ~19 us and ~400 B with 250-row ones).
+        self.batch_rows = max(1, int(batch_rows))
+        self._pending: list[np.ndarray] = []
+        self._pending_n = 0
         self.path = self.run_dir / filename
         self.meta = meta
         self.transform_every = max(1, int(transform_every))
@@ -385,10 +391,33 @@ class RerunSink:
 
     # ------------------------------------------------------------------ sink interface
     def write(self, rows: np.ndarray) -> None:
-        """Send a tick-ordered batch of rows (dtype teleop.record.schema.row_dtype(nq, nv)) as columns.
-        The batch is copied first: the caller may reuse `rows` (e.g. a ring's memory) once this returns."""
+        """Queue a tick-ordered batch of rows (dtype teleop.record.schema.row_dtype(nq, nv)); they are sent
+        as columns once batch_rows have gathered, or at the next flush()/close(). The batch is copied: the
+        caller may reuse `rows` (e.g. a ring's memory) once this returns."""
         if self._closed:
             raise RuntimeError("RerunSink.write after close()")
+        rows = np.asarray(rows)
+        if rows.ndim == 0:
+            rows = rows.reshape(1)
+        if len(rows) == 0:
+            return
+        names = rows.dtype.names or ()
+        if "q" not in names or rows.dtype["q"].shape != (self.nq,):
+            raise ValueError(f"rows must have the tick-row dtype for nq={self.nq} (teleop.record.schema)")
+        self._pending.append(rows.copy())
+        self._pending_n += len(rows)
+        if self._pending_n >= self.batch_rows:
+            self._send_pending()
+
+    def _send_pending(self) -> None:
+        if not self._pending:
+            return
+        rows = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
+        self._pending, self._pending_n = [], 0
+        self._write_now(rows)
+
+    def _write_now(self, rows: np.ndarray) -> None:
+        """Send a batch of rows as columns now."""
         rows = np.asarray(rows)
         if rows.ndim == 0:
             rows = rows.reshape(1)
@@ -490,6 +519,7 @@ class RerunSink:
         started (never waited for)."""
         if self._closed:
             return
+        self._send_pending()
         self.rec.flush(timeout_sec=timeout_s)
         if self.viewer is not None:
             try:
@@ -501,7 +531,10 @@ class RerunSink:
         """Flush and finalize the file (RRD footer), then let the viewer go. Idempotent."""
         if self._closed:
             return
-        self._closed = True
+        try:
+            self._send_pending()
+        finally:
+            self._closed = True
         try:
             self.rec.flush(timeout_sec=30.0)
         finally:
