@@ -108,6 +108,7 @@ class SourceConfig(_Section):
     url: str = _f("udp://127.0.0.1:5555", "", doc="udp://HOST:PORT the udp source listens on")
     max_per_poll: int = _f(64, "datagrams", 1, 10000, "read at most this many datagrams per poll")
     session: str = _f("", "", doc="accept only this session id; empty = accept sender restarts")
+    allow: str = _f("", "", doc="udp: comma-separated sender addresses / networks to accept (e.g. '127.0.0.1,10.0.0.0/24'); empty = any")
     trajectory: str = _f("figure8", "", doc="scripted trajectory, centred on the initial ee pose", choices=TRAJECTORY_NAMES)
     rate_hz: float = _f(60.0, "Hz", 0, 10000, "scripted target rate", lo_open=True)
     jitter_s: float = _f(0.003, "s", 0, 1, "scripted send-time jitter (uniform, +-); < 0.5 / rate_hz")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -80,7 +81,9 @@ class Run:
         sim = SimulatedArm(robot, q0, 1.0 / cfg.loop.rate_hz, cfg.sim.lag_tau_s)
         sc = cfg.source
         if sc.kind == "udp":
-            src = UdpSource.from_url(sc.url, max_per_poll=sc.max_per_poll, clock=clock, session=sc.session or None)
+            allow = [a.strip() for a in sc.allow.split(",") if a.strip()] or None
+            src = UdpSource.from_url(sc.url, max_per_poll=sc.max_per_poll, clock=clock, session=sc.session or None,
+                                     allow=allow)
         else:
             src = ScriptedSource(scripted_trajectory(cfg, robot.fk(q0)), rate_hz=sc.rate_hz, jitter_s=sc.jitter_s,
                                  clock=clock, loss=sc.loss)
@@ -122,6 +125,7 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     With out_dir, every tick is recorded (MCAP, Rerun) by a writer process, off the hot path."""
     from teleop.record.rows import RowFiller
 
+    os.umask(os.umask(0) | 0o022)  # log files never group/world writable, whatever umask we were given
     r = built or Run.build(cfg)
     rate = cfg.loop.rate_hz
     duration = cfg.run.duration_s or None

@@ -35,6 +35,7 @@ REJECT_REASONS = (
     "stale-seq",
     "duplicate",
     "wrong-session",
+    "not-allowed",  # the sender's address is not in the source's allowlist (UdpSource(allow=...))
 )
 
 _REQUIRED = ("v", "session", "seq", "t", "mode", "engaged", "p", "q")

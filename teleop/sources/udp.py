@@ -44,6 +44,8 @@ class UdpSource:
     clock: () -> seconds, read once per poll() and stamped as Target.receive_time_s.
     session: pin this session id; any other is rejected as "wrong-session".
     rcvbuf_bytes: requested SO_RCVBUF.
+    allow: optional allowlist of sender addresses or networks ("127.0.0.1", "10.0.0.0/24", "::1"); a
+      datagram from any other address is read and rejected as "not-allowed" (None: any sender).
     Receive times: with the default clock (time.monotonic) on Linux, each datagram's receive_time_s is
     the kernel's receive timestamp (SO_TIMESTAMPNS) mapped onto time.monotonic, so the delay between a
     datagram's arrival and the tick that applies it is measured, not hidden by the poll; otherwise (an
@@ -52,7 +54,7 @@ class UdpSource:
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, max_per_poll: int = 64,
                  clock=time.monotonic, session: str | None = None,
-                 rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES):
+                 rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES, allow=None):
         if type(port) is not int or not 0 <= port <= 65535:
             raise InputError(f"port must be an int in 0..65535, got {port!r}")
         if type(max_per_poll) is not int or max_per_poll < 1:
@@ -91,6 +93,11 @@ class UdpSource:
             warnings.warn(f"UdpSource bound to non-loopback {self.address[0]}: anyone who can "
                           "reach this port can move the arm", stacklevel=2)
         self.max_per_poll = max_per_poll
+        try:
+            self._allow = None if not allow else tuple(ipaddress.ip_network(a, strict=False) for a in allow)
+        except ValueError as exc:
+            raise InputError(f"bad sender allowlist entry: {exc}") from None
+        self._sender = None
         self.counters = StreamCounters()
         self._gate = SessionGate(pinned=session)
         self._clock = clock
@@ -130,6 +137,10 @@ class UdpSource:
                 break
             n += 1
             c.read += 1
+            if self._allow is not None and not self._allowed(self._sender):
+                c.rejected["not-allowed"] += 1
+                self._stamp = None
+                continue
             t_recv = now
             if self._stamp is not None:
                 t_recv = min(now, self._stamp + to_mono)
@@ -151,10 +162,18 @@ class UdpSource:
             c.returned += 1
         return newest
 
+    def _allowed(self, addr) -> bool:
+        try:
+            ip = ipaddress.ip_address(addr[0].split("%")[0])
+        except (TypeError, ValueError, IndexError):
+            return False
+        return any(ip in net for net in self._allow)
+
     def _recv(self) -> bytes:
         if not self._anc_size:
-            return self._sock.recv(self._bufsize)
-        data, ancdata, _flags, _addr = self._sock.recvmsg(self._bufsize, self._anc_size)
+            data, self._sender = self._sock.recvfrom(self._bufsize)
+            return data
+        data, ancdata, _flags, self._sender = self._sock.recvmsg(self._bufsize, self._anc_size)
         for level, kind, value in ancdata:
             if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(value) >= 16:
                 sec, nsec = struct.unpack("qq", value[:16])
