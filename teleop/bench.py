@@ -38,7 +38,7 @@ from teleop.control.loop import FixedRateLoop
 from teleop.control.shaping import ShapingState, shape as shape_reference
 from teleop.errors import InputError
 from teleop.ik.methods import METHODS, StepState
-from teleop.ik.solve import IKResult, solve
+from teleop.ik.solve import IKResult, run_restarts, solve
 from teleop.ik.tasks import make_task
 from teleop.linalg import shape_kind
 from teleop.pose import pose_errors
@@ -110,20 +110,8 @@ def _placo_solve(ref, robot: Robot, target, q0, restarts: int, seed: int, tol_po
                  tol_rot: float) -> IKResult:
     """placo from q0, then from the same seeded random starts as teleop.ik.solve, with its selection:
     the first converged attempt, else the smallest error; iterations of all attempts."""
-    rng = np.random.default_rng(seed)
-    best, total = None, 0
-    for attempt in range(restarts + 1):
-        res = ref.solve(target, q0 if attempt == 0 else robot.random_q(rng), tol_pos=tol_pos,
-                        tol_rot=tol_rot, max_iters=PLACO_MAX_ITERS)
-        total += res.iterations
-        res.restarts_used = attempt
-        if best is None or res.converged or (not best.converged and res.pos_err + res.rot_err <
-                                              best.pos_err + best.rot_err):
-            best = res
-        if res.converged:
-            break
-    best.iterations = total
-    return best
+    return run_restarts(robot, q0, restarts, seed, lambda q: ref.solve(target, q, tol_pos=tol_pos, tol_rot=tol_rot,
+                                                                         max_iters=PLACO_MAX_ITERS))
 
 
 def _pct(x, p: float) -> float:

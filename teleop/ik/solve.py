@@ -68,26 +68,36 @@ def solve(robot: Robot, target, method: str = "dls", task: str | Task = "pose", 
     max_iters = m.max_iters if max_iters is None else int(max_iters)
     base_state = state or StepState()
     q_rest = None if q_rest is None else robot.check_q(q_rest)
-    rng = np.random.default_rng(seed)
     start = robot.check_q(robot.middle() if q0 is None else q0)
     tall = tk.dim > robot.nv
 
-    best, total = None, 0
-    for attempt in range(restarts + 1):
-        q_init = start if attempt == 0 else robot.random_q(rng)
+    def attempt(q_init):
         st = replace(base_state)
         st.reset()
-        res = _attempt(robot, tk, tgt, m, st, q_init, alpha, tol_pos, tol_rot, tol_grad, max_iters, max_step,
-                       q_rest, tall)
+        return _attempt(robot, tk, tgt, m, st, q_init, alpha, tol_pos, tol_rot, tol_grad, max_iters, max_step,
+                        q_rest, tall)
+
+    best = run_restarts(robot, start, restarts, seed, attempt)
+    best.method, best.task = m.name, tk.name
+    return best
+
+
+def run_restarts(robot: Robot, q_first, restarts: int, seed: int, attempt) -> IKResult:
+    """attempt(q_start) -> IKResult from q_first, then from up to `restarts` configurations drawn uniformly
+    within the limits with default_rng(seed): the first converged attempt, else the one with the smallest
+    error; iterations summed over all attempts. Shared with placo's offline solve (same starts)."""
+    rng = np.random.default_rng(seed)
+    best, total = None, 0
+    for i in range(restarts + 1):
+        res = attempt(q_first if i == 0 else robot.random_q(rng))
         total += res.iterations
-        res.restarts_used = attempt
+        res.restarts_used = i
         if best is None or res.converged or (not best.converged and res.pos_err + res.rot_err <
                                               best.pos_err + best.rot_err):
             best = res
         if res.converged:
             break
     best.iterations = total
-    best.method, best.task = m.name, tk.name
     return best
 
 
