@@ -37,7 +37,7 @@ from teleop.control.controller import Controller, Status
 from teleop.control.loop import FixedRateLoop
 from teleop.control.shaping import ShapingState, shape as shape_reference
 from teleop.errors import InputError
-from teleop.ik.methods import METHODS, StepState
+from teleop.ik.methods import METHODS, StepState, methods_for
 from teleop.ik.solve import IKResult, run_restarts, solve
 from teleop.ik.tasks import make_task
 from teleop.linalg import shape_kind
@@ -365,14 +365,7 @@ def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, see
         raise InputError(f"dt must be a positive number of seconds, got {dt!r}")
     if interleave not in ("pairs", "all"):
         raise InputError(f"interleave must be 'pairs' or 'all', got {interleave!r}")
-    names = [m for m in (list(methods) if methods else [m for m in METHODS if METHODS[m].accepts(shape_j)])
-             if m != PLACO]
-    for name in names:
-        if name not in METHODS:
-            raise InputError(f"unknown IK method {name!r}; methods are: {', '.join(METHODS)}")
-        if not METHODS[name].accepts(shape_j):
-            raise InputError(f"method {name!r} does not fit a {shape_j[0]}x{shape_j[1]} Jacobian")
-    names = list(dict.fromkeys(names))  # once each, in the order given
+    names = methods_for(shape_j, methods, skip=(PLACO,))
 
     q0 = robot.middle()
     total = warmup + ticks

@@ -86,7 +86,7 @@ from teleop.control.controller import Controller, Status
 from teleop.control.pipeline import Pipeline
 from teleop.control.shaping import ShapingState, shape
 from teleop.errors import InputError, TeleopError
-from teleop.ik.methods import METHODS
+from teleop.ik.methods import METHODS, methods_for
 from teleop.pose import pose_errors
 from teleop.robot import Robot
 from teleop.runner import TRAJ_PARAM, controller_params, scripted_trajectory
@@ -465,17 +465,7 @@ def _our_status(codes: np.ndarray) -> dict:
 
 # ---------------------------------------------------------------------------- compare
 def _method_names(robot: Robot, methods) -> list[str]:
-    shape_j = (6, robot.nv)
-    if isinstance(methods, str):
-        methods = [m.strip() for m in methods.split(",") if m.strip()]
-    names = [m for m in (list(methods) if methods else [m for m in METHODS if METHODS[m].accepts(shape_j)])
-             if m != PLACO]
-    for name in names:
-        if name not in METHODS:
-            raise InputError(f"unknown IK method {name!r}; methods are: {', '.join(METHODS)}")
-        if not METHODS[name].accepts(shape_j):
-            raise InputError(f"method {name!r} does not fit a {shape_j[0]}x{shape_j[1]} Jacobian")
-    return list(dict.fromkeys(names))
+    return methods_for((6, robot.nv), methods, skip=(PLACO,))
 
 
 def compare(source, methods=None, config=None, out_plots=None, rrd_path=None, *, duration_s: float | None = None,

@@ -162,3 +162,15 @@ def check_fits(method: Method, shape: tuple[int, int]) -> None:
         kind = linalg.shape_kind(shape)
         raise InputError(f"method {method.name!r} does not fit a {shape[0]}x{shape[1]} ({kind}) Jacobian; "
                          f"it needs {' or '.join(sorted(method.shapes))}")
+
+
+def methods_for(shape: tuple[int, int], names=None, skip=()) -> list[str]:
+    """The named methods (a list, or "a,b"; default: every method that fits a J of this shape), checked
+    to exist and to fit, each once, in the order given; names in `skip` (e.g. "placo") are left out."""
+    if isinstance(names, str):
+        names = [m.strip() for m in names.split(",") if m.strip()]
+    names = [m for m in (list(names) if names else [m for m in METHODS if METHODS[m].accepts(shape)])
+             if m not in skip]
+    for name in names:
+        check_fits(get_method(name), shape)
+    return list(dict.fromkeys(names))
