@@ -32,13 +32,24 @@ def _rss_bytes() -> int:
     raise RuntimeError("no VmRSS")
 
 
-def test_soak_at_replay_speed(arm7):
+def test_soak_at_replay_speed(arm7, tmp_path):
     """SOAK_TICKS ticks of random (reachable, unreachable, singular) targets through the whole pipeline
-    as fast as the CPU allows: RSS growth <= 5 MiB from tick N/10 to the end, nothing NaN, status counts
-    add up to the ticks."""
+    as fast as the CPU allows, recorded to MCAP: RSS growth <= 5 MiB from tick N/10 to the end, nothing
+    NaN, and the statistics (status counts, ticks) equal those read back from the log."""
+    from teleop.record.recorder import Recorder
+    from teleop.record.rows import RowFiller
+    from teleop.record.schema import row_dtype
+    from teleop.replay import load_log
+
     dt = 0.001
     pipe = Pipeline(Controller(arm7, ControllerParams(dt=dt, resume_distance_m=10.0, resume_angle_rad=10.0)),
                     SimulatedArm(arm7, arm7.middle(), dt))
+    meta = {"urdf_text": arm7.urdf_text, "joint_names": arm7.joint_names, "nq": arm7.nq, "nv": arm7.nv,
+            "ee_frame": arm7.ee_frame, "rate_hz": 1000.0, "method": "dls", "config": {}, "seeds": {},
+            "q0": [float(x) for x in arm7.middle()], "t0_unix_ns": 0}
+    rec = Recorder(row_dtype(arm7.nq, arm7.nv), tmp_path, [("teleop.record.mcap_sink:McapSink", {})],
+                   capacity=1 << 16, meta=meta).start()
+    filler = RowFiller(arm7.nq, arm7.nv, "dls", 0.0, 1_700_000_000_000_000_000)
     rng = np.random.default_rng(7)
     counts = np.zeros(len(Status), np.int64)
     rss_start = None
@@ -60,13 +71,22 @@ def test_soak_at_replay_speed(arm7):
         if k % 17 == 0:
             seq += 1
             target = Target("soak", seq, t, t, "absolute", True, p, quat)
-        _, q_cmd, status = pipe.step(target, t)
+        q = pipe.q
+        ref, q_cmd, status = pipe.step(target, t)
         counts[status] += 1
+        row = filler.fill(k, k, t, 0.0, 0.0, target, ref, pipe.state, q, q_cmd, status)
+        while not rec.put(row):       # replay speed may outrun the writer: wait rather than drop
+            time.sleep(0.001)
         if k % 1000 == 0:
             finite &= bool(np.all(np.isfinite(q_cmd)) and np.all(np.isfinite(pipe.state.v)))
         if k == SOAK_TICKS // 10:
             rss_start = _rss_bytes()
     growth = _rss_bytes() - rss_start
+    report = rec.stop()
+    log = load_log(tmp_path / "run.mcap")
+    assert len(log.tick) == SOAK_TICKS == report["written"]
+    assert np.array_equal(np.bincount(log.status, minlength=len(Status)), counts)
+    assert np.all(np.isfinite(log.q_cmd_joint))
     print(f"\nsoak: {SOAK_TICKS} ticks, RSS growth {growth / 2**20:.3f} MiB from tick {SOAK_TICKS // 10}, "
           f"finite {finite}, status counts " + ", ".join(f"{Status(i).label} {c}" for i, c in enumerate(counts) if c))
     assert finite and arm7.within_limits(pipe.q, tol=1e-9)

@@ -259,6 +259,8 @@ class Recorder:
         self.name = f"{SEGMENT_PREFIX}{os.getpid()}_{secrets.token_hex(4)}"
         size = _layout(self.capacity, self.dtype.itemsize)[2]
         self._shm = _open_segment(self.name, size)
+        # Touch every page now: put() must not page-fault in the tick (and RSS stays flat afterwards).
+        np.frombuffer(self._shm.buf, np.uint8)[:] = 0
         drops = self._hdr[DROPS]
         self._hdr, self._seq, self._slots = _views(self._shm.buf, self.capacity, self.dtype.itemsize)
         self._hdr[DROPS] = drops  # put() before start() counted drops too
