@@ -153,3 +153,23 @@ def test_signal_stops_cleanly_with_a_summary(tmp_path, sig):
     s = _finish(proc)
     assert s["stopped_by"] == sig and s["ticks"] > 0
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["ticks"] == s["ticks"]
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--set", "loop.rate_hz=0"], "loop.rate_hz"),
+    (["--rate", "20000"], "loop.rate_hz"),
+    (["--alpha", "-1"], "ik.alpha"),
+    (["--set", "ik.alpha=abc"], "ik.alpha"),
+    (["--set", "robot.urdf=missing/robot.urdf"], "robot.urdf"),
+    (["--set", "robot.ee=nope"], "nope"),
+    (["--method", "left-pinv"], "left-pinv"),
+    (["--source", "udp://127.0.0.1:0", "--set", "source.allow=not-an-ip"], "allowlist"),
+    (["--source", "tcp://x"], "--source"),
+])
+def test_bad_run_input_exits_2_and_starts_nothing(tmp_path, args, needle):
+    out = tmp_path / "run"
+    res = subprocess.run(TELEOP + ["run", "--duration", "0.2", "--out", str(out), *args], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.startswith("teleop: error:") and needle in res.stderr, res.stderr
+    assert "first tick" not in res.stderr and not out.exists()
