@@ -20,8 +20,12 @@ RERUN = str(Path(sys.executable).parent / "rerun")
 PER_TICK = ("/teleop/tick", "/joint_states", "/joint_command", "/ee_pose", "/reference_pose", "/ik/error")
 
 
-def _segments():
-    return {p for p in os.listdir("/dev/shm") if p.startswith("teleop_rec_")} if os.path.isdir("/dev/shm") else set()
+def _segments(pid):
+    """The recorder segments created by process `pid` (named teleop_rec_<pid>_…): other runs on the machine
+    (a parallel test session) do not count."""
+    if not os.path.isdir("/dev/shm"):
+        return set()
+    return {p for p in os.listdir("/dev/shm") if p.startswith(f"teleop_rec_{pid}_")}
 
 
 def _start(out, *args, preexec=None, new_group=False):
@@ -47,11 +51,11 @@ def _counts(path):
 
 
 def test_every_tick_on_every_per_tick_channel_in_order(tmp_path):
-    before = _segments()
-    out = subprocess.run(TELEOP + ["run", "--duration", "2", "--json", "--out", str(tmp_path / "run")],
-                         capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    s = json.loads(out.stdout)
+    proc = subprocess.Popen(TELEOP + ["run", "--duration", "2", "--json", "--out", str(tmp_path / "run")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr
+    s = json.loads(stdout)
     n = s["ticks"]
     assert s["record"]["rows"] == s["record"]["written"] == n and s["record"]["drops"] == 0
     mcap = tmp_path / "run" / "run.mcap"
@@ -71,7 +75,7 @@ def test_every_tick_on_every_per_tick_channel_in_order(tmp_path):
                           capture_output=True).returncode == 0
     info = subprocess.run(TELEOP + ["info", str(tmp_path / "run"), "--json"], capture_output=True, text=True)
     assert info.returncode == 0 and json.loads(info.stdout)["ticks"] == n
-    assert _segments() <= before
+    assert not _segments(proc.pid)
 
 
 def _recover(path):
@@ -89,7 +93,6 @@ def _recover(path):
 
 @pytest.mark.parametrize("group", [False, True], ids=["loop", "process-group"])
 def test_sigkill_leaves_a_recoverable_log(tmp_path, group):
-    before = _segments()
     proc = _start(tmp_path / "run", "--duration", "0", new_group=group)
     time.sleep(3.0)
     if group:
@@ -99,9 +102,9 @@ def test_sigkill_leaves_a_recoverable_log(tmp_path, group):
     proc.wait(timeout=30)
     mcap = tmp_path / "run" / "run.mcap"
     deadline = time.monotonic() + 20       # the writer (its own process) drains and finalizes, or dies too
-    while time.monotonic() < deadline and _segments() - before:
+    while time.monotonic() < deadline and _segments(proc.pid):
         time.sleep(0.1)
-    assert not (_segments() - before), "shared memory left behind"
+    assert not _segments(proc.pid), "shared memory left behind"
     info = json.loads(subprocess.run(TELEOP + ["info", str(mcap), "--json"], capture_output=True,
                                      text=True).stdout)
     assert info["duration_s"] >= 2.5, info["duration_s"]       # >= 2.5 s of ticks recovered
@@ -113,7 +116,6 @@ def test_sigkill_leaves_a_recoverable_log(tmp_path, group):
 
 @pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
 def test_signals_leave_a_finalized_log(tmp_path, sig):
-    before = _segments()
     proc = _start(tmp_path / "run", "--duration", "0")
     time.sleep(1.0)
     proc.send_signal(getattr(signal, sig))
@@ -123,7 +125,7 @@ def test_signals_leave_a_finalized_log(tmp_path, sig):
     assert s["stopped_by"] == sig and s["record"]["written"] == s["ticks"] and s["record"]["drops"] == 0
     counts = _counts(tmp_path / "run" / "run.mcap")
     assert counts["/teleop/tick"] == s["ticks"]
-    assert not (_segments() - before)
+    assert not _segments(proc.pid)
 
 
 @pytest.fixture
