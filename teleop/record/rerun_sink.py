@@ -59,6 +59,7 @@ import json
 import math
 import os
 import re
+import subprocess
 import sys
 import tempfile
 import uuid
@@ -288,9 +289,13 @@ class RerunSink:
 
     def _open_viewer(self, viewer_url: str | None, port: int) -> None:
         if viewer_url is None:
+            # Spawned by hand rather than rr.spawn: the viewer's server binds 0.0.0.0 by default, and
+            # rr.spawn cannot pass --bind. Ours listens on the loopback only.
             exe = Path(sys.executable).with_name("rerun")  # the venv's viewer, whatever PATH says
-            rr.spawn(port=port, connect=False, hide_welcome_screen=True,
-                     executable_path=str(exe) if exe.is_file() else None)
+            subprocess.Popen([str(exe) if exe.is_file() else "rerun", "--port", str(port), "--bind", "127.0.0.1",
+                              "--memory-limit", "75%", "--hide-welcome-screen", "--expect-data-soon"],
+                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             start_new_session=True)
             viewer_url = f"rerun+http://127.0.0.1:{port}/proxy"
         self.viewer = rr.RecordingStream(APP_ID, recording_id=self.recording_id)
         self.viewer.connect_grpc(viewer_url, default_blueprint=self.blueprint)
