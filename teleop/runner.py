@@ -161,7 +161,7 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
             last["fault_tick"] = n
             print(f"teleop run: controller fault at tick {n}, the arm is halted:\n{st.fault}", file=sys.stderr,
                   end="" if st.fault.endswith("\n") else "\n", flush=True)
-        if put is not None and n % 64 == 0 and rec.sink_errors and not st.inhibit:
+        if put is not None and n % 64 == 0 and not st.inhibit and (rec.sink_errors or not rec.alive):
             st.inhibit = True  # the log is failing: nothing new is applied, the arm holds (then halts)
             events["log_failed_tick"] = n
         if k < n_max:
@@ -190,7 +190,7 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
             signal.signal(s, h)
         src.close()
         if rec is not None:
-            report = rec.stop()
+            report = rec.stop(timeout=10.0)  # a writer stuck on a full disk is terminated, then killed
     summary = _summary(r, stats, err_p, err_r, delays, status_counts, events, stop["signal"], rate)
     summary["faults"] = int(pipe.state.faults)
     summary["fault"] = pipe.state.fault
@@ -198,6 +198,11 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     if report is not None:
         sinks = report.get("sinks") or _read_json(out_dir / "recorder.json").get("sinks", [])
         lost = sum(int(x.get("lost") or 0) for x in sinks)
+        if not sinks:  # the writer process died (e.g. a sink's library aborted): what it never took is lost
+            lost = last["n"] - int(report.get("written") or 0)
+            summary.setdefault("errors", []).append(
+                f"the recorder's writer process died (exit code {report.get('exitcode')}) after "
+                f"{report.get('written')} of {last['n']} rows; the logs end there")
         summary["record"] = {"rows": last["n"], "written": report.get("written"), "drops": report.get("drops"),
                              "sink_errors": report.get("sink_errors"), "lost": lost,
                              "sinks": [{"sink": x["sink"].rsplit(":", 1)[-1], "rows": x.get("rows"),

@@ -146,8 +146,20 @@ def test_full_disk_holds_the_arm_and_counts_lost_records(tiny_fs):
     assert proc.returncode == 1                                  # the job ran, the log is incomplete
     s = json.loads(out)
     rec = s["record"]
-    assert rec["sink_errors"] >= 1 and rec["lost"] > 0
-    assert any(x["error"] and "No space" in x["error"] for x in rec["sinks"])
+    assert rec["sink_errors"] >= 1, json.dumps(rec)
+    info = json.loads(subprocess.run(TELEOP + ["info", str(tiny_fs / "run" / "run.mcap"), "--json"],
+                                     capture_output=True, text=True).stdout)
+    assert info.get("ticks_missing", 0) == 0                                  # a clean, readable prefix
+    # every row is accounted for, whenever the disk filled: delivered to a sink or counted as lost
+    if rec["sinks"]:                     # the writer reported: per sink, with the OS's error
+        assert any(x["error"] and "No space" in x["error"] for x in rec["sinks"]), json.dumps(rec)
+        for x in rec["sinks"]:
+            assert x["rows"] + x["lost"] == rec["rows"], x
+        assert info["ticks"] <= next(x for x in rec["sinks"] if x["sink"] == "McapSink")["rows"]
+    else:                                # the writer died of the full disk (Rerun's writer may abort)
+        assert rec["written"] + rec["lost"] == rec["rows"] and rec["lost"] > 0, json.dumps(rec)
+        assert any("writer process died" in e for e in s["errors"])
+        assert info["ticks"] <= rec["written"]
     assert s["ticks"] + s["missed_deadlines"] == s["deadlines"] and s["ticks"] > 2000   # the loop stayed alive
     assert s["status_counts"].get("stale-hold", 0) > 0          # the arm held once the log failed
     assert "log is incomplete" in err
