@@ -114,6 +114,23 @@ def _placo_solve(ref, robot: Robot, target, q0, restarts: int, seed: int, tol_po
                                                                          max_iters=PLACO_MAX_ITERS))
 
 
+def _bench_config(sets: dict, urdf=None, ee=None):
+    """The config of a live-loop benchmark: defaults, `sets`, and the robot when given."""
+    if urdf:
+        sets["robot.urdf"] = str(urdf)
+    if ee:
+        sets["robot.ee"] = ee
+    return load_config(None, sets)
+
+
+def _say(prefix: str, progress: bool):
+    """A progress printer to stderr (silent when progress is False)."""
+    def say(msg: str) -> None:
+        if progress:
+            print(f"{prefix}: {msg}", file=sys.stderr, flush=True)
+    return say
+
+
 def _pct(x, p: float) -> float:
     return float(np.percentile(np.asarray(x, float), p)) if len(x) else float("nan")
 
@@ -527,15 +544,8 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
             "loop.cpu": -1 if cpu is None else int(cpu)}
     if record:
         sets |= {"record.mcap": True, "record.rerun": True}
-    if urdf:
-        sets["robot.urdf"] = str(urdf)
-    if ee:
-        sets["robot.ee"] = ee
-    cfg = load_config(None, sets)
-
-    def say(msg: str) -> None:
-        if progress:
-            print(f"bench loop: {msg}", file=sys.stderr, flush=True)
+    cfg = _bench_config(sets, urdf, ee)
+    say = _say("bench loop", progress)
 
     variants = {}
     name = "recorded" if record else "controller"
@@ -961,15 +971,8 @@ def bench_record(puts: int = RECORD_PUTS, rows: int = RECORD_ROWS, batches=RECOR
         raise InputError(f"batches are (rows per write, rows per flush) pairs of positive ints, got {batches!r}")
     sets = {"loop.rate_hz": float(rate_hz), "ik.method": method, "source.kind": "scripted",
             "record.mcap": True, "record.rerun": True}
-    if urdf:
-        sets["robot.urdf"] = str(urdf)
-    if ee:
-        sets["robot.ee"] = ee
-    cfg = load_config(None, sets)
-
-    def say(msg: str) -> None:
-        if progress:
-            print(f"bench record: {msg}", file=sys.stderr, flush=True)
+    cfg = _bench_config(sets, urdf, ee)
+    say = _say("bench record", progress)
 
     built = Run.build(cfg)
     robot = built.robot
