@@ -175,9 +175,7 @@ class Controller:
         if st.mode == HALT:
             if st.fault_braking:  # after a fault the brake to rest completes before any resume
                 st.fault_braking = bool(np.any(st.v))
-            if st.fault_braking:
-                pass
-            elif fresh and goal is not None:
+            if not st.fault_braking and fresh and goal is not None:
                 dp, dr = _distance(T_ee, goal)
                 # relative mode: a (re-)engage re-captured the clutch at the ee this tick: goal == ee
                 if st.captured or (dp <= p.resume_distance_m and dr <= p.resume_angle_rad):
