@@ -6,10 +6,17 @@ STAMP   := $(VENV)/.installed
 
 .PHONY: demo test bench soak setup clean
 
-$(STAMP): pyproject.toml
-	$(PY) -m venv $(VENV)
+KERNEL_SRC := teleop/ik/kernel/kernel.cpp teleop/ik/kernel/CMakeLists.txt
+
+# `pip install` builds the C++ kernel (about 1.5 min on 2 cores); when that build fails the package is
+# installed without it (TELEOP_KERNEL=OFF) and runs on its numpy path, saying so once per run.
+$(STAMP): pyproject.toml $(KERNEL_SRC)
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e ".[dev]"
+	@echo "installing teleop and building its C++ kernel (about 1.5 min on 2 cores)"
+	$(BIN)/pip install --quiet -e ".[dev]" || { \
+	  echo "teleop: the C++ kernel did not build; installing the numpy path only" >&2; \
+	  SKBUILD_CMAKE_DEFINE=TELEOP_KERNEL=OFF $(BIN)/pip install --quiet -e ".[dev]"; }
 	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
 	touch $(STAMP)
 

@@ -58,8 +58,13 @@ class Robot:
     """A fixed-base arm: Pinocchio model and data, one end-effector frame, limits per joint."""
 
     def __init__(self, model: pin.Model, ee_frame: str, urdf_text: str, urdf_path: Path | None = None,
-                 accel_limits: np.ndarray | None = None, bounded: np.ndarray | None = None):
+                 accel_limits: np.ndarray | None = None, bounded: np.ndarray | None = None,
+                 locked: tuple[str, ...] = (), q_ref_full: np.ndarray | None = None):
         self.model = model
+        # How the model was made from the URDF: the joints locked and the full model's q they were locked at
+        # (the compiled kernel, teleop.ik.kernel, rebuilds the same reduced model from these).
+        self.locked = tuple(locked)
+        self.q_ref_full = np.zeros(0) if q_ref_full is None else np.asarray(q_ref_full, float)
         self.data = model.createData()
         self.urdf_text = urdf_text
         self.urdf_path = urdf_path
@@ -136,7 +141,8 @@ class Robot:
                 v = math.pi  # a URDF without a velocity limit: a conservative default, rad/s or m/s
             model.velocityLimit[jm.idx_v] = v
             accel[jm.idx_v] = ji.get("acceleration", DEFAULT_ACCEL_FACTOR * v)
-        return cls(model, ee_frame, text, path, accel_limits=accel, bounded=bounded)
+        return cls(model, ee_frame, text, path, accel_limits=accel, bounded=bounded,
+                   locked=tuple(full.names[j] for j in lock), q_ref_full=q_ref if lock else None)
 
     # ---------------------------------------------------------------- checks
     def check_q(self, q) -> np.ndarray:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from teleop.errors import InputError, SingularJacobianError
+from teleop.ik import kernel as kernel_mod
 from teleop.linalg import COND_MAX
 from teleop.ik.methods import StepState, check_fits, get_method
 from teleop.ik.tasks import Task, make_task
@@ -53,10 +54,14 @@ class IKResult:
 def solve(robot: Robot, target, method: str = "dls", task: str | Task = "pose", alpha: float | None = None,
           tol_pos: float = 1e-6, tol_rot: float = 1e-5, tol_grad: float = 1e-9, max_iters: int | None = None,
           restarts: int = 0, seed: int = 0, q0=None, max_step: float = 0.5, q_rest=None,
-          state: StepState | None = None) -> IKResult:
+          state: StepState | None = None, kernel: str | bool = "off") -> IKResult:
     """Solve IK for `target` (pin.SE3 for "pose", a vector for the others) from q0 (default: the middle
     of the joint ranges), then from up to `restarts` random starts drawn with `seed`. Returns the first
-    converged attempt, else the one with the smallest error."""
+    converged attempt, else the one with the smallest error.
+
+    kernel: "off" (default: this module's numpy iteration, the reference), "on" or "auto" (the compiled
+    kernel, teleop.ik.kernel, for the pose and position tasks without a posture term; the same iteration
+    in C++, from the same starts)."""
     tk = make_task(task)
     m = get_method(method)
     tgt = tk.target(target)
@@ -70,6 +75,19 @@ def solve(robot: Robot, target, method: str = "dls", task: str | Task = "pose", 
     q_rest = None if q_rest is None else robot.check_q(q_rest)
     start = robot.check_q(robot.middle() if q0 is None else q0)
     tall = tk.dim > robot.nv
+    if q_rest is None and tk.name in ("pose", "position") and kernel_mod.resolve(kernel):
+        ks = _kernel_solver(robot)
+        params = ks.params(m.name, tk.name, alpha, tol_pos, tol_rot, tol_grad, max_iters, max_step, state)
+        T = kernel_mod.target_matrix(tk.name, tgt)
+
+        def kernel_attempt(q_init):
+            r, q = ks.attempt(params, T, q_init)
+            return IKResult(q=q, converged=r.converged, iterations=r.iterations, pos_err=r.pos_err,
+                            rot_err=r.rot_err, grad_norm=r.grad_norm, restarts_used=0, status=r.status)
+
+        best = run_restarts(robot, start, restarts, seed, kernel_attempt)
+        best.method, best.task = m.name, tk.name
+        return best
 
     def attempt(q_init):
         st = replace(base_state)
@@ -86,9 +104,11 @@ def run_restarts(robot: Robot, q_first, restarts: int, seed: int, attempt) -> IK
     """attempt(q_start) -> IKResult from q_first, then from up to `restarts` configurations drawn uniformly
     within the limits with default_rng(seed): the first converged attempt, else the one with the smallest
     error; iterations summed over all attempts. Shared with placo's offline solve (same starts)."""
-    rng = np.random.default_rng(seed)
+    rng = None  # made when a restart is needed (it costs more than a converged kernel solve)
     best, total = None, 0
     for i in range(restarts + 1):
+        if i == 1:
+            rng = np.random.default_rng(seed)
         res = attempt(q_first if i == 0 else robot.random_q(rng))
         total += res.iterations
         res.restarts_used = i
@@ -99,6 +119,14 @@ def run_restarts(robot: Robot, q_first, restarts: int, seed: int, attempt) -> IK
             break
     best.iterations = total
     return best
+
+
+def _kernel_solver(robot: Robot):
+    """The robot's kernel Solver, made once and kept on the robot."""
+    ks = getattr(robot, "_kernel_solver", None)
+    if ks is None:
+        ks = robot._kernel_solver = kernel_mod.Solver(robot)
+    return ks
 
 
 def _limited_step(robot, m, st, J, e, q, d_post, alpha, max_step):

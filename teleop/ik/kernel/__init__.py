@@ -1,0 +1,148 @@
+"""The compiled hot path: the controller tick, every step method and the offline solve in C++ on Pinocchio.
+
+``teleop.ik.kernel._kernel`` is a nanobind extension built by ``pip install`` (scikit-build-core,
+teleop/ik/kernel/CMakeLists.txt, kernel.cpp). It builds its own Pinocchio model from the URDF text
+(pinocchio::urdf::buildModelFromXML) and reduces it with the joints and reference q that teleop.robot.Robot
+locked, so no object crosses between the two binding systems and both models agree by construction.
+
+The numpy code (teleop.ik.methods, teleop.ik.solve, teleop.control.controller) stays the reference: the
+kernel mirrors it operation for operation, except where the maths is computed another way on purpose:
+- pinv's W+ comes from a one-sided (Hestenes) Jacobi SVD of J, not LAPACK's divide and conquer: it is
+  relatively accurate for the small singular values, which the eigenvalues of J J^T are not (cond^2).
+- the closed forms solve with an LU factorisation instead of forming the inverse.
+tests/test_kernel.py checks every method per call on identical inputs, and the tick and the solve end to end.
+
+Choosing the path: ``resolve("auto" | "on" | "off")``. "auto" takes the kernel when it imports and otherwise
+says once, on stderr, that the numpy path is used; "on" insists (a clear error when it is missing).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from teleop.errors import InputError
+
+try:
+    from teleop.ik.kernel import _kernel
+    UNAVAILABLE: str | None = None
+except ImportError as exc:  # not built (TELEOP_KERNEL=OFF, a failed build) or not loadable
+    _kernel = None
+    UNAVAILABLE = f"{type(exc).__name__}: {exc}"
+
+CHOICES = ("auto", "on", "off")
+STEP_FIELDS = ("rcond", "damping", "lm_weight", "posture_weight", "buss", "bb_alpha0", "bb_alpha_min",
+               "bb_alpha_max")
+_said = False
+
+
+def available() -> bool:
+    return _kernel is not None
+
+
+def say_unavailable_once(stream=None) -> None:
+    """Print, once per process, that the kernel is missing and the numpy path runs."""
+    global _said
+    if _said or _kernel is not None:
+        return
+    _said = True
+    print(f"teleop: the compiled IK kernel is not available ({UNAVAILABLE}); running on the numpy path",
+          file=stream or sys.stderr, flush=True)
+
+
+def resolve(choice: str | bool | None) -> bool:
+    """True when the kernel is to be used for this choice ("auto", "on", "off"; True/False/None too)."""
+    if choice is None or choice is False or choice == "off":
+        return False
+    if choice is True or choice == "on":
+        if _kernel is None:
+            raise InputError(f"the compiled IK kernel was asked for (kernel = \"on\") but is not available: "
+                             f"{UNAVAILABLE}. Reinstall with `pip install -e .` (a C++17 compiler is needed), or "
+                             "use kernel = \"auto\" or \"off\"")
+        return True
+    if choice == "auto":
+        if _kernel is None:
+            say_unavailable_once()
+        return _kernel is not None
+    raise InputError(f"kernel must be one of {', '.join(CHOICES)}, got {choice!r}")
+
+
+def path_name(use_kernel: bool) -> str:
+    """The IK code path as written into a log's fingerprint."""
+    return "compiled" if use_kernel else "numpy"
+
+
+def robot_args(robot) -> tuple:
+    """(urdf_xml, locked joint names, full-model reference q, ee frame) for the kernel's constructors."""
+    from teleop.robot import strip_urdf
+    return (strip_urdf(robot.urdf_text), list(robot.locked), np.ascontiguousarray(robot.q_ref_full, float),
+            robot.ee_frame)
+
+
+def _need():
+    if _kernel is None:
+        raise InputError(f"the compiled IK kernel is not available: {UNAVAILABLE}")
+    return _kernel
+
+
+def step_params(state) -> "object":
+    """A kernel StepParams from a teleop.ik.methods.StepState."""
+    k = _need()
+    p = k.StepParams()
+    for name in STEP_FIELDS:
+        setattr(p, name, getattr(state, name))
+    return p
+
+
+def kernel_robot(robot):
+    return _need().Robot(*robot_args(robot))
+
+
+class Solver:
+    """The offline solve (teleop.ik.solve.solve) in C++ for the pose and position tasks: same iteration, same
+    active set and halving, same restarts (the same random starts, drawn lazily with default_rng(seed))."""
+
+    TASKS = {"pose": 0, "position": 1}
+
+    def __init__(self, robot):
+        k = _need()
+        self.robot = robot
+        xml, lock, q_ref, ee = robot_args(robot)
+        self._s = k.Solver(xml, lock, q_ref, ee, np.ascontiguousarray(robot.lower, float),
+                           np.ascontiguousarray(robot.upper, float),
+                           [int(i) for i in robot.limit_q_idx], [int(i) for i in robot.limit_v_idx])
+        self._q = np.empty(robot.nq)
+        self._T = np.eye(4)
+        self._params = {}
+
+    def params(self, method: str, task: str, alpha: float, tol_pos: float, tol_rot: float, tol_grad: float,
+               max_iters: int, max_step: float, state):
+        key = (method, task, alpha, tol_pos, tol_rot, tol_grad, max_iters, max_step,
+               None if state is None else tuple(getattr(state, n) for n in STEP_FIELDS))
+        p = self._params.get(key)
+        if p is None:
+            k = _kernel
+            p = k.SolveParams()
+            p.method, p.task = k.method_id(method), self.TASKS[task]
+            p.alpha, p.tol_pos, p.tol_rot, p.tol_grad = alpha, tol_pos, tol_rot, tol_grad
+            p.max_iters, p.max_step = int(max_iters), float(max_step)
+            if state is not None:
+                p.step = step_params(state)
+            self._params[key] = p
+        return p
+
+    def attempt(self, params, T_target: np.ndarray, q_start: np.ndarray):
+        """One attempt from q_start: (kernel SolveResult, q)."""
+        r = self._s.solve(params, T_target, q_start.reshape(1, -1), self._q)
+        return r, self._q.copy()
+
+
+def target_matrix(task: str, target) -> np.ndarray:
+    """The 4 x 4 homogeneous target of a validated pose (pin.SE3) or position (3-vector) target."""
+    if task == "pose":
+        return np.ascontiguousarray(target.homogeneous)
+    T = np.eye(4)
+    T[:3, 3] = target
+    return T
+

@@ -1,0 +1,1022 @@
+// teleop's compiled hot path: the whole controller tick, every IK step method and the offline solve on
+// Pinocchio's own algorithms (header-only), with preallocated buffers. The numpy code in teleop/ik and
+// teleop/control is the readable reference; tests/test_kernel.py holds the two to each other.
+//
+// Conventions are those of the Python code (teleop/robot.py, teleop/ik/tasks.py, teleop/ik/methods.py,
+// teleop/control/controller.py): J_local is the LOCAL frame Jacobian of the end-effector; the pose task error
+// is e = log6(T_ee^-1 T_target) in the end-effector frame with J = Jlog6(M^-1) J_local (de/dq = -J); the
+// position task is e = p_target - p_ee in world axes with J = R_ee J_local[:3].
+//
+// Arrays cross the boundary as float64 C-contiguous numpy arrays and are never converted: a wrong dtype
+// or layout is a TypeError, not a silent copy that would swallow an output.
+
+#include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
+#include <nanobind/stl/string.h>
+#include <nanobind/stl/vector.h>
+
+#include <pinocchio/algorithm/frames.hpp>
+#include <pinocchio/algorithm/jacobian.hpp>
+#include <pinocchio/algorithm/joint-configuration.hpp>
+#include <pinocchio/algorithm/kinematics.hpp>
+#include <pinocchio/algorithm/model.hpp>
+#include <pinocchio/multibody/data.hpp>
+#include <pinocchio/multibody/model.hpp>
+#include <pinocchio/parsers/urdf.hpp>
+#include <pinocchio/spatial/explog.hpp>
+
+#include <Eigen/Cholesky>
+#include <Eigen/Eigenvalues>
+#include <Eigen/LU>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace nb = nanobind;
+namespace pin = pinocchio;
+
+using VecX = Eigen::VectorXd;
+using MatX = Eigen::MatrixXd;
+using Vec3 = Eigen::Vector3d;
+using Vec6 = Eigen::Matrix<double, 6, 1>;
+using Mat6 = Eigen::Matrix<double, 6, 6>;
+using RowMatX = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+
+using Arr1 = nb::ndarray<double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+using Arr2 = nb::ndarray<double, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
+
+static const double INF = std::numeric_limits<double>::infinity();
+static const double NaN = std::numeric_limits<double>::quiet_NaN();
+
+// ------------------------------------------------------------------ array helpers
+static Eigen::Map<VecX> vec(Arr1 &a, Eigen::Index n, const char *what) {
+  if ((Eigen::Index)a.shape(0) != n)
+    throw nb::value_error((std::string(what) + ": expected " + std::to_string(n) + " entries, got " +
+                           std::to_string(a.shape(0))).c_str());
+  return Eigen::Map<VecX>(a.data(), n);
+}
+static Eigen::Map<RowMatX> mat(Arr2 &a, Eigen::Index r, Eigen::Index c, const char *what) {
+  if ((Eigen::Index)a.shape(0) != r || (Eigen::Index)a.shape(1) != c)
+    throw nb::value_error((std::string(what) + ": expected shape (" + std::to_string(r) + ", " +
+                           std::to_string(c) + "), got (" + std::to_string(a.shape(0)) + ", " +
+                           std::to_string(a.shape(1)) + ")").c_str());
+  return Eigen::Map<RowMatX>(a.data(), r, c);
+}
+
+// ------------------------------------------------------------------ the step methods
+enum Method { PINV = 0, LEFT_PINV, RIGHT_PINV, DLS, TRANSPOSE, GD, GD_BB, N_METHODS };
+static const char *METHOD_NAMES[N_METHODS] = {"pinv", "left-pinv", "right-pinv", "dls",
+                                              "transpose", "gd", "gd-bb"};
+
+struct StepParams {  // teleop.ik.methods.StepState's parameters
+  double rcond = 1e-6, damping = 3e-3, lm_weight = 1.0, posture_weight = 0.0;
+  bool buss = true;
+  double bb_alpha0 = 0.5, bb_alpha_min = 1e-3, bb_alpha_max = 1e3;
+};
+
+struct StepMemory {  // gd-bb's memory (StepState.g_prev, s_prev, bb_alpha)
+  VecX g_prev, s_prev;
+  bool has_g = false, has_s = false, has_alpha = false;
+  double bb_alpha = 0.0;
+  void reset() { has_g = has_s = has_alpha = false; }
+  void took_step(const VecX &s) {
+    if (has_g) { s_prev = s; has_s = true; }
+  }
+};
+
+static const double COND_MAX = 1e8;  // teleop.linalg.COND_MAX
+
+// Workspace of one step: every buffer sized once per (m, n), so a step allocates nothing.
+struct Stepper {
+  Eigen::Index m = -1, n = -1;
+  MatX B, V, G, Jt;  // Jacobi SVD: B (p x r, p >= r) and V (r x r); Gram matrix; J^T
+  VecX sigma, x_m, x_n, z, g, y, u;
+  Eigen::SelfAdjointEigenSolver<MatX> eig;
+  Eigen::PartialPivLU<MatX> lu;
+  Eigen::LLT<MatX> llt;
+  int sweeps = 0;
+
+  void size(Eigen::Index m_, Eigen::Index n_) {
+    if (m_ == m && n_ == n) return;
+    m = m_; n = n_;
+    Eigen::Index p = std::max(m, n), r = std::min(m, n), k = std::min(m, n);
+    B.resize(p, r); V.resize(r, r); sigma.resize(r);
+    G.resize(k, k); Jt.resize(n, m);
+    x_m.resize(m); x_n.resize(n); z.resize(n); g.resize(n); y.resize(n); u.resize(std::max(m, n));
+    eig = Eigen::SelfAdjointEigenSolver<MatX>(k);
+    lu = Eigen::PartialPivLU<MatX>(k);
+    llt = Eigen::LLT<MatX>(k);
+  }
+
+  // One-sided (Hestenes) Jacobi SVD of J: B = J (tall or square) or J^T (wide); B V -> columns U Sigma.
+  // Relative accuracy for small singular values (Demmel & Veselic), unlike the eigenvalues of J J^T.
+  void jacobi(const MatX &J) {
+    if (m >= n) B = J; else B = J.transpose();
+    const Eigen::Index r = B.cols();
+    V.setIdentity();
+    const double eps = std::numeric_limits<double>::epsilon();
+    for (sweeps = 0; sweeps < 60; ++sweeps) {
+      bool rotated = false;
+      for (Eigen::Index i = 0; i + 1 < r; ++i)
+        for (Eigen::Index j = i + 1; j < r; ++j) {
+          const double a = B.col(i).squaredNorm(), b = B.col(j).squaredNorm(), c = B.col(i).dot(B.col(j));
+          if (std::abs(c) <= eps * std::sqrt(a * b) || c == 0.0) continue;
+          rotated = true;
+          const double zeta = (b - a) / (2.0 * c);
+          const double t = std::copysign(1.0, zeta) / (std::abs(zeta) + std::sqrt(1.0 + zeta * zeta));
+          const double cs = 1.0 / std::sqrt(1.0 + t * t), sn = cs * t;
+          for (Eigen::Index k = 0; k < B.rows(); ++k) {
+            const double bi = B(k, i), bj = B(k, j);
+            B(k, i) = cs * bi - sn * bj; B(k, j) = sn * bi + cs * bj;
+          }
+          for (Eigen::Index k = 0; k < r; ++k) {
+            const double vi = V(k, i), vj = V(k, j);
+            V(k, i) = cs * vi - sn * vj; V(k, j) = sn * vi + cs * vj;
+          }
+        }
+      if (!rotated) break;
+    }
+    for (Eigen::Index k = 0; k < r; ++k) sigma(k) = B.col(k).norm();
+  }
+
+  // out = J+ x with the Jacobi factors (W+ = 1/sigma above rcond * sigma_max, else 0).
+  void pinv_apply(const Eigen::Ref<const VecX> &x, double rcond, Eigen::Ref<VecX> out) const {
+    const double smax = sigma.size() ? sigma.maxCoeff() : 0.0, cut = rcond * smax;
+    out.setZero();
+    for (Eigen::Index k = 0; k < sigma.size(); ++k) {
+      const double s = sigma(k);
+      if (!(s > cut)) continue;
+      if (m >= n) out.noalias() += V.col(k) * (B.col(k).dot(x) / (s * s));   // J = W V^T
+      else out.noalias() += B.col(k) * (V.col(k).dot(x) / (s * s));          // J^T = W V^T
+    }
+  }
+
+  double cond_from_sigma() const {
+    const double smax = sigma.maxCoeff(), smin = sigma.minCoeff();
+    return smin <= 0.0 ? INF : smax / smin;
+  }
+
+  // Gram matrix of the smaller side and its eigenvalues: cond(J) = sqrt(lam_max / lam_min).
+  double gram_cond(const MatX &J, bool tall_side) {
+    if (tall_side) G.noalias() = J.transpose() * J; else G.noalias() = J * J.transpose();
+    eig.compute(G, Eigen::EigenvaluesOnly);
+    const double lo = eig.eigenvalues()(0), hi = eig.eigenvalues()(G.rows() - 1);
+    if (hi <= 0.0 || lo <= hi / (COND_MAX * COND_MAX)) return lo <= 0.0 ? INF : std::sqrt(hi / lo);
+    return -1.0;  // regular
+  }
+
+  // dq for one method. Returns "" or an error text (a closed form meeting a singular J).
+  std::string step(int method, const MatX &J, const VecX &e, const VecX *d_post, const StepParams &p,
+                   StepMemory &mem, Eigen::Ref<VecX> dq) {
+    size(J.rows(), J.cols());
+    const bool post = d_post != nullptr && p.posture_weight > 0.0;
+    if (post) z = p.posture_weight * (*d_post);
+    switch (method) {
+      case PINV: {
+        jacobi(J);
+        pinv_apply(e, p.rcond, dq);
+        if (post) {
+          x_m.noalias() = J * z;
+          pinv_apply(x_m, p.rcond, x_n);
+          dq += z - x_n;
+        }
+        return "";
+      }
+      case LEFT_PINV: {
+        if (m < n)
+          return "left pseudo-inverse needs a tall matrix (rows >= columns), got " + std::to_string(m) + "x" +
+                 std::to_string(n);
+        double c = gram_cond(J, true);
+        if (c >= 0.0) return "left pseudo-inverse: condition number " + std::to_string(c) + " exceeds 1e+08";
+        lu.compute(G);
+        x_n.noalias() = J.transpose() * e;
+        dq = lu.solve(x_n);
+        if (post) {
+          x_m.noalias() = J * z;
+          x_n.noalias() = J.transpose() * x_m;
+          dq += z - lu.solve(x_n);
+        }
+        return "";
+      }
+      case RIGHT_PINV: {
+        if (m > n)
+          return "right pseudo-inverse needs a wide matrix (rows <= columns), got " + std::to_string(m) + "x" +
+                 std::to_string(n);
+        double c = gram_cond(J, false);
+        if (c >= 0.0) return "right pseudo-inverse: condition number " + std::to_string(c) + " exceeds 1e+08";
+        lu.compute(G);
+        x_m = lu.solve(e);
+        dq.noalias() = J.transpose() * x_m;
+        if (post) {
+          u.head(m).noalias() = J * z;
+          x_m = lu.solve(u.head(m));
+          dq += z;
+          dq.noalias() -= J.transpose() * x_m;
+        }
+        return "";
+      }
+      case DLS: {
+        const double lam2 = p.damping * p.damping + p.lm_weight * 0.5 * e.squaredNorm();
+        if (m <= n) {
+          G.noalias() = J * J.transpose();
+          G.diagonal().array() += lam2;
+          llt.compute(G);
+          x_m = llt.solve(e);
+          dq.noalias() = J.transpose() * x_m;
+          if (post) {
+            u.head(m).noalias() = J * z;
+            x_m = llt.solve(u.head(m));
+            dq += z;
+            dq.noalias() -= J.transpose() * x_m;
+          }
+        } else {
+          G.noalias() = J.transpose() * J;
+          G.diagonal().array() += lam2;
+          llt.compute(G);
+          x_n.noalias() = J.transpose() * e;
+          dq = llt.solve(x_n);
+          if (post) {
+            x_m.noalias() = J * z;
+            x_n.noalias() = J.transpose() * x_m;
+            dq += z - llt.solve(x_n);
+          }
+        }
+        return "";
+      }
+      case TRANSPOSE: {
+        g.noalias() = J.transpose() * e;
+        dq = g;
+        if (p.buss) {
+          x_m.noalias() = J * g;
+          const double den = x_m.squaredNorm();
+          if (den > 0.0) dq *= e.dot(x_m) / den;
+        }
+        return "";
+      }
+      case GD:
+        dq.noalias() = J.transpose() * e;
+        return "";
+      case GD_BB: {
+        g.noalias() = -(J.transpose() * e);  // grad E
+        double a = mem.has_alpha ? mem.bb_alpha : p.bb_alpha0;
+        if (mem.has_g && mem.has_s) {
+          y = g - mem.g_prev;
+          const double yy = y.squaredNorm(), sy = mem.s_prev.dot(y);
+          if (yy > 1e-300 && sy > 0.0) a = sy / yy;
+        }
+        a = std::min(std::max(a, p.bb_alpha_min), p.bb_alpha_max);
+        mem.bb_alpha = a; mem.has_alpha = true;
+        mem.g_prev = g; mem.has_g = true; mem.has_s = false;
+        dq = -a * g;
+        return "";
+      }
+    }
+    return "unknown method " + std::to_string(method);
+  }
+};
+
+// ------------------------------------------------------------------ the robot
+static pin::FrameIndex find_frame(const pin::Model &model, const std::string &name) {
+  const pin::FrameType types[] = {pin::BODY, pin::OP_FRAME, pin::FIXED_JOINT, pin::JOINT};
+  for (auto t : types)
+    if (model.existFrame(name, t)) return model.getFrameId(name, t);
+  throw nb::value_error(("unknown end-effector frame '" + name + "'").c_str());
+}
+
+// Build the model from URDF text and reduce it exactly as teleop.robot.Robot does (the joints to lock and
+// the full model's reference q come from Python, so both agree by construction; the tests check FK).
+static pin::Model build_model(const std::string &xml, const std::vector<std::string> &lock,
+                              const VecX &q_ref) {
+  pin::Model full;
+  pin::urdf::buildModelFromXML(xml, full);
+  if (lock.empty()) return full;
+  if (q_ref.size() != full.nq) throw nb::value_error("q_ref does not match the full model's nq");
+  // A joint named like a link makes buildReducedModel fail (teleop.robot._reduce): rename it meanwhile.
+  std::vector<std::pair<std::string, std::string>> clash;
+  for (pin::JointIndex j = 1; j < (pin::JointIndex)full.njoints; ++j)
+    if (full.existFrame(full.names[j], pin::BODY)) clash.emplace_back(full.names[j], full.names[j] + "#joint");
+  auto rename = [](pin::Model &m, const std::string &a, const std::string &b) {
+    for (auto &n : m.names) if (n == a) n = b;
+    for (auto &f : m.frames) if (f.type == pin::JOINT && f.name == a) f.name = b;
+  };
+  for (auto &c : clash) rename(full, c.first, c.second);
+  std::vector<pin::JointIndex> ids;
+  for (auto &name : lock) {
+    std::string n = name;
+    for (auto &c : clash) if (c.first == name) n = c.second;
+    if (!full.existJointName(n)) throw nb::value_error(("cannot lock unknown joint '" + name + "'").c_str());
+    ids.push_back(full.getJointId(n));
+  }
+  pin::Model model;
+  pin::buildReducedModel(full, ids, q_ref, model);
+  for (auto &c : clash) rename(model, c.second, c.first);
+  return model;
+}
+
+struct Robot {
+  pin::Model model;
+  pin::Data data;
+  pin::FrameIndex ee;
+  int nq, nv;
+  pin::Data::Matrix6x J6;  // scratch Jacobian (6 x nv)
+
+  Robot(const std::string &xml, const std::vector<std::string> &lock, const VecX &q_ref,
+        const std::string &ee_frame)
+      : model(build_model(xml, lock, q_ref)), data(model), ee(find_frame(model, ee_frame)),
+        nq(model.nq), nv(model.nv), J6(6, model.nv) {}
+
+  // T_world_ee and the LOCAL frame Jacobian in one pass (teleop.robot.Robot.fk_jacobian).
+  void fk_jacobian(const Eigen::Ref<const VecX> &q, pin::SE3 &T, MatX &J) {
+    pin::computeJointJacobians(model, data, q);
+    T = pin::updateFramePlacement(model, data, ee);
+    J.setZero();
+    pin::getFrameJacobian(model, data, ee, pin::LOCAL, J);
+  }
+  void integrate(const Eigen::Ref<const VecX> &q, const Eigen::Ref<const VecX> &v, Eigen::Ref<VecX> out) {
+    pin::integrate(model, q, v, out);
+  }
+  void difference(const Eigen::Ref<const VecX> &q0, const Eigen::Ref<const VecX> &q1, Eigen::Ref<VecX> out) {
+    pin::difference(model, q0, q1, out);
+  }
+};
+
+enum Task { POSE = 0, POSITION = 1 };
+
+// e, J of a task at (T, J_local) (teleop.ik.tasks): pose (6) or position (3).
+static void pose_task(const pin::SE3 &T, const MatX &Jl, const pin::SE3 &target, VecX &e, MatX &J, Mat6 &Jlog) {
+  const pin::SE3 M = T.actInv(target);
+  e = pin::log6(M).toVector();
+  pin::Jlog6(M.inverse(), Jlog);
+  J.noalias() = Jlog * Jl;
+}
+static void position_task(const pin::SE3 &T, const MatX &Jl, const pin::SE3 &target, VecX &e, MatX &J) {
+  e = target.translation() - T.translation();
+  J.noalias() = T.rotation() * Jl.topRows(3);
+}
+
+static void distance(const pin::SE3 &a, const pin::SE3 &b, double &dp, double &dr) {
+  dp = (b.translation() - a.translation()).norm();
+  dr = pin::log3(Eigen::Matrix3d(a.rotation().transpose() * b.rotation())).norm();
+}
+
+static pin::SE3 se3_from(const Eigen::Ref<const Vec3> &p, const double *xyzw) {
+  Eigen::Quaterniond qt(xyzw[3], xyzw[0], xyzw[1], xyzw[2]);
+  return pin::SE3(qt.normalized().toRotationMatrix(), p);
+}
+static void se3_to(const pin::SE3 &T, double *out16) {  // row-major 4 x 4 homogeneous matrix
+  Eigen::Map<Eigen::Matrix<double, 4, 4, Eigen::RowMajor>> M(out16);
+  M.setIdentity();
+  M.topLeftCorner<3, 3>() = T.rotation();
+  M.topRightCorner<3, 1>() = T.translation();
+}
+static pin::SE3 se3_of(const double *m16) {
+  Eigen::Map<const Eigen::Matrix<double, 4, 4, Eigen::RowMajor>> M(m16);
+  return pin::SE3(Eigen::Matrix3d(M.topLeftCorner<3, 3>()), Vec3(M.topRightCorner<3, 1>()));
+}
+
+// ------------------------------------------------------------------ the controller
+// Mirrors teleop.control.controller (Status, modes, the order of the safety layer).
+enum Status { OK = 0, INTERPOLATED, EXTRAPOLATED, VELOCITY_CLAMPED, SINGULAR_SLOWDOWN, JOINT_LIMIT,
+              REJECTED_INPUT, STALE_HOLD, SINGULAR_HALT, HALTED };
+enum Mode { TRACK = 0, HOLD = 1, HALT = 2 };
+enum Kind { K_INTERPOLATED = 0, K_EXTRAPOLATED = 1, K_HELD = 2, K_NONE = 3 };
+
+struct CtlParams {  // ControllerParams
+  double dt = 0.001;
+  int method = DLS;
+  double alpha = 1.0;
+  int steps_per_tick = 1;
+  double hold_after_s = 0.1, halt_after_s = 0.5, resume_distance_m = 0.02, resume_angle_rad = 0.2;
+  double max_ee_speed_mps = 1.0, max_ee_angular_speed_radps = 3.0;
+  double cond_slowdown = 30.0, cond_halt = 100.0, max_error_m = 0.5;
+  StepParams step;
+};
+
+struct CtlState {  // ControllerState
+  int mode = HALT;
+  VecX v;
+  bool has_goal = false;
+  pin::SE3 goal = pin::SE3::Identity();
+  bool engaged = false;
+  bool has_clutch = false;
+  pin::SE3 clutch_ee = pin::SE3::Identity(), clutch_op = pin::SE3::Identity();
+  double cond_prev = 1.0;
+  bool singular_halt = false;
+  StepMemory mem;
+  double err_pos_m = NaN, err_rot_rad = NaN;
+  Vec6 err = Vec6::Zero();
+  pin::SE3 T_ee = pin::SE3::Identity();
+  bool has_T_ee = false;
+  int iterations = 0;
+  bool captured = false, inhibit = false;
+  std::string fault;
+  bool has_fault = false;
+  long faults = 0;
+  bool fault_braking = false;
+  double cond = NaN;  // the condition number of this tick's task Jacobian (nan when no IK step ran)
+};
+
+static double uniform_scale(const VecX &v, const VecX &limit) {
+  double k = 1.0;
+  for (Eigen::Index i = 0; i < v.size(); ++i) {
+    const double a = std::abs(v(i));
+    if (a > limit(i)) k = std::min(k, limit(i) / a);
+  }
+  return k;
+}
+static double stopping_speed(double d, double a, double dt) {
+  const double adt = a * dt;
+  return adt * (std::sqrt(2.0 * std::max(d, 0.0) / (adt * dt) + 0.25) - 0.5);
+}
+static double singularity_scale(double cond, double low, double high, bool away) {
+  if (away) { low *= 2.0; high *= 2.0; }
+  if (!std::isfinite(cond) || cond >= high) return 0.0;
+  if (cond <= low) return 1.0;
+  return (high - cond) / (high - low);
+}
+
+struct Controller {
+  Robot robot;
+  CtlParams p;
+  VecX q_rest, v_max, dv_max, lo_q, hi_q, a_lim, lower, upper;
+  std::vector<int> iq, iv;
+  // buffers
+  pin::SE3 T, Tk;
+  MatX Jl, Jl0, J;
+  VecX e, dq, d_post, q_ik, q_next, s, v_des, v, tw, q_tmp;
+  Mat6 Jlog;
+  Stepper stepper;
+
+  Controller(const std::string &xml, const std::vector<std::string> &lock, const VecX &q_ref,
+             const std::string &ee, const CtlParams &params, const VecX &q_rest_, const VecX &v_max_,
+             const VecX &a_max, const VecX &lower_, const VecX &upper_, const std::vector<int> &iq_,
+             const std::vector<int> &iv_, double margin)
+      : robot(xml, lock, q_ref, ee), p(params), q_rest(q_rest_), v_max(v_max_), lower(lower_), upper(upper_),
+        iq(iq_), iv(iv_) {
+    const int nq = robot.nq, nv = robot.nv;
+    if (q_rest.size() != nq || v_max.size() != nv || a_max.size() != nv || lower.size() != nq ||
+        upper.size() != nq)
+      throw nb::value_error("controller arrays do not match the robot's nq / nv");
+    if (p.method < 0 || p.method >= N_METHODS) throw nb::value_error("unknown method id");
+    dv_max = a_max * p.dt;
+    lo_q.resize(iq.size()); hi_q.resize(iq.size()); a_lim.resize(iq.size());
+    for (size_t k = 0; k < iq.size(); ++k) {
+      lo_q(k) = lower(iq[k]) + margin; hi_q(k) = upper(iq[k]) - margin; a_lim(k) = a_max(iv[k]);
+    }
+    Jl.resize(6, nv); Jl0.resize(6, nv); J.resize(6, nv);
+    e.resize(6); dq.resize(nv); d_post.resize(nv); q_ik.resize(nq); q_next.resize(nq); s.resize(nv);
+    v_des.resize(nv); v.resize(nv); tw.resize(6); q_tmp.resize(nq);
+    stepper.size(6, nv);
+  }
+
+  CtlState initial_state() const {
+    CtlState st;
+    st.v = VecX::Zero(robot.nv);
+    st.mem.g_prev = VecX::Zero(robot.nv);
+    st.mem.s_prev = VecX::Zero(robot.nv);
+    return st;
+  }
+
+  // One tick (teleop.control.controller.Controller.tick). ref_kind K_NONE: no reference.
+  int tick(CtlState &st, const Eigen::Ref<const VecX> &q, int ref_kind, double age_s, bool new_target,
+           const Vec3 &pos, const double *quat, bool relative, bool engaged, bool new_session,
+           Eigen::Ref<VecX> q_cmd) {
+    int status = OK;
+    robot.fk_jacobian(q, T, Jl);
+    Jl0 = Jl;
+    st.T_ee = T; st.has_T_ee = true;
+    st.iterations = 0;
+    st.cond = NaN;
+
+    // ---- goal (Controller._goal)
+    st.captured = false;
+    bool has_goal = false, fresh = false;
+    pin::SE3 goal;
+    const bool has_ref = ref_kind != K_NONE;
+    if (has_ref) {
+      if (ref_kind == K_INTERPOLATED) status = INTERPOLATED;
+      else if (ref_kind == K_EXTRAPOLATED) status = EXTRAPOLATED;
+      fresh = engaged && age_s <= p.hold_after_s && !st.inhibit;
+      const pin::SE3 T_op = se3_from(pos, quat);
+      if (!relative) {
+        st.engaged = engaged; st.has_clutch = false;
+        has_goal = engaged;
+        if (engaged) goal = T_op;
+      } else {
+        if (engaged && (!st.engaged || !st.has_clutch || new_session)) {
+          st.clutch_ee = T; st.clutch_op = T_op; st.has_clutch = true;
+          st.captured = true;
+          st.mem.reset();
+        }
+        st.engaged = engaged;
+        if (!engaged || !st.has_clutch) {
+          fresh = false;
+        } else {
+          const Eigen::Matrix3d R = T_op.rotation() * st.clutch_op.rotation().transpose() * st.clutch_ee.rotation();
+          const Vec3 pp = st.clutch_ee.translation() + (T_op.translation() - st.clutch_op.translation());
+          goal = pin::SE3(R, pp);
+          has_goal = true;
+        }
+      }
+    }
+
+    // ---- mode transitions
+    const double age = has_ref ? age_s : INF;
+    bool rejected = false;
+    if (st.mode == HALT) {
+      if (st.fault_braking) st.fault_braking = st.v.cwiseAbs().maxCoeff() != 0.0;
+      if (!st.fault_braking && fresh && has_goal) {
+        double dp, dr;
+        distance(T, goal, dp, dr);
+        if (st.captured || (dp <= p.resume_distance_m && dr <= p.resume_angle_rad)) st.mode = TRACK;
+        else if (new_target) rejected = true;
+      }
+    } else if (age > p.halt_after_s) {
+      st.mode = HALT;
+    } else if (!fresh) {
+      st.mode = HOLD;
+    } else {
+      st.mode = TRACK;
+    }
+    if (st.mode == TRACK && has_goal) {
+      st.goal = goal; st.has_goal = true;
+      if (new_target && p.method == GD_BB) st.mem.reset();
+    }
+
+    // ---- IK toward the goal (or braking)
+    v_des.setZero();
+    double cond = st.cond_prev;
+    if (st.has_goal) distance(T, st.goal, st.err_pos_m, st.err_rot_rad);
+    st.err.setZero();
+    if (st.mode != HALT && st.has_goal) {
+      std::string fault;
+      try {
+        q_ik = q;
+        for (int k = 0; k < p.steps_per_tick; ++k) {
+          if (k) robot.fk_jacobian(q_ik, Tk, Jl); else Tk = T;
+          pose_task(Tk, Jl, st.goal, e, J, Jlog);
+          if (!e.allFinite()) throw std::runtime_error("the task error is not finite");
+          if (k == 0) st.err = e;
+          st.iterations = k + 1;
+          const double n = e.head<3>().norm();
+          if (n > p.max_error_m) e *= p.max_error_m / n;
+          if (k == 0) {
+            double c = stepper.gram_cond(J, J.rows() > J.cols());
+            if (c < 0.0) {
+              const auto &ev = stepper.eig.eigenvalues();
+              c = std::sqrt(ev(ev.size() - 1) / ev(0));
+            }
+            cond = c;
+            st.cond = c;
+          }
+          const bool post = p.step.posture_weight > 0.0;
+          if (post) robot.difference(q_ik, q_rest, d_post);
+          std::string err = stepper.step(p.method, J, e, post ? &d_post : nullptr, p.step, st.mem, dq);
+          if (!err.empty()) throw std::runtime_error("SingularJacobianError: " + err);
+          robot.integrate(q_ik, p.alpha * dq, q_next);
+          robot.difference(q_ik, q_next, s);
+          st.mem.took_step(s);
+          q_ik = q_next;
+        }
+        robot.difference(q, q_ik, v_des);
+        v_des /= p.dt;
+        if (st.mode == HOLD) status = std::max(status, (int)STALE_HOLD);
+      } catch (const std::exception &ex) {
+        fault = ex.what();
+        if (fault.empty()) fault = "exception";
+      }
+      if (!fault.empty()) {
+        st.faults += 1;
+        if (!st.has_fault) { st.fault = "teleop.ik.kernel (C++) tick: " + fault + "\n"; st.has_fault = true; }
+        st.mode = HALT;
+        st.fault_braking = true;
+        st.mem.reset();
+        st.iterations = 0;
+        v_des.setZero();
+        cond = st.cond_prev;
+        status = std::max(status, (int)HALTED);
+      }
+    } else {
+      status = std::max(status, (int)HALTED);
+    }
+
+    // ---- safety layer
+    const double k_v = uniform_scale(v_des, v_max);
+    v_des *= k_v;
+    tw.noalias() = Jl0 * v_des;
+    const double lin = tw.head<3>().squaredNorm(), ang = tw.tail<3>().squaredNorm();
+    const double k_c = std::min({1.0, p.max_ee_speed_mps / std::sqrt(std::max(lin, 1e-300)),
+                                 p.max_ee_angular_speed_radps / std::sqrt(std::max(ang, 1e-300))});
+    v_des *= k_c;
+    if (k_v < 1.0 || k_c < 1.0) status = std::max(status, (int)VELOCITY_CLAMPED);
+    if (st.mode != HALT && st.has_goal) {
+      const bool away = cond < st.cond_prev;
+      double k_s = singularity_scale(cond, p.cond_slowdown, p.cond_halt, away);
+      if (st.singular_halt && cond > p.cond_slowdown && !away) k_s = 0.0;
+      st.singular_halt = k_s == 0.0;
+      if (k_s < 1.0) {
+        v_des *= k_s;
+        status = std::max(status, (int)(k_s == 0.0 ? SINGULAR_HALT : SINGULAR_SLOWDOWN));
+      }
+      st.cond_prev = cond;
+    }
+    // acceleration limit: one factor on the change of velocity
+    v = v_des - st.v;  // dv
+    const double k_a = uniform_scale(v, dv_max);
+    v = st.v + k_a * v;
+    if (k_a < 1.0 && status < VELOCITY_CLAMPED) status = VELOCITY_CLAMPED;
+    bool hit = false;
+    for (size_t k = 0; k < iq.size(); ++k) {
+      const double qi = q(iq[k]), vp = st.v(iv[k]), dvm = dv_max(iv[k]);
+      double hi = stopping_speed(hi_q(k) - qi, a_lim(k), p.dt);
+      double lo = -stopping_speed(qi - lo_q(k), a_lim(k), p.dt);
+      hi = std::max(hi, vp - dvm);
+      lo = std::min(lo, vp + dvm);
+      const double vi = v(iv[k]);
+      const double c = std::min(std::max(vi, lo), hi);
+      if (c != vi) { hit = true; v(iv[k]) = c; }
+    }
+    if (hit) status = std::max(status, (int)JOINT_LIMIT);
+    if (!v.allFinite()) {
+      for (Eigen::Index i = 0; i < v.size(); ++i)
+        v(i) = st.v(i) - std::min(std::max(st.v(i), -dv_max(i)), dv_max(i));
+      status = std::max(status, (int)REJECTED_INPUT);
+    }
+    st.v = v;
+    robot.integrate(q, v * p.dt, q_tmp);
+    for (Eigen::Index i = 0; i < q_tmp.size(); ++i) q_cmd(i) = std::min(std::max(q_tmp(i), lower(i)), upper(i));
+    return rejected ? (int)REJECTED_INPUT : status;
+  }
+};
+
+// ------------------------------------------------------------------ the offline solver
+// teleop.ik.solve._attempt / run_restarts, for the pose and position tasks.
+struct SolveParams {
+  int method = DLS, task = POSE;
+  double alpha = 1.0, tol_pos = 1e-6, tol_rot = 1e-5, tol_grad = 1e-9;
+  int max_iters = 100;
+  double max_step = 0.5;
+  StepParams step;
+};
+
+struct SolveResult {
+  bool converged = false;
+  long iterations = 0;
+  double pos_err = NaN, rot_err = NaN, grad_norm = NaN;
+  int restarts_used = 0;
+  std::string status = "max-iters";
+};
+
+struct Solver {
+  Robot robot;
+  VecX lower, upper;
+  std::vector<int> iq, iv;
+  pin::SE3 T;
+  MatX Jl, J, J_new, Jw;
+  VecX e, e_new, dq, q, q_new, q_best, g, JJg, s, q_tmp;
+  std::vector<double> recent;
+  Mat6 Jlog;
+  Stepper stepper;
+  std::vector<char> blocked, hit;
+
+  Solver(const std::string &xml, const std::vector<std::string> &lock, const VecX &q_ref, const std::string &ee,
+         const VecX &lower_, const VecX &upper_, const std::vector<int> &iq_, const std::vector<int> &iv_)
+      : robot(xml, lock, q_ref, ee), lower(lower_), upper(upper_), iq(iq_), iv(iv_) {
+    const int nq = robot.nq, nv = robot.nv;
+    if (lower.size() != nq || upper.size() != nq) throw nb::value_error("limits do not match nq");
+    Jl.resize(6, nv); dq.resize(nv); q.resize(nq); q_new.resize(nq); q_best.resize(nq); g.resize(nv);
+    s.resize(nv); q_tmp.resize(nq);
+    blocked.resize(iq.size()); hit.resize(iq.size());
+  }
+
+  void measure(const VecX &qq, int task, const pin::SE3 &tgt, VecX &ee, MatX &JJ) {
+    robot.fk_jacobian(qq, T, Jl);
+    if (task == POSE) pose_task(T, Jl, tgt, ee, JJ, Jlog); else position_task(T, Jl, tgt, ee, JJ);
+  }
+  void errors(int task, const VecX &ee, double &pe, double &re) const {
+    if (task == POSE) {
+      const pin::SE3 M = pin::exp6(pin::Motion(Vec6(ee)));
+      pe = M.translation().norm(); re = ee.tail<3>().norm();
+    } else { pe = ee.norm(); re = 0.0; }
+  }
+  void clamp(VecX &qq) const {
+    for (Eigen::Index i = 0; i < qq.size(); ++i) qq(i) = std::min(std::max(qq(i), lower(i)), upper(i));
+  }
+
+  // alpha * step scaled to |dq|_inf <= max_step, with the joints it would push through a limit taken out
+  // (an active set). Returns 0 ok, 1 not finite, 2 singular (text in err).
+  int limited_step(const SolveParams &sp, StepMemory &mem, std::string &err) {
+    Jw = J;
+    std::fill(blocked.begin(), blocked.end(), 0);
+    while (true) {
+      err = stepper.step(sp.method, Jw, e, nullptr, sp.step, mem, dq);
+      if (!err.empty()) return 2;
+      dq *= sp.alpha;
+      const double big = dq.size() ? dq.cwiseAbs().maxCoeff() : 0.0;
+      if (!std::isfinite(big)) return 1;
+      if (big > sp.max_step) dq *= sp.max_step / big;
+      if (iq.empty()) return 0;
+      robot.integrate(q, dq, q_tmp);
+      bool any_new = false;
+      for (size_t k = 0; k < iq.size(); ++k) {
+        const double qn = q_tmp(iq[k]), d = dq(iv[k]);
+        hit[k] = (qn < lower(iq[k]) && d < 0) || (qn > upper(iq[k]) && d > 0);
+        if (hit[k] && !blocked[k]) any_new = true;
+      }
+      if (!any_new) return 0;
+      MatX Jtry = J;
+      for (size_t k = 0; k < iq.size(); ++k) {
+        blocked[k] = blocked[k] || hit[k];
+        if (blocked[k]) Jtry.col(iv[k]).setZero();
+      }
+      if (sp.method == LEFT_PINV || sp.method == RIGHT_PINV) {
+        Eigen::JacobiSVD<MatX> svd(Jtry);
+        const auto &w = svd.singularValues();
+        const double c = w(w.size() - 1) <= 0.0 ? INF : w(0) / w(w.size() - 1);
+        if (c > COND_MAX) return 0;
+      }
+      Jw = Jtry;
+    }
+  }
+
+  // Halve dq until E at the new clamped q is <= bound.
+  double descend(const SolveParams &sp, const pin::SE3 &tgt, double bound) {
+    double E_new = INF;
+    for (int h = 0; h <= 20; ++h) {
+      robot.integrate(q, dq, q_new);
+      clamp(q_new);
+      measure(q_new, sp.task, tgt, e_new, J_new);
+      E_new = 0.5 * e_new.squaredNorm();
+      if (E_new <= bound) break;
+      dq *= 0.5;
+    }
+    return E_new;
+  }
+
+  SolveResult attempt(const SolveParams &sp, const pin::SE3 &tgt, const VecX &q0, bool tall) {
+    SolveResult r;
+    StepMemory mem;
+    mem.g_prev = VecX::Zero(robot.nv); mem.s_prev = VecX::Zero(robot.nv);
+    q = q0;
+    measure(q, sp.task, tgt, e, J);
+    double E = 0.5 * e.squaredNorm();
+    recent.assign(1, E);
+    long it = 0;
+    std::string status = "max-iters";
+    while (true) {
+      double pe, re;
+      errors(sp.task, e, pe, re);
+      g.noalias() = J.transpose() * e;
+      if ((pe <= sp.tol_pos && re <= sp.tol_rot) || (tall && g.norm() <= sp.tol_grad)) { status = "converged"; break; }
+      if (it >= sp.max_iters) break;
+      std::string err;
+      const int rc = limited_step(sp, mem, err);
+      if (rc == 2) { status = "singular"; break; }
+      if (rc == 1) { status = "stalled"; break; }
+      double bound = E;
+      if (sp.method == GD_BB) bound = *std::max_element(recent.begin(), recent.end());
+      double E_new = descend(sp, tgt, bound);
+      if (E_new > bound) {
+        g.noalias() = J.transpose() * e;
+        JJg.noalias() = J * g;
+        const double den = JJg.squaredNorm();
+        dq = g * (den > 0.0 ? e.dot(JJg) / den : 1.0);
+        const double big = dq.size() ? dq.cwiseAbs().maxCoeff() : 0.0;
+        if (big > sp.max_step) dq *= sp.max_step / big;
+        E_new = descend(sp, tgt, bound);
+      }
+      ++it;
+      if (E_new > bound) { status = "stalled"; break; }
+      robot.difference(q, q_new, s);
+      mem.took_step(s);
+      q.swap(q_new); e.swap(e_new); J.swap(J_new); E = E_new;
+      recent.push_back(E);
+      if (recent.size() > 10) recent.erase(recent.begin());
+    }
+    double pe, re;
+    errors(sp.task, e, pe, re);
+    r.converged = status == "converged"; r.iterations = it; r.pos_err = pe; r.rot_err = re;
+    r.grad_norm = (J.transpose() * e).norm(); r.status = status;
+    return r;
+  }
+
+  // From starts[0], then the other rows in order: the first converged attempt, else the smallest error.
+  SolveResult solve(const SolveParams &sp, const pin::SE3 &tgt, const Eigen::Ref<const RowMatX> &starts,
+                    Eigen::Ref<VecX> q_out) {
+    const bool tall = (sp.task == POSE ? 6 : 3) > robot.nv;
+    SolveResult best;
+    bool have = false;
+    long total = 0;
+    for (Eigen::Index i = 0; i < starts.rows(); ++i) {
+      SolveResult r = attempt(sp, tgt, starts.row(i).transpose(), tall);
+      total += r.iterations;
+      r.restarts_used = (int)i;
+      if (!have || r.converged || (!best.converged && r.pos_err + r.rot_err < best.pos_err + best.rot_err)) {
+        best = r; have = true; q_best = q;
+      }
+      if (r.converged) break;
+    }
+    best.iterations = total;
+    q_out = q_best;
+    return best;
+  }
+};
+
+// ------------------------------------------------------------------ bindings
+static int method_id(const std::string &name) {
+  for (int i = 0; i < N_METHODS; ++i) if (name == METHOD_NAMES[i]) return i;
+  throw nb::value_error(("unknown IK method '" + name + "'").c_str());
+}
+
+NB_MODULE(_kernel, m) {
+  m.doc() = "teleop's compiled tick and IK (C++ on Pinocchio); teleop/ik and teleop/control hold the numpy reference";
+  m.attr("METHODS") = std::vector<std::string>(METHOD_NAMES, METHOD_NAMES + N_METHODS);
+  m.def("method_id", &method_id);
+
+  nb::class_<StepParams>(m, "StepParams")
+      .def(nb::init<>())
+      .def_rw("rcond", &StepParams::rcond).def_rw("damping", &StepParams::damping)
+      .def_rw("lm_weight", &StepParams::lm_weight).def_rw("posture_weight", &StepParams::posture_weight)
+      .def_rw("buss", &StepParams::buss).def_rw("bb_alpha0", &StepParams::bb_alpha0)
+      .def_rw("bb_alpha_min", &StepParams::bb_alpha_min).def_rw("bb_alpha_max", &StepParams::bb_alpha_max);
+
+  nb::class_<StepMemory>(m, "StepMemory")
+      .def("__init__", [](StepMemory *s, int n) {
+        new (s) StepMemory();
+        s->g_prev = VecX::Zero(n); s->s_prev = VecX::Zero(n);
+      })
+      .def("reset", &StepMemory::reset)
+      .def("took_step", [](StepMemory &s, Arr1 d) { s.took_step(Eigen::Map<VecX>(d.data(), d.shape(0))); },
+           nb::arg("s").noconvert())
+      .def_ro("has_g", &StepMemory::has_g).def_ro("has_s", &StepMemory::has_s)
+      .def_prop_ro("bb_alpha", [](const StepMemory &s) { return s.has_alpha ? s.bb_alpha : NaN; });
+
+  // One step on given (J, e): the per-call check against teleop.ik.methods.
+  m.def("step", [](const std::string &method, Arr2 J_, Arr1 e_, nb::object d_post_, const StepParams &p,
+                   StepMemory &mem, Arr1 dq_) {
+        const Eigen::Index rows = J_.shape(0), cols = J_.shape(1);
+        MatX J = Eigen::Map<RowMatX>(J_.data(), rows, cols);
+        VecX e = vec(e_, rows, "e");
+        auto dq = vec(dq_, cols, "dq");
+        VecX d_post;
+        const VecX *dp = nullptr;
+        if (!d_post_.is_none()) {
+          Arr1 a = nb::cast<Arr1>(d_post_, false);
+          d_post = vec(a, cols, "d_posture"); dp = &d_post;
+        }
+        if (mem.g_prev.size() != cols) { mem.g_prev = VecX::Zero(cols); mem.s_prev = VecX::Zero(cols); }
+        static thread_local Stepper st;
+        VecX out(cols);
+        std::string err = st.step(method_id(method), J, e, dp, p, mem, out);
+        if (!err.empty()) return err;
+        dq = out;
+        return std::string();
+      },
+      nb::arg("method"), nb::arg("J").noconvert(), nb::arg("e").noconvert(), nb::arg("d_posture").none(),
+      nb::arg("params"), nb::arg("memory"), nb::arg("dq").noconvert(),
+      "dq = step(J, e) of a method into dq; returns '' or the text of a SingularJacobianError");
+
+  m.def("jacobi_svd", [](Arr2 J_, Arr1 sigma_) {
+        MatX J = Eigen::Map<RowMatX>(J_.data(), J_.shape(0), J_.shape(1));
+        Stepper st;
+        st.size(J.rows(), J.cols());
+        st.jacobi(J);
+        auto sg = vec(sigma_, st.sigma.size(), "sigma");
+        sg = st.sigma;
+        return st.sweeps;
+      }, nb::arg("J").noconvert(), nb::arg("sigma").noconvert(),
+      "the singular values of J by one-sided Jacobi into sigma (unsorted); returns the sweeps taken");
+
+  nb::class_<Robot>(m, "Robot")
+      .def("__init__", [](Robot *r, const std::string &xml, const std::vector<std::string> &lock, Arr1 q_ref,
+                          const std::string &ee) {
+        new (r) Robot(xml, lock, Eigen::Map<VecX>(q_ref.data(), q_ref.shape(0)), ee);
+      }, nb::arg("urdf_xml"), nb::arg("lock"), nb::arg("q_ref").noconvert(), nb::arg("ee_frame"))
+      .def_ro("nq", &Robot::nq).def_ro("nv", &Robot::nv)
+      .def_prop_ro("joint_names", [](const Robot &r) {
+        return std::vector<std::string>(r.model.names.begin() + 1, r.model.names.end());
+      })
+      .def("fk_jacobian", [](Robot &r, Arr1 q_, Arr2 T_, Arr2 J_) {
+        auto q = vec(q_, r.nq, "q");
+        auto To = mat(T_, 4, 4, "T");
+        auto Jo = mat(J_, 6, r.nv, "J");
+        pin::SE3 T; MatX J(6, r.nv);
+        r.fk_jacobian(q, T, J);
+        se3_to(T, To.data());
+        Jo = J;
+      }, nb::arg("q").noconvert(), nb::arg("T").noconvert(), nb::arg("J").noconvert())
+      .def("task", [](Robot &r, const std::string &task, Arr1 q_, Arr2 Tt_, Arr1 e_, Arr2 J_) {
+        auto q = vec(q_, r.nq, "q");
+        const pin::SE3 tgt = se3_of(mat(Tt_, 4, 4, "T_target").data());
+        pin::SE3 T; MatX Jl(6, r.nv), J; VecX e; Mat6 Jlog;
+        r.fk_jacobian(q, T, Jl);
+        if (task == "pose") pose_task(T, Jl, tgt, e, J, Jlog);
+        else if (task == "position") position_task(T, Jl, tgt, e, J);
+        else throw nb::value_error("the kernel's tasks are pose and position");
+        vec(e_, e.size(), "e") = e;
+        mat(J_, J.rows(), J.cols(), "J") = J;
+      }, nb::arg("task"), nb::arg("q").noconvert(), nb::arg("T_target").noconvert(), nb::arg("e").noconvert(),
+         nb::arg("J").noconvert());
+
+  nb::class_<CtlParams>(m, "ControllerParams")
+      .def(nb::init<>())
+      .def_rw("dt", &CtlParams::dt).def_rw("method", &CtlParams::method).def_rw("alpha", &CtlParams::alpha)
+      .def_rw("steps_per_tick", &CtlParams::steps_per_tick).def_rw("hold_after_s", &CtlParams::hold_after_s)
+      .def_rw("halt_after_s", &CtlParams::halt_after_s)
+      .def_rw("resume_distance_m", &CtlParams::resume_distance_m)
+      .def_rw("resume_angle_rad", &CtlParams::resume_angle_rad)
+      .def_rw("max_ee_speed_mps", &CtlParams::max_ee_speed_mps)
+      .def_rw("max_ee_angular_speed_radps", &CtlParams::max_ee_angular_speed_radps)
+      .def_rw("cond_slowdown", &CtlParams::cond_slowdown).def_rw("cond_halt", &CtlParams::cond_halt)
+      .def_rw("max_error_m", &CtlParams::max_error_m).def_rw("step", &CtlParams::step);
+
+  nb::class_<CtlState>(m, "ControllerState")
+      .def("copy", [](const CtlState &s) { return CtlState(s); })
+      .def_rw("mode", &CtlState::mode)
+      .def_prop_ro("v", [](CtlState &s) {
+        return nb::ndarray<nb::numpy, double, nb::ndim<1>>(s.v.data(), {(size_t)s.v.size()}, nb::handle());
+      }, nb::rv_policy::reference_internal)
+      .def_prop_ro("err", [](CtlState &s) {
+        return nb::ndarray<nb::numpy, double, nb::ndim<1>>(s.err.data(), {6}, nb::handle());
+      }, nb::rv_policy::reference_internal)
+      .def_ro("has_goal", &CtlState::has_goal)
+      .def("goal", [](const CtlState &s, Arr2 out) { se3_to(s.goal, mat(out, 4, 4, "out").data()); },
+           nb::arg("out").noconvert())
+      .def("T_ee", [](const CtlState &s, Arr2 out) { se3_to(s.T_ee, mat(out, 4, 4, "out").data()); },
+           nb::arg("out").noconvert())
+      .def_ro("has_T_ee", &CtlState::has_T_ee)
+      .def_ro("engaged", &CtlState::engaged).def_ro("has_clutch", &CtlState::has_clutch)
+      .def_ro("cond_prev", &CtlState::cond_prev).def_ro("cond", &CtlState::cond)
+      .def_ro("singular_halt", &CtlState::singular_halt)
+      .def_ro("err_pos_m", &CtlState::err_pos_m).def_ro("err_rot_rad", &CtlState::err_rot_rad)
+      .def_ro("iterations", &CtlState::iterations).def_ro("captured", &CtlState::captured)
+      .def_rw("inhibit", &CtlState::inhibit)
+      .def_prop_ro("fault", [](const CtlState &s) { return s.has_fault ? nb::cast(s.fault) : nb::none(); })
+      .def_ro("faults", &CtlState::faults).def_ro("fault_braking", &CtlState::fault_braking)
+      .def_prop_ro("bb_alpha", [](const CtlState &s) { return s.mem.has_alpha ? s.mem.bb_alpha : NaN; })
+      .def("reset_step_memory", [](CtlState &s) { s.mem.reset(); });
+
+  nb::class_<Controller>(m, "Controller")
+      .def("__init__", [](Controller *c, const std::string &xml, const std::vector<std::string> &lock, Arr1 q_ref,
+                          const std::string &ee, const CtlParams &p, Arr1 q_rest, Arr1 v_max, Arr1 a_max, Arr1 lower,
+                          Arr1 upper, const std::vector<int> &iq, const std::vector<int> &iv, double margin) {
+        auto M = [](Arr1 &a) { return VecX(Eigen::Map<VecX>(a.data(), a.shape(0))); };
+        new (c) Controller(xml, lock, M(q_ref), ee, p, M(q_rest), M(v_max), M(a_max), M(lower), M(upper), iq, iv,
+                           margin);
+      })
+      .def_prop_ro("nq", [](const Controller &c) { return c.robot.nq; })
+      .def_prop_ro("nv", [](const Controller &c) { return c.robot.nv; })
+      .def("initial_state", &Controller::initial_state)
+      .def("tick", [](Controller &c, CtlState &st, Arr1 q_, Arr1 qcmd_) {
+        auto q = vec(q_, c.robot.nq, "q");
+        auto qc = vec(qcmd_, c.robot.nq, "q_cmd");
+        static const double quat[4] = {0, 0, 0, 1};
+        return c.tick(st, q, K_NONE, INF, false, Vec3::Zero(), quat, false, false, false, qc);
+      }, nb::arg("state"), nb::arg("q").noconvert(), nb::arg("q_cmd").noconvert(),
+         "a tick without a reference")
+      .def("tick_ref", [](Controller &c, CtlState &st, Arr1 q_, Arr1 qcmd_, int kind, double age_s, bool new_target,
+                          Arr1 pos_, Arr1 quat_, bool relative, bool engaged, bool new_session) {
+        auto q = vec(q_, c.robot.nq, "q");
+        auto qc = vec(qcmd_, c.robot.nq, "q_cmd");
+        auto pos = vec(pos_, 3, "position");
+        vec(quat_, 4, "quaternion");
+        return c.tick(st, q, kind, age_s, new_target, Vec3(pos), quat_.data(), relative, engaged, new_session, qc);
+      }, nb::arg("state"), nb::arg("q").noconvert(), nb::arg("q_cmd").noconvert(), nb::arg("kind"), nb::arg("age_s"),
+         nb::arg("new_target"), nb::arg("position").noconvert(), nb::arg("quat_xyzw").noconvert(),
+         nb::arg("relative"), nb::arg("engaged"), nb::arg("new_session"));
+
+  nb::class_<SolveParams>(m, "SolveParams")
+      .def(nb::init<>())
+      .def_rw("method", &SolveParams::method).def_rw("task", &SolveParams::task)
+      .def_rw("alpha", &SolveParams::alpha).def_rw("tol_pos", &SolveParams::tol_pos)
+      .def_rw("tol_rot", &SolveParams::tol_rot).def_rw("tol_grad", &SolveParams::tol_grad)
+      .def_rw("max_iters", &SolveParams::max_iters).def_rw("max_step", &SolveParams::max_step)
+      .def_rw("step", &SolveParams::step);
+
+  nb::class_<SolveResult>(m, "SolveResult")
+      .def_ro("converged", &SolveResult::converged).def_ro("iterations", &SolveResult::iterations)
+      .def_ro("pos_err", &SolveResult::pos_err).def_ro("rot_err", &SolveResult::rot_err)
+      .def_ro("grad_norm", &SolveResult::grad_norm).def_ro("restarts_used", &SolveResult::restarts_used)
+      .def_ro("status", &SolveResult::status);
+
+  nb::class_<Solver>(m, "Solver")
+      .def("__init__", [](Solver *s, const std::string &xml, const std::vector<std::string> &lock, Arr1 q_ref,
+                          const std::string &ee, Arr1 lower, Arr1 upper, const std::vector<int> &iq,
+                          const std::vector<int> &iv) {
+        auto M = [](Arr1 &a) { return VecX(Eigen::Map<VecX>(a.data(), a.shape(0))); };
+        new (s) Solver(xml, lock, M(q_ref), ee, M(lower), M(upper), iq, iv);
+      })
+      .def("solve", [](Solver &s, const SolveParams &sp, Arr2 T_, Arr2 starts_, Arr1 q_out_) {
+        const pin::SE3 tgt = se3_of(mat(T_, 4, 4, "T_target").data());
+        if ((int)starts_.shape(1) != s.robot.nq || starts_.shape(0) < 1)
+          throw nb::value_error("starts must have shape (k >= 1, nq)");
+        Eigen::Map<RowMatX> starts(starts_.data(), starts_.shape(0), starts_.shape(1));
+        auto q_out = vec(q_out_, s.robot.nq, "q_out");
+        return s.solve(sp, tgt, starts, q_out);
+      }, nb::arg("params"), nb::arg("T_target").noconvert(), nb::arg("starts").noconvert(),
+         nb::arg("q_out").noconvert());
+}
