@@ -37,6 +37,7 @@ from teleop.control.controller import Controller, Status
 from teleop.control.loop import FixedRateLoop
 from teleop.control.shaping import ShapingState, shape as shape_reference
 from teleop.errors import InputError
+from teleop.ik import kernel as kernel_mod
 from teleop.ik.methods import METHODS, StepState, methods_for
 from teleop.ik.solve import IKResult, run_restarts, solve
 from teleop.ik.tasks import make_task
@@ -266,9 +267,10 @@ def _stats_or_none(x, scale: float = 1.0) -> dict:
     return {"median": float(p50), "p99": float(p99), "mean": float(a.mean()), "max": float(a.max())}
 
 
-def _tick_config(method: str, dt: float):
+def _tick_config(method: str, dt: float, kernel: str = "auto"):
     """The `teleop run` configuration (defaults) for bench_tick: rate 1/dt, the method, a circle source."""
-    return load_config(None, {"loop.rate_hz": 1.0 / dt, "ik.method": method, "source.kind": "scripted",
+    return load_config(None, {"loop.rate_hz": 1.0 / dt, "ik.method": method, "ik.kernel": kernel,
+                              "source.kind": "scripted",
                               "source.trajectory": "circle", "source.radius_m": TICK_RADIUS_M,
                               "source.period_s": TICK_PERIOD_S})
 
@@ -344,8 +346,10 @@ def _run_lanes(robot: Robot, lanes: list, refs: list, targets: list, dt: float, 
 
 def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, seed: int = 0,
                warmup: int = TICK_WARMUP, dt: float = TICK_DT, settle_s: float = TICK_SETTLE_S,
-               interleave: str = "pairs", progress: bool = True) -> dict:
+               interleave: str = "pairs", progress: bool = True, paths=None) -> dict:
     """Per-tick controller time, "q and target in -> command out", for every method beside placo's tick.
+    `paths`: the IK code paths to time, "compiled" (the C++ kernel, rows named by the method) and "numpy"
+    (the reference, rows "METHOD (numpy)"); default both when the kernel is built, else numpy.
 
     Target: a circle of radius 0.1 m and period 8 s in the xy plane, starting at the initial end-effector
     pose fk(robot.middle()) with its orientation, streamed by a 60 Hz ScriptedSource (3 ms jitter, `seed`)
@@ -396,20 +400,26 @@ def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, see
         last = ref.T_world_ref if ref.position_m is not None else last
         targets.append(last)
 
-    def controller_lane(name: str) -> dict:
-        cfg = _tick_config(name, dt)
+    if paths is None:
+        paths = ("compiled", "numpy") if kernel_mod.available() else ("numpy",)
+    lanes_of = [(name, path) for name in names for path in paths]
+
+    def controller_lane(name: str, path: str) -> dict:
+        cfg = _tick_config(name, dt, "on" if path == "compiled" else "off")
         ctl = Controller(robot, controller_params(cfg), q_rest=q0)
-        return {"name": name, "ctl": ctl, "state": ctl.initial_state(), "alpha": ctl.alpha,
+        label = name if path == "compiled" else f"{name} (numpy)"
+        return {"name": label, "method": name, "path": path, "ctl": ctl, "state": ctl.initial_state(),
+                "alpha": ctl.alpha,
                 "status": np.zeros(len(Status), np.int64), "sim": SimulatedArm(robot, q0, dt, cfg.sim.lag_tau_s)}
 
     def placo_lane() -> dict:
         return {"name": PLACO, "placo": PlacoReference(robot, dt=dt),
                 "sim": SimulatedArm(robot, q0, dt, cfg0.sim.lag_tau_s)}
 
-    if interleave == "pairs":  # one pass per method, beside a fresh placo
-        passes = [[controller_lane(name), placo_lane()] for name in names]
+    if interleave == "pairs":  # one pass per method and path, beside a fresh placo
+        passes = [[controller_lane(name, path), placo_lane()] for name, path in lanes_of]
     else:  # one pass, every lane
-        passes = [[controller_lane(name) for name in names] + [placo_lane()]]
+        passes = [[controller_lane(name, path) for name, path in lanes_of] + [placo_lane()]]
     settle = min(total, max(0, int(math.ceil(settle_s / dt - 1e-9))))
     rows, placo_times, placo_err = {}, [], None
     for n_pass, lanes in enumerate(passes):
@@ -428,6 +438,7 @@ def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, see
                 placo_err = placo_err or (row["pos_err_m"], row["rot_err_rad"])
                 continue
             row["alpha"] = lane["alpha"]
+            row["method"], row["path"] = lane["method"], lane["path"]
             row["status"] = {st.label: int(lane["status"][st]) for st in Status if lane["status"][st]}
             row["placo_median_us"] = t_placo  # placo's median in the same pass
             row["median_vs_placo"] = row["tick_us"]["median"] / t_placo if t_placo > 0 else None

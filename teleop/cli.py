@@ -53,7 +53,7 @@ def cmd_ik(args) -> int:
     q0 = None if args.q0 is None else np.array([float(x) for x in args.q0.replace(",", " ").split()])
     res = solve(robot, target, method=args.method, task=args.task, alpha=args.alpha, max_iters=args.max_iters,
                 restarts=args.restarts, seed=args.seed, q0=q0, tol_pos=args.tol_pos, tol_rot=args.tol_rot,
-                state=StepState(damping=args.damping))
+                state=StepState(damping=args.damping), kernel=args.kernel)
     p, quat = pq_from_se3(robot.fk(res.q))
     out = res.as_dict() | {"robot": str(args.robot or DEFAULT_ROBOT), "ee": robot.ee_frame,
                            "joint_names": robot.joint_names, "ee_position_m": p.tolist(),
@@ -264,6 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--q0", help="start configuration, nq numbers (default: mid-range)")
     s.add_argument("--tol-pos", type=float, default=1e-6, help="m")
     s.add_argument("--tol-rot", type=float, default=1e-5, help="rad")
+    s.add_argument("--kernel", choices=["auto", "on", "off"], default="auto",
+                   help="the compiled C++ kernel (on), the numpy reference (off), or the kernel when built (auto)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_ik)
 

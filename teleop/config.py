@@ -70,6 +70,8 @@ class IkConfig(_Section):
     rcond: float = _f(1e-6, "", 0, 1, "relative singular-value cutoff of the SVD pseudo-inverse")
     posture_weight: float = _f(1e-3, "", 0, 1, "fraction of the way to q_rest taken per IK step, in the null space")
     q_rest: tuple[float, ...] = _f((), "rad", doc="rest posture; empty = robot.q0")
+    kernel: str = _f("auto", "", doc="IK code path: the compiled C++ kernel (on), this package's numpy code (off), "
+                     "or the kernel when it is built (auto)", choices=("auto", "on", "off"))
 
 
 @dataclass(frozen=True)

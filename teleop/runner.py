@@ -39,7 +39,7 @@ def controller_params(cfg: Config) -> ControllerParams:
     s, ik = cfg.safety, cfg.ik
     return ControllerParams(
         dt=1.0 / cfg.loop.rate_hz, method=ik.method, alpha=ik.alpha, steps_per_tick=ik.steps_per_tick,
-        damping=ik.damping, rcond=ik.rcond, posture_weight=ik.posture_weight,
+        damping=ik.damping, rcond=ik.rcond, posture_weight=ik.posture_weight, kernel=ik.kernel,
         **{k: getattr(s, k) for k in ("hold_after_s", "halt_after_s", "resume_distance_m", "resume_angle_rad",
                                       "position_margin_rad", "velocity_scale", "acceleration_scale",
                                       "max_ee_speed_mps", "max_ee_angular_speed_radps", "cond_slowdown",

@@ -48,6 +48,7 @@ import numpy as np
 import pinocchio as pin
 
 from teleop.control.safety import singularity_scale, stopping_speed, uniform_scale
+from teleop.ik import kernel as kernel_mod
 from teleop.ik.methods import StepState, check_fits, get_method
 from teleop.ik.tasks import make_task
 from teleop.robot import Robot
@@ -98,6 +99,7 @@ class ControllerParams:
     cond_slowdown: float = 30.0
     cond_halt: float = 100.0
     max_error_m: float = 0.5
+    kernel: str = "off"              # "off": this module (the numpy reference); "on" / "auto": teleop.ik.kernel
 
 
 @dataclass
@@ -150,11 +152,24 @@ class Controller:
         self._hi_q = robot.upper[iq] - params.position_margin_rad
         self._a_lim = self.a_max[iv]
         self._a_lim2 = np.concatenate((self._a_lim, self._a_lim))
+        self.kernel = None  # the compiled tick (teleop.ik.kernel), or None for this module's numpy tick
+        if kernel_mod.resolve(params.kernel):
+            self.kernel = _KernelTick(self)
+            self.tick = self.kernel.tick
+
+    @property
+    def path(self) -> str:
+        """The IK code path: "compiled" (the C++ kernel) or "numpy"."""
+        return kernel_mod.path_name(self.kernel is not None)
 
     def initial_state(self) -> ControllerState:
+        if self.kernel is not None:
+            return KernelState(self.kernel.k.initial_state())
         return ControllerState(v=np.zeros(self.robot.nv),
-                               step=StepState(damping=self.p.damping, rcond=self.p.rcond,
-                                              posture_weight=self.p.posture_weight))
+                               step=self._step_state())
+
+    def _step_state(self) -> StepState:
+        return StepState(damping=self.p.damping, rcond=self.p.rcond, posture_weight=self.p.posture_weight)
 
     # ------------------------------------------------------------------ the tick
     def tick(self, state: ControllerState, q, reference, t: float):
@@ -202,12 +217,13 @@ class Controller:
         if st.mode != HALT and st.goal is not None:
             try:
                 q_ik = q
+                J_local_k = J_local  # J_local stays the Jacobian at the measured q (the speed limit's)
                 for k in range(p.steps_per_tick):
                     if k:
-                        T_ee_k, J_local = robot.fk_jacobian(q_ik)
+                        T_ee_k, J_local_k = robot.fk_jacobian(q_ik)
                     else:
                         T_ee_k = T_ee
-                    e, J = self.task.evaluate(T_ee_k, J_local, st.goal)
+                    e, J = self.task.evaluate(T_ee_k, J_local_k, st.goal)
                     if k == 0:
                         st.err[:] = e
                     st.iterations = k + 1
@@ -320,6 +336,95 @@ class Controller:
             v = v.copy()
             v[iv] = clipped
         return v, hit
+
+
+_MODES = (TRACK, HOLD, HALT)  # the kernel's mode codes
+_KINDS = {"interpolated": 0, "extrapolated": 1, "held": 2, "none": 3}
+_STATUSES = tuple(Status)
+
+
+def _se3_of(M: np.ndarray) -> pin.SE3:
+    return pin.SE3(M[:3, :3].copy(), M[:3, 3].copy())
+
+
+class KernelState:
+    """ControllerState's interface over the kernel's state (a C++ object): the same fields, read from it.
+    ``copy()`` gives an independent state; ``session`` (relative mode) is kept here, on the Python side."""
+
+    __slots__ = ("c", "session", "_M")
+
+    def __init__(self, c, session=None):
+        self.c, self.session, self._M = c, session, np.empty((4, 4))
+
+    def copy(self) -> "KernelState":
+        return KernelState(self.c.copy(), self.session)
+
+    @property
+    def mode(self) -> str:
+        return _MODES[self.c.mode]
+
+    @mode.setter
+    def mode(self, value: str) -> None:
+        self.c.mode = _MODES.index(value)
+
+    @property
+    def goal(self) -> pin.SE3 | None:
+        if not self.c.has_goal:
+            return None
+        self.c.goal(self._M)
+        return _se3_of(self._M)
+
+    @property
+    def T_ee(self) -> pin.SE3 | None:
+        if not self.c.has_T_ee:
+            return None
+        self.c.T_ee(self._M)
+        return _se3_of(self._M)
+
+    @property
+    def inhibit(self) -> bool:
+        return self.c.inhibit
+
+    @inhibit.setter
+    def inhibit(self, value: bool) -> None:
+        self.c.inhibit = bool(value)
+
+    def __getattr__(self, name):  # v, err, err_pos_m, err_rot_rad, iterations, captured, fault, faults, ...
+        return getattr(self.c, name)
+
+
+class _KernelTick:
+    """Controller.tick on the C++ kernel: the same contract, one call into C++ per tick."""
+
+    def __init__(self, ctl: "Controller"):
+        from teleop.ik.kernel import _kernel as k, robot_args, step_params
+        robot, p = ctl.robot, ctl.p
+        kp = k.ControllerParams()
+        kp.dt, kp.method, kp.alpha, kp.steps_per_tick = p.dt, k.method_id(p.method), ctl.alpha, p.steps_per_tick
+        for name in ("hold_after_s", "halt_after_s", "resume_distance_m", "resume_angle_rad", "max_ee_speed_mps",
+                     "max_ee_angular_speed_radps", "cond_slowdown", "cond_halt", "max_error_m"):
+            setattr(kp, name, getattr(p, name))
+        kp.step = step_params(ctl._step_state())
+        c = np.ascontiguousarray
+        self.k = k.Controller(*robot_args(robot), kp, c(ctl.q_rest, float), c(ctl.v_max, float),
+                              c(ctl.a_max, float), c(robot.lower, float), c(robot.upper, float),
+                              [int(i) for i in robot.limit_q_idx], [int(i) for i in robot.limit_v_idx],
+                              float(p.position_margin_rad))
+        self._q_cmd = np.empty(robot.nq)
+
+    def tick(self, state: KernelState, q, reference, t: float):
+        """Controller.tick(state, q, reference, t) -> (state, q_command, status) on the kernel."""
+        q_cmd = self._q_cmd
+        if reference is None or reference.position_m is None or reference.kind == "none":
+            code = self.k.tick(state.c, q, q_cmd)
+        else:
+            rel = reference.mode == "relative"
+            code = self.k.tick_ref(state.c, q, q_cmd, _KINDS[reference.kind], reference.age_s,
+                                   reference.new_target, reference.position_m, reference.quat_xyzw, rel,
+                                   reference.engaged, rel and reference.session != state.session)
+            if rel:
+                state.session = reference.session
+        return state, q_cmd.copy(), _STATUSES[code]
 
 
 def _distance(T_a: pin.SE3, T_b: pin.SE3) -> tuple[float, float]:

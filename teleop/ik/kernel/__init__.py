@@ -12,24 +12,30 @@ kernel mirrors it operation for operation, except where the maths is computed an
 - the closed forms solve with an LU factorisation instead of forming the inverse.
 tests/test_kernel.py checks every method per call on identical inputs, and the tick and the solve end to end.
 
-Choosing the path: ``resolve("auto" | "on" | "off")``. "auto" takes the kernel when it imports and otherwise
+Choosing the path: ``resolve("auto" | "on" | "off")``. The environment variable TELEOP_NO_KERNEL=1 hides the
+compiled module (the numpy path then runs, as after a failed build). "auto" takes the kernel when it imports and otherwise
 says once, on stderr, that the numpy path is used; "on" insists (a clear error when it is missing).
 """
 
 from __future__ import annotations
 
+import os
 import sys
 
 import numpy as np
 
 from teleop.errors import InputError
 
-try:
-    from teleop.ik.kernel import _kernel
-    UNAVAILABLE: str | None = None
-except ImportError as exc:  # not built (TELEOP_KERNEL=OFF, a failed build) or not loadable
+if os.environ.get("TELEOP_NO_KERNEL", "") not in ("", "0"):  # hide it, as a failed build would
     _kernel = None
-    UNAVAILABLE = f"{type(exc).__name__}: {exc}"
+    UNAVAILABLE: str | None = "TELEOP_NO_KERNEL is set"
+else:
+    try:
+        from teleop.ik.kernel import _kernel
+        UNAVAILABLE = None
+    except ImportError as exc:  # not built (TELEOP_KERNEL=OFF, a failed build) or not loadable
+        _kernel = None
+        UNAVAILABLE = f"{type(exc).__name__}: {exc}"
 
 CHOICES = ("auto", "on", "off")
 STEP_FIELDS = ("rcond", "damping", "lm_weight", "posture_weight", "buss", "bb_alpha0", "bb_alpha_min",

@@ -48,6 +48,8 @@ using RowMatX = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::Row
 
 using Arr1 = nb::ndarray<double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
 using Arr2 = nb::ndarray<double, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
+using In1 = nb::ndarray<const double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;  // read-only accepted
+using In2 = nb::ndarray<const double, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
 
 static const double INF = std::numeric_limits<double>::infinity();
 static const double NaN = std::numeric_limits<double>::quiet_NaN();
@@ -58,6 +60,19 @@ static Eigen::Map<VecX> vec(Arr1 &a, Eigen::Index n, const char *what) {
     throw nb::value_error((std::string(what) + ": expected " + std::to_string(n) + " entries, got " +
                            std::to_string(a.shape(0))).c_str());
   return Eigen::Map<VecX>(a.data(), n);
+}
+static Eigen::Map<const VecX> cvec(const In1 &a, Eigen::Index n, const char *what) {
+  if ((Eigen::Index)a.shape(0) != n)
+    throw nb::value_error((std::string(what) + ": expected " + std::to_string(n) + " entries, got " +
+                           std::to_string(a.shape(0))).c_str());
+  return Eigen::Map<const VecX>(a.data(), n);
+}
+static Eigen::Map<const RowMatX> cmat(const In2 &a, Eigen::Index r, Eigen::Index c, const char *what) {
+  if ((Eigen::Index)a.shape(0) != r || (Eigen::Index)a.shape(1) != c)
+    throw nb::value_error((std::string(what) + ": expected shape (" + std::to_string(r) + ", " +
+                           std::to_string(c) + "), got (" + std::to_string(a.shape(0)) + ", " +
+                           std::to_string(a.shape(1)) + ")").c_str());
+  return Eigen::Map<const RowMatX>(a.data(), r, c);
 }
 static Eigen::Map<RowMatX> mat(Arr2 &a, Eigen::Index r, Eigen::Index c, const char *what) {
   if ((Eigen::Index)a.shape(0) != r || (Eigen::Index)a.shape(1) != c)
@@ -850,23 +865,23 @@ NB_MODULE(_kernel, m) {
         s->g_prev = VecX::Zero(n); s->s_prev = VecX::Zero(n);
       })
       .def("reset", &StepMemory::reset)
-      .def("took_step", [](StepMemory &s, Arr1 d) { s.took_step(Eigen::Map<VecX>(d.data(), d.shape(0))); },
+      .def("took_step", [](StepMemory &s, In1 d) { s.took_step(VecX(cvec(d, d.shape(0), "s"))); },
            nb::arg("s").noconvert())
       .def_ro("has_g", &StepMemory::has_g).def_ro("has_s", &StepMemory::has_s)
       .def_prop_ro("bb_alpha", [](const StepMemory &s) { return s.has_alpha ? s.bb_alpha : NaN; });
 
   // One step on given (J, e): the per-call check against teleop.ik.methods.
-  m.def("step", [](const std::string &method, Arr2 J_, Arr1 e_, nb::object d_post_, const StepParams &p,
+  m.def("step", [](const std::string &method, In2 J_, In1 e_, nb::object d_post_, const StepParams &p,
                    StepMemory &mem, Arr1 dq_) {
         const Eigen::Index rows = J_.shape(0), cols = J_.shape(1);
-        MatX J = Eigen::Map<RowMatX>(J_.data(), rows, cols);
-        VecX e = vec(e_, rows, "e");
+        MatX J = cmat(J_, rows, cols, "J");
+        VecX e = cvec(e_, rows, "e");
         auto dq = vec(dq_, cols, "dq");
         VecX d_post;
         const VecX *dp = nullptr;
         if (!d_post_.is_none()) {
-          Arr1 a = nb::cast<Arr1>(d_post_, false);
-          d_post = vec(a, cols, "d_posture"); dp = &d_post;
+          In1 a = nb::cast<In1>(d_post_, false);
+          d_post = cvec(a, cols, "d_posture"); dp = &d_post;
         }
         if (mem.g_prev.size() != cols) { mem.g_prev = VecX::Zero(cols); mem.s_prev = VecX::Zero(cols); }
         static thread_local Stepper st;
@@ -880,8 +895,8 @@ NB_MODULE(_kernel, m) {
       nb::arg("params"), nb::arg("memory"), nb::arg("dq").noconvert(),
       "dq = step(J, e) of a method into dq; returns '' or the text of a SingularJacobianError");
 
-  m.def("jacobi_svd", [](Arr2 J_, Arr1 sigma_) {
-        MatX J = Eigen::Map<RowMatX>(J_.data(), J_.shape(0), J_.shape(1));
+  m.def("jacobi_svd", [](In2 J_, Arr1 sigma_) {
+        MatX J = cmat(J_, J_.shape(0), J_.shape(1), "J");
         Stepper st;
         st.size(J.rows(), J.cols());
         st.jacobi(J);
@@ -892,16 +907,16 @@ NB_MODULE(_kernel, m) {
       "the singular values of J by one-sided Jacobi into sigma (unsorted); returns the sweeps taken");
 
   nb::class_<Robot>(m, "Robot")
-      .def("__init__", [](Robot *r, const std::string &xml, const std::vector<std::string> &lock, Arr1 q_ref,
+      .def("__init__", [](Robot *r, const std::string &xml, const std::vector<std::string> &lock, In1 q_ref,
                           const std::string &ee) {
-        new (r) Robot(xml, lock, Eigen::Map<VecX>(q_ref.data(), q_ref.shape(0)), ee);
+        new (r) Robot(xml, lock, cvec(q_ref, q_ref.shape(0), "q_ref"), ee);
       }, nb::arg("urdf_xml"), nb::arg("lock"), nb::arg("q_ref").noconvert(), nb::arg("ee_frame"))
       .def_ro("nq", &Robot::nq).def_ro("nv", &Robot::nv)
       .def_prop_ro("joint_names", [](const Robot &r) {
         return std::vector<std::string>(r.model.names.begin() + 1, r.model.names.end());
       })
-      .def("fk_jacobian", [](Robot &r, Arr1 q_, Arr2 T_, Arr2 J_) {
-        auto q = vec(q_, r.nq, "q");
+      .def("fk_jacobian", [](Robot &r, In1 q_, Arr2 T_, Arr2 J_) {
+        auto q = cvec(q_, r.nq, "q");
         auto To = mat(T_, 4, 4, "T");
         auto Jo = mat(J_, 6, r.nv, "J");
         pin::SE3 T; MatX J(6, r.nv);
@@ -909,9 +924,9 @@ NB_MODULE(_kernel, m) {
         se3_to(T, To.data());
         Jo = J;
       }, nb::arg("q").noconvert(), nb::arg("T").noconvert(), nb::arg("J").noconvert())
-      .def("task", [](Robot &r, const std::string &task, Arr1 q_, Arr2 Tt_, Arr1 e_, Arr2 J_) {
-        auto q = vec(q_, r.nq, "q");
-        const pin::SE3 tgt = se3_of(mat(Tt_, 4, 4, "T_target").data());
+      .def("task", [](Robot &r, const std::string &task, In1 q_, In2 Tt_, Arr1 e_, Arr2 J_) {
+        auto q = cvec(q_, r.nq, "q");
+        const pin::SE3 tgt = se3_of(cmat(Tt_, 4, 4, "T_target").data());
         pin::SE3 T; MatX Jl(6, r.nv), J; VecX e; Mat6 Jlog;
         r.fk_jacobian(q, T, Jl);
         if (task == "pose") pose_task(T, Jl, tgt, e, J, Jlog);
@@ -961,29 +976,29 @@ NB_MODULE(_kernel, m) {
       .def("reset_step_memory", [](CtlState &s) { s.mem.reset(); });
 
   nb::class_<Controller>(m, "Controller")
-      .def("__init__", [](Controller *c, const std::string &xml, const std::vector<std::string> &lock, Arr1 q_ref,
-                          const std::string &ee, const CtlParams &p, Arr1 q_rest, Arr1 v_max, Arr1 a_max, Arr1 lower,
-                          Arr1 upper, const std::vector<int> &iq, const std::vector<int> &iv, double margin) {
-        auto M = [](Arr1 &a) { return VecX(Eigen::Map<VecX>(a.data(), a.shape(0))); };
+      .def("__init__", [](Controller *c, const std::string &xml, const std::vector<std::string> &lock, In1 q_ref,
+                          const std::string &ee, const CtlParams &p, In1 q_rest, In1 v_max, In1 a_max, In1 lower,
+                          In1 upper, const std::vector<int> &iq, const std::vector<int> &iv, double margin) {
+        auto M = [](const In1 &a) { return VecX(cvec(a, a.shape(0), "array")); };
         new (c) Controller(xml, lock, M(q_ref), ee, p, M(q_rest), M(v_max), M(a_max), M(lower), M(upper), iq, iv,
                            margin);
       })
       .def_prop_ro("nq", [](const Controller &c) { return c.robot.nq; })
       .def_prop_ro("nv", [](const Controller &c) { return c.robot.nv; })
       .def("initial_state", &Controller::initial_state)
-      .def("tick", [](Controller &c, CtlState &st, Arr1 q_, Arr1 qcmd_) {
-        auto q = vec(q_, c.robot.nq, "q");
+      .def("tick", [](Controller &c, CtlState &st, In1 q_, Arr1 qcmd_) {
+        auto q = cvec(q_, c.robot.nq, "q");
         auto qc = vec(qcmd_, c.robot.nq, "q_cmd");
         static const double quat[4] = {0, 0, 0, 1};
         return c.tick(st, q, K_NONE, INF, false, Vec3::Zero(), quat, false, false, false, qc);
       }, nb::arg("state"), nb::arg("q").noconvert(), nb::arg("q_cmd").noconvert(),
          "a tick without a reference")
-      .def("tick_ref", [](Controller &c, CtlState &st, Arr1 q_, Arr1 qcmd_, int kind, double age_s, bool new_target,
-                          Arr1 pos_, Arr1 quat_, bool relative, bool engaged, bool new_session) {
-        auto q = vec(q_, c.robot.nq, "q");
+      .def("tick_ref", [](Controller &c, CtlState &st, In1 q_, Arr1 qcmd_, int kind, double age_s, bool new_target,
+                          In1 pos_, In1 quat_, bool relative, bool engaged, bool new_session) {
+        auto q = cvec(q_, c.robot.nq, "q");
         auto qc = vec(qcmd_, c.robot.nq, "q_cmd");
-        auto pos = vec(pos_, 3, "position");
-        vec(quat_, 4, "quaternion");
+        auto pos = cvec(pos_, 3, "position");
+        cvec(quat_, 4, "quaternion");
         return c.tick(st, q, kind, age_s, new_target, Vec3(pos), quat_.data(), relative, engaged, new_session, qc);
       }, nb::arg("state"), nb::arg("q").noconvert(), nb::arg("q_cmd").noconvert(), nb::arg("kind"), nb::arg("age_s"),
          nb::arg("new_target"), nb::arg("position").noconvert(), nb::arg("quat_xyzw").noconvert(),
@@ -1004,17 +1019,17 @@ NB_MODULE(_kernel, m) {
       .def_ro("status", &SolveResult::status);
 
   nb::class_<Solver>(m, "Solver")
-      .def("__init__", [](Solver *s, const std::string &xml, const std::vector<std::string> &lock, Arr1 q_ref,
-                          const std::string &ee, Arr1 lower, Arr1 upper, const std::vector<int> &iq,
+      .def("__init__", [](Solver *s, const std::string &xml, const std::vector<std::string> &lock, In1 q_ref,
+                          const std::string &ee, In1 lower, In1 upper, const std::vector<int> &iq,
                           const std::vector<int> &iv) {
-        auto M = [](Arr1 &a) { return VecX(Eigen::Map<VecX>(a.data(), a.shape(0))); };
+        auto M = [](const In1 &a) { return VecX(cvec(a, a.shape(0), "array")); };
         new (s) Solver(xml, lock, M(q_ref), ee, M(lower), M(upper), iq, iv);
       })
-      .def("solve", [](Solver &s, const SolveParams &sp, Arr2 T_, Arr2 starts_, Arr1 q_out_) {
-        const pin::SE3 tgt = se3_of(mat(T_, 4, 4, "T_target").data());
+      .def("solve", [](Solver &s, const SolveParams &sp, In2 T_, In2 starts_, Arr1 q_out_) {
+        const pin::SE3 tgt = se3_of(cmat(T_, 4, 4, "T_target").data());
         if ((int)starts_.shape(1) != s.robot.nq || starts_.shape(0) < 1)
           throw nb::value_error("starts must have shape (k >= 1, nq)");
-        Eigen::Map<RowMatX> starts(starts_.data(), starts_.shape(0), starts_.shape(1));
+        Eigen::Map<const RowMatX> starts(starts_.data(), starts_.shape(0), starts_.shape(1));
         auto q_out = vec(q_out_, s.robot.nq, "q_out");
         return s.solve(sp, tgt, starts, q_out);
       }, nb::arg("params"), nb::arg("T_target").noconvert(), nb::arg("starts").noconvert(),

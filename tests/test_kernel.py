@@ -1,0 +1,298 @@
+"""The compiled kernel (teleop.ik.kernel) against the numpy reference, on identical inputs.
+
+Per call: every method's step on planar2 (2x2 square, 3x2 tall), arm7 (6x7 and 3x7 wide), Panda and UR5.
+Where cond(J) <= 1e6 and sigma_min >= 10 x the cutoff, |dq - dq_ref| <= 1e-10 (1 + |dq_ref|) for the methods
+whose maths is well conditioned there; the closed forms (left-pinv, right-pinv) form the Gram matrix and
+lose eps cond^2 by construction, in numpy as in C++, so they are held to that bound exactly where
+eps cond^2 <= 1e-11 and to their own invariants (J dq = e for right-pinv) beyond it. Near and below the
+cutoff: the Penrose conditions of the kernel's J+ (built column by column) to 1e-9, the residual of J dq
+against the projected error, and the bound |dq| <= |e| / sigma_cut.
+End to end: the tick in lockstep with the numpy tick (same measured q each tick), the offline solve from
+the same starts, the path in a run's fingerprint, and the numpy fallback when the kernel is absent.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from teleop.ik import kernel as K
+from teleop.ik.methods import METHODS, StepState
+from teleop.ik.solve import solve
+from teleop.ik.tasks import make_task
+
+pytestmark = pytest.mark.skipif(not K.available(), reason=f"the kernel is not built: {K.UNAVAILABLE}")
+EPS = np.finfo(float).eps
+ROBOTS = ["planar2", "arm7", "panda", "ur5"]
+
+
+def _kstep(name, J, e, d_post, state, mem=None):
+    from teleop.ik.kernel import _kernel as k
+    mem = mem if mem is not None else k.StepMemory(J.shape[1])
+    dq = np.empty(J.shape[1])
+    err = k.step(name, np.ascontiguousarray(J), np.ascontiguousarray(e), d_post, K.step_params(state), mem, dq)
+    return err, dq
+
+
+def _cases(robot, n, seed):
+    """(J, e, d_posture) of the tasks that fit the robot, at random q toward random reachable targets."""
+    rng = np.random.default_rng(seed)
+    tasks = ["planar", "planar-pose"] if robot.nv == 2 else ["pose", "position"]
+    for _ in range(n):
+        q, qt = robot.random_q(rng), robot.random_q(rng)
+        for tname in tasks:
+            task = make_task(tname)
+            T = robot.fk(qt)
+            tgt = task.target(T if tname in ("pose", "planar-pose") else T.translation[:task.dim])
+            e, J = task.error_jacobian(robot, q, tgt)
+            yield tname, J, e * rng.uniform(0.01, 1.0), robot.difference(q, robot.middle())
+
+
+def _sigma(J):
+    return np.linalg.svd(J, compute_uv=False)
+
+
+@pytest.mark.parametrize("robot_name", ROBOTS)
+def test_every_method_matches_the_numpy_step_per_call(robot_name, request):
+    robot = request.getfixturevalue(robot_name)
+    checked, fits = {m: 0 for m in METHODS}, set()
+    for tname, J, e, d in _cases(robot, 60, seed=3):
+        w = _sigma(J)
+        cond = w[0] / w[-1] if w[-1] > 0 else np.inf
+        for name, m in METHODS.items():
+            if not m.accepts(J.shape):
+                err, _ = _kstep(name, J, e, None, StepState())
+                assert err, f"{name} must refuse a {J.shape} Jacobian"
+                continue
+            fits.add(name)
+            for post in (None, d):
+                st = StepState(posture_weight=0.05 if post is not None else 0.0)
+                if name in ("left-pinv", "right-pinv") and cond > 1e8:
+                    err, _ = _kstep(name, J, e, post, st)
+                    assert "condition number" in err
+                    continue
+                ref = m.step(J, e, st, post)
+                err, dq = _kstep(name, J, e, post, st)
+                assert err == ""
+                if not (cond <= 1e6 and w[-1] >= 10 * st.rcond * w[0]):
+                    continue
+                if name in ("left-pinv", "right-pinv") and EPS * cond**2 > 1e-11:
+                    continue  # the Gram matrix's own rounding; the invariants are checked below
+                assert np.linalg.norm(dq - ref) <= 1e-10 * (1 + np.linalg.norm(ref)), (name, tname, cond)
+                checked[name] += 1
+    assert fits and all(checked[m] > 0 for m in fits), checked
+
+
+def _kernel_pinv_matrix(J, rcond):
+    """The kernel's J+ applied to the unit vectors, column by column."""
+    st = StepState(rcond=rcond)
+    cols = [_kstep("pinv", J, np.eye(J.shape[0])[i], None, st)[1] for i in range(J.shape[0])]
+    return np.column_stack(cols)
+
+
+@pytest.mark.parametrize("shape", [(6, 7), (3, 7), (2, 2), (3, 2), (6, 6)])
+def test_pinv_near_and_below_the_cutoff_keeps_the_penrose_conditions(shape):
+    rng = np.random.default_rng(11)
+    rcond = 1e-6
+    for scale in (1e-3, 1e-5, 0.5e-6, 1e-8, 0.0):   # the smallest singular value, relative to the largest
+        U, _ = np.linalg.qr(rng.normal(size=(shape[0], shape[0])))
+        V, _ = np.linalg.qr(rng.normal(size=(shape[1], shape[1])))
+        k = min(shape)
+        w = np.geomspace(1.0, max(scale, 1e-300), k) if scale > 0 else np.r_[np.geomspace(1.0, 0.1, k - 1), 0.0]
+        A = U[:, :k] @ np.diag(w) @ V[:, :k].T
+        P = _kernel_pinv_matrix(A, rcond)
+        # Penrose conditions of the truncated A_k (the singular values at or below the cutoff dropped, which
+        # is what W+ does), relative to the sizes involved (|A| = 1; |P| = 1 / sigma_kept_min)
+        keep = w > rcond * w[0]
+        Uk, Vk = U[:, :k][:, keep], V[:, :k][:, keep]
+        Ak = Uk @ np.diag(w[keep]) @ Vk.T
+        pn = max(1.0, np.linalg.norm(P, 2))
+        assert np.linalg.norm(A @ P @ A - Ak) <= 1e-9 * pn
+        assert np.linalg.norm(P @ A @ P - P) <= 1e-9 * pn * pn
+        assert np.linalg.norm((A @ P).T - A @ P) <= 1e-9 * pn
+        assert np.linalg.norm((P @ A).T - P @ A) <= 1e-9 * pn
+        if keep.all():
+            assert np.linalg.norm(A @ P @ A - A) <= 1e-9 * pn
+        # the residual of A dq against the error projected on the kept range, and the bound on |dq|
+        e = rng.normal(size=shape[0])
+        dq = P @ e
+        assert np.linalg.norm(A @ dq - Uk @ (Uk.T @ e)) <= 1e-9 * pn * np.linalg.norm(e)
+        assert np.linalg.norm(dq) <= np.linalg.norm(e) / (rcond * w[0]) * (1 + 1e-9)
+        assert np.all(np.isfinite(dq))
+
+
+def test_closed_forms_beyond_gram_precision_still_solve_the_task(arm7):
+    """Where eps cond^2 is past 1e-11 the two right-pinv implementations may differ by that much, but each
+    solves J dq = e (a wide J of full rank), which is what the method promises."""
+    rng = np.random.default_rng(4)
+    task = make_task("pose")
+    n = 0
+    for _ in range(300):
+        q = arm7.random_q(rng)
+        e, J = task.error_jacobian(arm7, q, arm7.fk(arm7.random_q(rng)))
+        w = _sigma(J)
+        if w[0] / w[-1] < 300:
+            continue
+        err, dq = _kstep("right-pinv", J, e, None, StepState())
+        assert err == ""
+        assert np.linalg.norm(J @ dq - e) <= 1e-12 * (w[0] / w[-1]) ** 2 * np.linalg.norm(e)
+        n += 1
+    assert n > 0
+
+
+def test_gd_bb_memory_matches_over_a_sequence_of_steps(arm7):
+    from teleop.ik.kernel import _kernel as k
+    rng = np.random.default_rng(2)
+    task = make_task("pose")
+    tgt = arm7.fk(arm7.random_q(rng))
+    q = arm7.clamp(arm7.integrate(arm7.random_q(rng), np.zeros(arm7.nv)))
+    st, mem = StepState(), k.StepMemory(arm7.nv)
+    qk = q.copy()
+    for i in range(30):
+        e, J = task.error_jacobian(arm7, q, tgt)
+        ref = METHODS["gd-bb"].step(J, e, st, None)
+        _, dq = _kstep("gd-bb", J, e, None, st, mem)
+        assert np.linalg.norm(dq - ref) <= 1e-10 * (1 + np.linalg.norm(ref))
+        assert mem.bb_alpha == pytest.approx(st.bb_alpha, rel=1e-10)
+        q_new = arm7.integrate(q, ref)
+        s = arm7.difference(q, q_new)
+        st.took_step(s)
+        mem.took_step(s)
+        q = q_new
+    del qk
+
+
+@pytest.mark.parametrize("robot_name", ROBOTS[1:])
+def test_kernel_kinematics_equal_pinocchio_python(robot_name, request):
+    robot = request.getfixturevalue(robot_name)
+    kr = K.kernel_robot(robot)
+    assert (kr.nq, kr.nv) == (robot.nq, robot.nv)
+    assert kr.joint_names == robot.joint_names
+    rng = np.random.default_rng(0)
+    T, J = np.empty((4, 4)), np.empty((6, robot.nv))
+    for _ in range(20):
+        q = robot.random_q(rng)
+        kr.fk_jacobian(q, T, J)
+        Tp, Jp = robot.fk_jacobian(q)
+        assert np.abs(T - Tp.homogeneous).max() <= 1e-14
+        assert np.abs(J - Jp).max() <= 1e-14
+
+
+def test_arrays_are_never_converted_silently(arm7):
+    kr = K.kernel_robot(arm7)
+    T, J = np.empty((4, 4)), np.empty((6, arm7.nv))
+    with pytest.raises(TypeError):
+        kr.fk_jacobian(arm7.middle().astype(np.float32), T, J)
+    with pytest.raises(TypeError):
+        kr.fk_jacobian(arm7.middle(), np.empty((4, 4), np.float32), J)
+    with pytest.raises(TypeError):
+        kr.fk_jacobian(arm7.middle(), T, np.empty((arm7.nv, 6)).T)  # not C-contiguous: would be a copy
+    with pytest.raises(ValueError, match="expected 7 entries"):
+        kr.fk_jacobian(np.zeros(6), T, J)
+
+
+@pytest.mark.parametrize("method", ["dls", "pinv", "right-pinv", "transpose", "gd", "gd-bb"])
+def test_tick_in_lockstep_with_the_numpy_tick(arm7, method):
+    """Both controllers get the same measured q and reference every tick (the numpy one drives the arm):
+    commands agree to rounding and every status is the same, through tracking, a hold and a halt."""
+    from teleop.control.controller import Controller, ControllerParams
+    from teleop.control.shaping import ShapingState, shape
+    from teleop.sim import SimulatedArm
+    from test_controller import _circle_source
+
+    now = [0.0]
+    q0 = arm7.middle()
+    ca = Controller(arm7, ControllerParams(dt=0.001, method=method, kernel="off"))
+    cb = Controller(arm7, ControllerParams(dt=0.001, method=method, kernel="on"))
+    assert (ca.path, cb.path) == ("numpy", "compiled")
+    sa, sb = ca.initial_state(), cb.initial_state()
+    arm, src = SimulatedArm(arm7, q0, 0.001), _circle_source(arm7, q0, lambda: now[0])
+    sh = ShapingState()
+    modes = set()
+    for k in range(2500):
+        now[0] = t = k * 0.001
+        target = src.poll() if k < 1500 else None  # then the stream stops: hold, then halt
+        sh, ref = shape(sh, target, t)
+        q = arm.q
+        sa, qa, ta = ca.tick(sa, q, ref, t)
+        sb, qb, tb = cb.tick(sb, q, ref, t)
+        assert ta == tb, (k, ta, tb)
+        assert np.abs(qa - qb).max() <= 1e-12, k
+        assert sa.mode == sb.mode and sa.iterations == sb.iterations
+        assert np.abs(sa.v - sb.v).max() <= 1e-9
+        assert sa.err_pos_m == pytest.approx(sb.err_pos_m, abs=1e-12, nan_ok=True)
+        modes.add(sa.mode)
+        arm.step(qa)
+    assert modes == {"track", "hold", "halt"}
+    row_goal = sb.goal
+    assert row_goal is not None and np.allclose(row_goal.homogeneous, sa.goal.homogeneous, atol=1e-12)
+
+
+def test_kernel_state_copies_are_independent(arm7):
+    from teleop.control.controller import Controller, ControllerParams
+    ctl = Controller(arm7, ControllerParams(kernel="on"))
+    st = ctl.initial_state()
+    cp = st.copy()
+    st.inhibit = True
+    assert cp.inhibit is False and st.inhibit is True
+    assert st.mode == "halt" and st.goal is None and st.fault is None
+
+
+@pytest.mark.parametrize("robot_name", ["arm7", "panda", "ur5"])
+def test_offline_solve_matches_the_numpy_solve(robot_name, request):
+    robot = request.getfixturevalue(robot_name)
+    rng = np.random.default_rng(7)
+    agree = 0
+    for i in range(40):
+        qt = robot.random_q(rng)
+        q0 = robot.clamp(robot.integrate(qt, rng.uniform(-0.3, 0.3, robot.nv)))
+        T = robot.fk(qt)
+        for method in ("dls", "pinv"):
+            a = solve(robot, T, method=method, q0=q0, restarts=3, seed=i, kernel="off")
+            b = solve(robot, T, method=method, q0=q0, restarts=3, seed=i, kernel="on")
+            assert b.converged or b.status in ("max-iters", "stalled", "singular")
+            if b.converged:
+                assert b.pos_err <= 1e-6 and b.rot_err <= 1e-5 and robot.within_limits(b.q)
+            if a.converged == b.converged and a.restarts_used == b.restarts_used:
+                agree += 1
+                if a.converged:
+                    assert np.abs(a.q - b.q).max() <= 1e-6
+    assert agree >= 0.95 * 80
+
+
+def test_position_task_and_restarts_in_the_kernel(arm7):
+    rng = np.random.default_rng(9)
+    ok = 0
+    for i in range(30):
+        p = arm7.fk(arm7.random_q(rng)).translation
+        r = solve(arm7, p, method="dls", task="position", restarts=10, seed=i, kernel="on")
+        ok += r.converged
+        if r.converged:
+            assert np.linalg.norm(arm7.fk(r.q).translation - p) <= 1e-6
+    assert ok >= 29
+
+
+def test_without_the_kernel_the_numpy_path_runs_and_says_so_once(tmp_path):
+    """TELEOP_NO_KERNEL=1 hides the compiled module (as a failed build would): `teleop ik` still solves,
+    and the fallback is announced exactly once."""
+    env = dict(os.environ, TELEOP_NO_KERNEL="1")
+    code = ("from teleop.ik import kernel as K; import teleop.ik.solve as s; from teleop.robot import Robot;"
+            "r = Robot.from_urdf('configs/robots/arm7.urdf', 'ee');"
+            "[s.solve(r, r.fk(r.middle()), kernel='auto') for _ in range(3)];"
+            "print(K.available())")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120,
+                         cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+    assert out.stderr.count("compiled IK kernel is not available") == 1
+    res = subprocess.run([sys.executable, "-m", "teleop.cli", "ik", "--robot", "configs/robots/arm7.urdf",
+                          "--ee", "ee", "--task", "position", "--target", "0.4 0.1 0.5", "--json"],
+                         env=env, capture_output=True, text=True, timeout=120,
+                         cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["converged"] is True
