@@ -138,8 +138,13 @@ def _pct(x, p: float) -> float:
 
 def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=None, task: str = "pose",
              restarts: int = 0, start: str = "middle", json: bool = False, tol_pos: float = 1e-6,
-             tol_rot: float = 1e-5, progress: bool = True) -> dict:
-    """Offline IK on n seeded random reachable poses, for each method and placo.
+             tol_rot: float = 1e-5, progress: bool = True, paths=None, tracik_timeout: float | None = None) -> dict:
+    """Offline IK on n seeded random reachable poses, for each method, placo and (when pytracik is
+    installed: `make bench`) TRAC-IK.
+    `paths`: the IK code paths of our methods, "compiled" (the C++ kernel; rows named by the method) and
+    "numpy" (the reference; rows "METHOD (numpy)"); default both when the kernel is built, else numpy.
+    TRAC-IK (pose task) gets the same targets and starts, its own random restarts within `tracik_timeout`
+    s (default TRAC-IK's 5 ms) and the same tolerances, judged by our FK (teleop.ik.tracik).
 
     Poses: q_i uniform within the limits (``robot.random_q`` with ``default_rng(seed)``), target
     T_world_ee = fk(q_i) (its position, m, for task "position"). Starts: "middle" (``robot.middle()``, a
@@ -160,10 +165,16 @@ def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=N
         raise InputError(f"start must be 'middle' or 'near', got {start!r}")
     if n < 1:
         raise InputError(f"n must be at least 1, got {n}")
+    from teleop.ik import tracik
     names = list(methods) if methods else ([m for m in METHODS if METHODS[m].accepts(shape)]
-                                           + ([PLACO] if task in PLACO_TASKS else []))
+                                           + ([PLACO] if task in PLACO_TASKS else [])
+                                           + ([tracik.METHOD] if task == "pose" and tracik.available() else []))
     for name in names:
-        if name == PLACO:
+        if name == tracik.METHOD:
+            if task != "pose" or not tracik.available():
+                raise InputError(f"TRAC-IK is compared on the pose task with pytracik installed "
+                                 f"({tracik.INSTALL_HINT})")
+        elif name == PLACO:
             if task not in PLACO_TASKS:
                 raise InputError(f"placo is compared on the tasks {PLACO_TASKS}, not {task!r}")
         elif name not in METHODS:
@@ -186,20 +197,36 @@ def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=N
 
         ref = PlacoReference(robot, task=task)
 
-    def run(name: str, i: int) -> IKResult:
+    trac = None
+    if tracik.METHOD in names:
+        trac = tracik.TracIkReference(robot)
+    if paths is None:
+        paths = ("compiled", "numpy") if kernel_mod.available() else ("numpy",)
+    lanes = []
+    for name in names:
+        if name in (PLACO, tracik.METHOD):
+            lanes.append((name, name, None))
+        else:
+            lanes += [(name if path == "compiled" else f"{name} (numpy)", name, path) for path in paths]
+
+    def run(name: str, path, i: int) -> IKResult:
         if name == PLACO:
             return _placo_solve(ref, robot, targets[i], starts[i], restarts, seed + i, tol_pos, tol_rot)
+        if name == tracik.METHOD:
+            return trac.solve(targets[i], starts[i], tol_pos, tol_rot,
+                              timeout=tracik_timeout or tracik.DEFAULT_TIMEOUT)
         return solve(robot, targets[i], method=name, task=tk, q0=starts[i], restarts=restarts,
-                     seed=seed + i, tol_pos=tol_pos, tol_rot=tol_rot, state=StepState())
+                     seed=seed + i, tol_pos=tol_pos, tol_rot=tol_rot, state=StepState(),
+                     kernel="on" if path == "compiled" else "off")
 
     rows = {}
-    for name in names:
-        run(name, 0)  # warm-up (first-call costs), not recorded
+    for label, name, path in lanes:
+        run(name, path, 0)  # warm-up (first-call costs), not recorded
         conv, iters, times, pe, re, status = [], [], [], [], [], {}
         every = max(1, n // 10)
         for i in range(n):
             t0 = time.perf_counter()
-            res = run(name, i)
+            res = run(name, path, i)
             times.append(time.perf_counter() - t0)
             conv.append(bool(res.converged))
             iters.append(int(res.iterations))
@@ -207,27 +234,31 @@ def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=N
             re.append(float(res.rot_err))
             status[res.status] = status.get(res.status, 0) + 1
             if progress and ((i + 1) % every == 0 or i + 1 == n):
-                print(f"bench ik: {name:<10} {i + 1}/{n}", file=sys.stderr, flush=True)
+                print(f"bench ik: {label:<16} {i + 1}/{n}", file=sys.stderr, flush=True)
         row = {"success_rate": float(np.mean(conv)), "converged": int(np.sum(conv)),
                "iterations": {"median": _pct(iters, 50), "p95": _pct(iters, 95), "max": int(max(iters))},
                "time_s": {"median": _pct(times, 50), "p95": _pct(times, 95), "mean": float(np.mean(times))},
                "pos_err_m": {"median": _pct(pe, 50), "max": float(max(pe))},
                "rot_err_rad": {"median": _pct(re, 50), "max": float(max(re))},
                "status": status,
-               "max_iters": PLACO_MAX_ITERS if name == PLACO else METHODS[name].max_iters}
+               "max_iters": (PLACO_MAX_ITERS if name == PLACO else None if name == tracik.METHOD
+                             else METHODS[name].max_iters),
+               "method": name, "path": path}
         if json:
             row["samples"] = {"converged": conv, "iterations": iters, "time_s": times}
-        rows[name] = row
-    if PLACO in rows:
-        t_placo = rows[PLACO]["time_s"]["median"]
-        for row in rows.values():
-            row["median_time_vs_placo"] = row["time_s"]["median"] / t_placo if t_placo > 0 else None
+        rows[label] = row
+    for ref_name, key in ((PLACO, "median_time_vs_placo"), (tracik.METHOD, "median_time_vs_tracik")):
+        if ref_name in rows:
+            t_ref = rows[ref_name]["time_s"]["median"]
+            for row in rows.values():
+                row[key] = row["time_s"]["median"] / t_ref if t_ref > 0 else None
 
     return {"benchmark": "ik", "robot": robot.model.name, "urdf": str(robot.urdf_path or ""),
             "ee": robot.ee_frame, "nq": robot.nq, "nv": robot.nv, "task": tk.name,
             "jacobian": {"rows": shape[0], "cols": shape[1], "kind": shape_kind(shape)},
             "n": n, "seed": seed, "start": start, "near_radius": NEAR_RADIUS if start == "near" else None,
             "restarts": restarts, "tol_pos_m": tol_pos, "tol_rot_rad": tol_rot,
+            "tracik_timeout_s": (tracik_timeout or tracik.DEFAULT_TIMEOUT) if trac is not None else None,
             "timer": "time.perf_counter around the whole solve (target in, q out)",
             "machine": machine_info(), "methods": rows}
 
@@ -243,17 +274,24 @@ def format_ik_table(d: dict) -> str:
         f"machine: {m['cpu']} x{m['cpu_count']}, {m['platform']}; python {m['python']}, numpy {v['numpy']}, "
         f"pin {v['pin']}, placo {v['placo']}",
         "",
-        f"{'method':<11} {'success':>8} {'iters med':>9} {'p95':>6} {'time med ms':>12} {'p95 ms':>9} "
-        f"{'vs placo':>9}  status",
+        f"{'method':<18} {'success':>8} {'iters med':>9} {'p95':>6} {'time med ms':>12} {'p95 ms':>9} "
+        f"{'vs placo':>9} {'vs trac-ik':>10}  status",
     ]
+
+    def x(ratio):
+        return "" if ratio is None else f"{ratio:.2f}x"
+
     for name, r in d["methods"].items():
-        ratio = r.get("median_time_vs_placo")
         st = ", ".join(f"{k} {c}" for k, c in sorted(r["status"].items()))
-        lines.append(f"{name:<11} {100 * r['success_rate']:>7.1f}% {r['iterations']['median']:>9.0f} "
+        lines.append(f"{name:<18} {100 * r['success_rate']:>7.1f}% {r['iterations']['median']:>9.0f} "
                      f"{r['iterations']['p95']:>6.0f} {1e3 * r['time_s']['median']:>12.3f} "
-                     f"{1e3 * r['time_s']['p95']:>9.3f} {'' if ratio is None else f'{ratio:.2f}x':>9}  {st}")
+                     f"{1e3 * r['time_s']['p95']:>9.3f} {x(r.get('median_time_vs_placo')):>9} "
+                     f"{x(r.get('median_time_vs_tracik')):>10}  {st}")
     if any(r.get("median_time_vs_placo") is not None for r in d["methods"].values()):
-        lines.append("vs placo: median solve time / placo's median (> 1: slower than placo)")
+        lines.append("vs placo / vs trac-ik: median solve time / that solver's median (> 1: slower)")
+    if d.get("tracik_timeout_s"):
+        lines.append(f"trac-ik: pytracik, its own restarts within {1e3 * d['tracik_timeout_s']:g} ms per solve; "
+                     "iterations = calls; a row without '(numpy)' runs on the C++ kernel")
     return "\n".join(lines)
 
 

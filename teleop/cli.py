@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teleop.errors import TeleopError
+from teleop.errors import InputError, TeleopError
 
 ROBOTS_DIR = Path(__file__).resolve().parent.parent / "configs" / "robots"
 DEFAULT_ROBOT = ROBOTS_DIR / "arm7.urdf"
@@ -68,6 +68,19 @@ def cmd_ik(args) -> int:
 
 
 # ------------------------------------------------------------------ teleop bench
+def _paths(text):
+    if not text:
+        return None
+    paths = tuple(p.strip() for p in text.split(",") if p.strip())
+    bad = [p for p in paths if p not in ("compiled", "numpy")]
+    if bad or not paths:
+        raise InputError(f"--paths takes compiled and/or numpy, got {text!r}")
+    if "compiled" in paths:
+        from teleop.ik import kernel
+        kernel.resolve("on")
+    return paths
+
+
 def cmd_bench(args) -> int:
     from teleop import bench
 
@@ -75,14 +88,15 @@ def cmd_bench(args) -> int:
     if args.what == "ik":
         robot = _robot(args.robot, args.ee)
         res = bench.bench_ik(robot, n=1000 if args.n is None else args.n, seed=args.seed, methods=methods,
-                             task=args.task, start=args.start)
+                             task=args.task, start=args.start, restarts=args.restarts, paths=_paths(args.paths),
+                             tracik_timeout=args.tracik_timeout)
         _emit(args, res, bench.format_ik_table(res))
         return 0
     if args.what == "tick":
         robot = _robot(args.robot, args.ee)
         ticks = args.ticks if args.ticks is not None else args.n if args.n is not None else 20000
         res = bench.bench_tick(robot, ticks=ticks, methods=methods, seed=args.seed, warmup=args.warmup,
-                               interleave=args.interleave)
+                               interleave=args.interleave, paths=_paths(args.paths))
         _emit(args, res, bench.format_tick_table(res))
         return 0
     if args.what == "loop":
@@ -208,15 +222,34 @@ def cmd_demo(args) -> int:
            "--amplitude", "0.1", "--period", "5"]
     print(f"teleop demo: live teleop of {built.robot.model.name} at {cfg.loop.rate_hz:g} Hz; a streamer process "
           f"sends a 60 Hz figure-8 (relative mode) to udp://127.0.0.1:{port} for {args.duration:g} s", flush=True)
+    print(f"teleop demo: IK method {cfg.ik.method} on the {built.controller.path} path"
+          + ("" if built.controller.path == "compiled" else " (the C++ kernel is not in use)"), flush=True)
     sender = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+
+    def first_tick():
+        up = _process_age_s()
+        print("teleop run: first tick done" + ("" if up is None else f", start-up {up:.2f} s after the process "
+                                               "started (imports, robot model, kernel, logs)"), flush=True)
+
     try:
-        summary = run(cfg, out_dir=_out_dir(cfg, None), built=built,
-                      on_first_tick=lambda: print("teleop run: first tick done", flush=True))
+        summary = run(cfg, out_dir=_out_dir(cfg, None), built=built, on_first_tick=first_tick)
     finally:
         out, _ = sender.communicate(timeout=30)
     print(out.strip())
     print(format_summary(summary))
     return 0
+
+
+def _process_age_s() -> float | None:
+    """Seconds since this process started (Linux /proc; None elsewhere), to 1 / CLK_TCK."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return max(0.0, uptime - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _offline_demo(args) -> int:
@@ -294,6 +327,10 @@ def build_parser() -> argparse.ArgumentParser:
                                      "always runs beside them; loop, record: one method (default dls)")
     s.add_argument("--task", choices=["pose", "position"], default="pose", help="ik")
     s.add_argument("--start", choices=["middle", "near"], default="middle", help="ik")
+    s.add_argument("--restarts", type=int, default=0, help="ik: seeded random restarts per pose (default 0)")
+    s.add_argument("--tracik-timeout", type=float, help="ik: TRAC-IK's time limit per solve, s (default 0.005)")
+    s.add_argument("--paths", help="ik, tick: IK code paths, comma-separated: compiled (the C++ kernel), numpy "
+                                   "(the reference); default both when the kernel is built")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_bench)
 

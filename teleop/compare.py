@@ -82,7 +82,7 @@ import pinocchio as pin
 
 from teleop.bench import PLACO, _stats_or_none, machine_info
 from teleop.config import TRAJECTORY_NAMES, Config, load as load_config
-from teleop.control.controller import Controller, Status
+from teleop.control.controller import Controller, ControllerState, Status
 from teleop.control.pipeline import Pipeline
 from teleop.control.shaping import ShapingState, shape
 from teleop.errors import InputError, TeleopError
@@ -249,7 +249,9 @@ class _Goals:
     the reference; relative: the clutch on the lane's measured pose); the last goal holds until a new one."""
 
     def __init__(self, ctl: Controller):
-        self.ctl, self.st, self.goal = ctl, ctl.initial_state(), None
+        # the goal logic is the numpy controller's (Controller._goal) on a state of its own, whatever path
+        # the lane's controller runs on
+        self.ctl, self.st, self.goal = ctl, ControllerState(v=np.zeros(ctl.robot.nv)), None
 
     def update(self, ref, T_ee):
         goal, _, _ = self.ctl._goal(self.st, ref, T_ee, Status.OK)
@@ -306,6 +308,10 @@ class _OurLane(_Lane):
         cfg = dataclasses.replace(stream.cfg, ik=dataclasses.replace(stream.cfg.ik, method=name))
         self.ctl = Controller(stream.robot, controller_params(cfg), q_rest=stream.q_rest)
         self.timed = _TimedController(self.ctl)
+        self._kr = None
+        if self.ctl.kernel is not None:
+            from teleop.ik.kernel import kernel_robot
+            self._kr = kernel_robot(stream.robot)
         arm = SimulatedArm(stream.robot, stream.q0, stream.dt, cfg.sim.lag_tau_s)
         self.pipe = Pipeline(self.timed, arm, cfg.shaping.to_shaping_config())
         self.ref_mismatch = 0
@@ -316,6 +322,13 @@ class _OurLane(_Lane):
 
             self.rows = np.zeros(stream.n, row_dtype(stream.robot.nq, stream.robot.nv))
             self.filler = RowFiller(stream.robot.nq, stream.robot.nv, name, float(stream.t[0]), stream.t0_unix_ns)
+
+    def measure(self, k: int, q, ref):
+        T, goal = super().measure(k, q, ref)
+        if goal is not None and self._kr is not None:
+            # the same measure, computed as the lane's kernel computes it (its FK rounds as its log's does)
+            self.err_p[k], self.err_r[k] = self._kr.pose_errors(q, np.ascontiguousarray(goal.homogeneous))
+        return T, goal
 
     def tick(self, k: int, t: float, target, ref) -> None:
         pipe = self.pipe

@@ -58,6 +58,7 @@ joints or fields not bit-identical, a fingerprint mismatch, or a changed config.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import math
@@ -620,6 +621,11 @@ def _fp_norm(name: str, v):
     return v
 
 
+def _current_fingerprint(ik_path: str) -> dict:
+    from teleop.record.fingerprint import fingerprint
+    return fingerprint(ik_kernel=ik_path)
+
+
 def compare_fingerprints(recorded: dict, current: dict | None = None) -> dict:
     """Which fields that matter for a bit-identical replay differ between the log's fingerprint and this
     process's (teleop.record.fingerprint.fingerprint()). Package versions are compared one by one
@@ -747,6 +753,12 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
     if n == 0:
         raise ReplayError(f"{log.path}: the log holds no tick to replay")
     cfg, changes = resolve_config(log, overrides, config_path)
+    if "ik.kernel" not in changes:  # the recorded IK code path, for a bit-identical replay
+        path = (log.fingerprint or {}).get("ik_kernel")
+        if path in ("compiled", "numpy"):
+            from teleop.ik import kernel as kernel_mod
+            use = "on" if path == "compiled" and kernel_mod.available() else "off"
+            cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, kernel=use))
     eff = _effective(changes)
     robot = Robot.from_urdf_string(log.urdf_text, log.ee_frame, freeze=tuple(log.freeze))
     # the initial q: bit for bit the recorded one, unless robot.q0 is changed (then as Run.build does)
@@ -765,7 +777,7 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
     pipe = Pipeline(ctl, sim, cfg.shaping.to_shaping_config())
 
     warnings = list(log.warnings)
-    fpc = compare_fingerprints(log.fingerprint)
+    fpc = compare_fingerprints(log.fingerprint, _current_fingerprint(ctl.path))
     if not fpc["recorded"]:
         warnings.append("the log has no fingerprint: a bit-identical replay cannot be promised")
     elif fpc["differs"]:

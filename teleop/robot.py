@@ -46,7 +46,7 @@ def strip_urdf(text: str) -> str:
 def _urdf_joint_info(root: ET.Element) -> dict[str, dict]:
     """Per joint name: type, mimic flag, and the <limit> attributes that are present."""
     info = {}
-    for j in root.iter("joint"):
+    for j in root.findall("joint"):  # not iter(): <transmission> holds <joint> elements too
         lim = j.find("limit")
         attrs = {k: float(v) for k, v in (lim.attrib.items() if lim is not None else ())
                  if k in ("lower", "upper", "velocity", "acceleration")}

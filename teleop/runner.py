@@ -99,7 +99,7 @@ def record_meta(r: "Run") -> dict:
             "nq": robot.nq, "nv": robot.nv, "ee_frame": robot.ee_frame, "rate_hz": cfg.loop.rate_hz,
             "method": cfg.ik.method, "config": cfg.to_dict(), "q0": [float(x) for x in r.q0],
             "seeds": {"scripted_jitter": 0}, "t0_unix_ns": time.time_ns(), "task": "pose",
-            "fingerprint": fingerprint()}
+            "fingerprint": fingerprint(ik_kernel=r.controller.path)}
 
 
 def make_recorder(r: "Run", out_dir: Path, live_viewer: bool = False):

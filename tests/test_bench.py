@@ -8,6 +8,13 @@ import pytest
 from teleop import bench
 from teleop.cli import main
 from teleop.errors import InputError
+from teleop.ik import kernel
+
+
+def _lanes(methods):
+    """bench rows of these methods: the kernel's (named by the method) and the numpy reference's."""
+    paths = ("compiled", "numpy") if kernel.available() else ("numpy",)
+    return [m if p == "compiled" else f"{m} (numpy)" for m in methods for p in paths]
 
 TICK_KEYS = {"benchmark", "robot", "ee", "nq", "nv", "dt_s", "ticks", "warmup", "seed", "settle_s", "interleave",
              "target", "controller", "placo", "timer", "machine", "methods"}
@@ -20,7 +27,8 @@ VARIANT_KEYS = {"ticks", "deadlines", "missed_deadlines", "lateness_us", "comput
 def test_bench_tick_structure_and_counts(arm7):
     d = bench.bench_tick(arm7, ticks=300, methods=["dls", "pinv"], warmup=50, settle_s=0.1, progress=False)
     assert TICK_KEYS <= set(d) and d["benchmark"] == "tick" and d["ticks"] == 300 and d["warmup"] == 50
-    assert list(d["methods"]) == ["dls", "pinv", "placo"]  # placo always, last
+    assert list(d["methods"]) == _lanes(["dls", "pinv"]) + ["placo"]  # placo always, last
+    passes = len(d["methods"]) - 1
     assert d["interleave"] == "pairs"
     for name, r in d["methods"].items():
         assert r["error_samples"] == 350 - 100
@@ -32,7 +40,10 @@ def test_bench_tick_structure_and_counts(arm7):
             assert r["timed_ticks"] == 300
             assert sum(r["status"].values()) == 350  # every tick, warm-up included, has one status
     placo = d["methods"]["placo"]
-    assert placo["passes"] == 2 and placo["timed_ticks"] == 600 and len(placo["median_us_per_pass"]) == 2
+    assert placo["passes"] == passes and placo["timed_ticks"] == 300 * passes
+    assert len(placo["median_us_per_pass"]) == passes
+    for name in _lanes(["dls", "pinv"]):
+        assert d["methods"][name]["path"] == ("numpy" if name.endswith("(numpy)") else "compiled")
     assert placo["median_vs_placo"] == 1.0
     json.dumps(d, allow_nan=False)
     table = bench.format_tick_table(d)
@@ -41,7 +52,7 @@ def test_bench_tick_structure_and_counts(arm7):
 
 def test_bench_tick_all_lanes_in_one_pass(arm7):
     d = bench.bench_tick(arm7, ticks=50, methods=["dls", "gd"], warmup=10, interleave="all", progress=False)
-    assert list(d["methods"]) == ["dls", "gd", "placo"] and d["interleave"] == "all"
+    assert list(d["methods"]) == _lanes(["dls", "gd"]) + ["placo"] and d["interleave"] == "all"
     assert d["methods"]["placo"]["passes"] == 1 and d["methods"]["placo"]["timed_ticks"] == 50
     assert all(r["pos_err_m"]["max"] is None for r in d["methods"].values())  # 60 ticks < settle_s = 1 s
     json.dumps(d, allow_nan=False)
@@ -89,7 +100,7 @@ def test_bench_loop_structure_and_counts():
 def test_cli_bench_tick_and_loop(capsys):
     assert main(["bench", "tick", "--ticks", "20", "--warmup", "0", "--methods", "dls", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
-    assert list(d["methods"]) == ["dls", "placo"] and d["ticks"] == 20
+    assert list(d["methods"]) == _lanes(["dls"]) + ["placo"] and d["ticks"] == 20
     assert main(["bench", "loop", "--duration", "0.05", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert all(v["ticks"] + v["missed_deadlines"] == v["deadlines"] for v in d["variants"].values())

@@ -189,7 +189,11 @@ def test_bench_ik_compares_with_placo_on_the_same_poses(arm7):
 
     d = bench_ik(arm7, n=4, methods=["dls", "placo"], start="near", json=True, progress=False)
     json.dumps(d)  # plain data
-    assert set(d["methods"]) == {"dls", "placo"}
+    from teleop.ik import kernel
+    lanes = {"dls", "dls (numpy)"} if kernel.available() else {"dls (numpy)"}
+    assert set(d["methods"]) == lanes | {"placo"}
     assert d["methods"]["placo"]["median_time_vs_placo"] == 1.0
-    assert len(d["methods"]["dls"]["samples"]["time_s"]) == 4
+    for name in lanes:
+        assert len(d["methods"][name]["samples"]["time_s"]) == 4
+        assert d["methods"][name]["success_rate"] == 1.0  # warm starts, every pose reachable
     assert "placo" in format_ik_table(d) and d["machine"]["versions"]["placo"]

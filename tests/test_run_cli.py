@@ -2,6 +2,7 @@
 in another process. Asserts counts and states only."""
 
 import json
+import signal
 import socket
 import subprocess
 import sys
@@ -51,12 +52,14 @@ def _identity(src):
 
 def test_stream_with_faults_is_accounted_for_exactly(tmp_path):
     port = _free_port()
-    proc = _run(port, 4.0, out=tmp_path / "run")
+    proc = _run(port, 0, out=tmp_path / "run")  # until SIGTERM: every datagram sent arrives while it runs
     _wait_started(proc)
     sent = _stream(port, "--trajectory", "circle", "--radius", "0.05", "--rate", "60", "--duration", "2",
                    "--loss", "0.1", "--duplicate", "0.1", "--reorder", "0.05", "--seed", "3")
     # a restarted sender (new session id) is accepted too
     again = _stream(port, "--trajectory", "circle", "--radius", "0.05", "--rate", "60", "--duration", "0.5")
+    time.sleep(0.5)  # the last datagrams are in the socket buffer; the loop drains it within a few ticks
+    proc.send_signal(signal.SIGTERM)
     s = _finish(proc)
     src = s["source"]
     _identity(src)

@@ -153,7 +153,7 @@ class Controller:
         self._a_lim = self.a_max[iv]
         self._a_lim2 = np.concatenate((self._a_lim, self._a_lim))
         self.kernel = None  # the compiled tick (teleop.ik.kernel), or None for this module's numpy tick
-        if kernel_mod.resolve(params.kernel):
+        if kernel_mod.resolve(params.kernel) and (params.kernel == "on" or kernel_mod.has_method(params.method)):
             self.kernel = _KernelTick(self)
             self.tick = self.kernel.tick
 

@@ -62,6 +62,12 @@ INSTALL_HINT = "pytracik is not installed: pip install -e '.[bench]' (make bench
 _PRISMATIC = ("JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned")
 
 
+def available() -> bool:
+    """True when pytracik (the extra "bench") is installed."""
+    import importlib.util
+    return importlib.util.find_spec("pytracik") is not None
+
+
 def tracik_epsilon(tol_pos: float = TOL_POS, tol_rot: float = TOL_ROT) -> float:
     """TRAC-IK's per-component epsilon for our tolerances (m, rad): min(tol_pos, tol_rot) / sqrt(3)."""
     if not (tol_pos > 0 and tol_rot > 0 and math.isfinite(tol_pos) and math.isfinite(tol_rot)):

@@ -5,7 +5,8 @@
                  rerun-sdk, teleop, zstandard
     python       sys.version; ``python_implementation``; ``executable``
     platform     platform.platform(); ``os_kernel`` (uname release and version), ``machine``
-    ik_kernel    the IK code path in use: "compiled" when teleop.ik.kernel imports, else "numpy"
+    ik_kernel    the IK code path of the run: "compiled" (the C++ kernel) or "numpy"; when not given, "compiled"
+                 when the kernel is built and loads, else "numpy"
     cpu_model    /proc/cpuinfo "model name" (or platform.processor()); ``cpu_flags`` (space-separated);
                  ``cpu_count`` and ``cpu_affinity`` (os.sched_getaffinity, when available)
     blas         numpy.show_config(mode="dicts") "Build Dependencies" (BLAS/LAPACK name, version,
@@ -65,13 +66,12 @@ def _blas() -> tuple[dict | None, dict | None]:
 
 def _ik_kernel() -> str:
     try:
-        importlib.import_module("teleop.ik.kernel")
+        return "compiled" if importlib.import_module("teleop.ik.kernel").available() else "numpy"
     except Exception:
         return "numpy"
-    return "compiled"
 
 
-def fingerprint() -> dict:
+def fingerprint(ik_kernel: str | None = None) -> dict:
     """The environment of this process (see the module docstring for the keys)."""
     model, flags = _cpuinfo()
     blas, simd = _blas()
@@ -88,7 +88,7 @@ def fingerprint() -> dict:
         "platform": platform.platform(),
         "os_kernel": f"{uname.system} {uname.release} {uname.version}",
         "machine": uname.machine,
-        "ik_kernel": _ik_kernel(),
+        "ik_kernel": ik_kernel or _ik_kernel(),
         "cpu_model": model,
         "cpu_flags": flags,
         "cpu_count": os.cpu_count(),

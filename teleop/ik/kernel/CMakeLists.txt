@@ -46,7 +46,6 @@ target_include_directories(_kernel SYSTEM PRIVATE ${PINOCCHIO_INCLUDE} ${EIGEN_I
                            ${PINOCCHIO_INCLUDE}/urdfdom)
 target_compile_definitions(_kernel PRIVATE BOOST_MPL_LIMIT_LIST_SIZE=30 BOOST_MPL_LIMIT_VECTOR_SIZE=30
                            PINOCCHIO_WITH_URDFDOM)
-target_compile_options(_kernel PRIVATE -O2)
 target_link_libraries(_kernel PRIVATE ${PINOCCHIO_PARSERS})
 # The runtime libraries live in the installed pin wheel's cmeel prefix, next to teleop in site-packages:
 # an rpath relative to the module, so it imports without `import pinocchio` first.

@@ -74,6 +74,11 @@ def resolve(choice: str | bool | None) -> bool:
     raise InputError(f"kernel must be one of {', '.join(CHOICES)}, got {choice!r}")
 
 
+def has_method(name: str) -> bool:
+    """Whether the kernel implements this step method (a method registered in Python only does not)."""
+    return _kernel is not None and name in _kernel.METHODS
+
+
 def path_name(use_kernel: bool) -> str:
     """The IK code path as written into a log's fingerprint."""
     return "compiled" if use_kernel else "numpy"

@@ -12,6 +12,7 @@
 
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
+#include <nanobind/stl/pair.h>
 #include <nanobind/stl/string.h>
 #include <nanobind/stl/vector.h>
 
@@ -579,18 +580,23 @@ struct Controller {
           st.iterations = k + 1;
           const double n = e.head<3>().norm();
           if (n > p.max_error_m) e *= p.max_error_m / n;
-          if (k == 0) {
-            double c = stepper.gram_cond(J, J.rows() > J.cols());
-            if (c < 0.0) {
-              const auto &ev = stepper.eig.eigenvalues();
-              c = std::sqrt(ev(ev.size() - 1) / ev(0));
+          const bool post = p.step.posture_weight > 0.0;
+          if (post) robot.difference(q_ik, q_rest, d_post);
+          std::string err = stepper.step(p.method, J, e, post ? &d_post : nullptr, p.step, st.mem, dq);
+          if (k == 0) {  // cond(J): pinv has the singular values already, the others ask the Gram matrix
+            double c;
+            if (p.method == PINV) {
+              c = stepper.cond_from_sigma();
+            } else {
+              c = stepper.gram_cond(J, J.rows() > J.cols());
+              if (c < 0.0) {
+                const auto &ev = stepper.eig.eigenvalues();
+                c = std::sqrt(ev(ev.size() - 1) / ev(0));
+              }
             }
             cond = c;
             st.cond = c;
           }
-          const bool post = p.step.posture_weight > 0.0;
-          if (post) robot.difference(q_ik, q_rest, d_post);
-          std::string err = stepper.step(p.method, J, e, post ? &d_post : nullptr, p.step, st.mem, dq);
           if (!err.empty()) throw std::runtime_error("SingularJacobianError: " + err);
           robot.integrate(q_ik, p.alpha * dq, q_next);
           robot.difference(q_ik, q_next, s);
@@ -924,6 +930,16 @@ NB_MODULE(_kernel, m) {
         se3_to(T, To.data());
         Jo = J;
       }, nb::arg("q").noconvert(), nb::arg("T").noconvert(), nb::arg("J").noconvert())
+      .def("pose_errors", [](Robot &r, In1 q_, In2 Tt_) {
+        auto q = cvec(q_, r.nq, "q");
+        const pin::SE3 tgt = se3_of(cmat(Tt_, 4, 4, "T_target").data());
+        pin::SE3 T; MatX J(6, r.nv);
+        r.fk_jacobian(q, T, J);
+        double dp, dr;
+        distance(T, tgt, dp, dr);
+        return std::make_pair(dp, dr);
+      }, nb::arg("q").noconvert(), nb::arg("T_target").noconvert(),
+         "(|p_target - p_ee|, angle(R_ee^T R_target)) at q, computed as the kernel's tick does")
       .def("task", [](Robot &r, const std::string &task, In1 q_, In2 Tt_, Arr1 e_, Arr2 J_) {
         auto q = cvec(q_, r.nq, "q");
         const pin::SE3 tgt = se3_of(cmat(Tt_, 4, 4, "T_target").data());
