@@ -52,10 +52,8 @@ GOALS = [  # (robot, task, method, max_iters, goal)
     ("arm7", "position", "gd", 5000, 0.95),
 ]
 MISSED = {  # measured on this suite; see docs/METHODS.md, "Measured convergence"
-    ("planar2", "planar", "gd-bb"): "98.5 %",
-    ("arm7", "pose", "gd-bb"): "79.5 %",
-    ("arm7", "pose", "gd"): "69 %",
-    ("arm7", "position", "gd-bb"): "97 %",
+    ("arm7", "pose", "gd-bb"): "98.5 %; 100 % within 3000 iterations",
+    ("arm7", "pose", "gd"): "69 %; the linearised problem needs 4e5 iterations for 95 %",
 }
 
 
@@ -83,6 +81,19 @@ def test_convergence_from_one_start(robot_name, task, method, max_iters, goal, r
 def test_with_restarts_nearly_every_target_converges(arm7, method):
     rate, res = _rate(arm7, "pose", method, None, restarts=20)
     assert rate >= 0.999, f"{rate:.2%}"
+
+
+def test_gd_bb_keeps_its_step_size_at_a_joint_limit(arm7):
+    """The 50 arm7 position targets whose start has a joint on a limit: gd-bb's Barzilai-Borwein memory
+    sees the projected gradient (the held joint taken out of J), so its step size does not collapse
+    there. (Before: the active set called the step twice with different Jacobians, s/y came from two
+    different gradients, a_k fell to bb_alpha_min and 6 of them ran out of iterations.)"""
+    on_limit = [(t, q0) for t, q0 in _cases(arm7, "position")
+                if np.any(q0 <= arm7.lower) or np.any(q0 >= arm7.upper)]
+    assert len(on_limit) == 50
+    for t, q0 in on_limit:
+        res = solve(arm7, t, method="gd-bb", task="position", q0=q0, max_iters=500)
+        assert res.converged and res.iterations <= 100, res.iterations
 
 
 def test_gd_bb_needs_fewer_iterations_than_gd(arm7):

@@ -16,10 +16,16 @@ Methods (E(q) = 1/2 |e|^2, grad E = -J^T e):
               from a solution or at an unreachable target, vanishing near a solution)
 - transpose   dq = a_B J^T e with Buss's a_B = <e, J J^T e> / |J J^T e|^2 (or 1 with buss=False)
 - gd          dq = -grad E = J^T e; the step size is the caller's constant alpha
-- gd-bb       dq = -a_k grad E, a_k = s^T y / y^T y (Barzilai-Borwein, the lecture's formula), with
-              s = q_k - q_{k-1}, y = grad E_k - grad E_{k-1}; a_0 = bb_alpha0; the previous a_k is kept
-              when y^T y or s^T y vanishes or turns negative; a_k is clamped to [bb_alpha_min, bb_alpha_max];
-              the memory is reset on a new target (state.reset()).
+- gd-bb       dq = -a_k grad E with a Barzilai-Borwein step size from s = q_k - q_{k-1} (the step really
+              taken) and y = grad E_k - grad E_{k-1}. BB's two values are the lecture's a_S = s^T y / y^T y
+              and a_L = s^T s / s^T y (a_S <= a_L; a_S / a_L = cos^2(s, y)). Each step takes (ABBmin, with
+              the adaptive threshold of Bonettini-Zanella-Zanni's SGP):
+                  cos^2(s, y) < tau:  a_k = min(a_S of the last bb_memory steps),  tau <- 0.9 tau
+                  otherwise:          a_k = a_L,                                   tau <- 1.1 tau
+              from tau = bb_tau0. s^T y <= 0 (no positive curvature along s): a_k = bb_alpha_max when
+              bb_nonconvex_max (the offline solver, whose line search cuts it back: SPG's rule), else the
+              previous a_k. a_0 = bb_alpha0; a_k is clamped to [bb_alpha_min, bb_alpha_max]; the memory
+              (grad E_{k-1}, s, the last a_S values, tau, a_k) is reset on a new target (state.reset()).
 Posture (redundant arms): pinv, left-pinv, right-pinv add (I - J+ J) w d_posture, the null-space
 projection; dls adds (I - J# J) w d_posture with its damped inverse J# (nearly a projector where
 sigma >> lambda). A regulariser form, min |J dq - e|^2 + lambda^2 |dq|^2 + w |dq - d|^2, was tried and
@@ -49,15 +55,22 @@ class StepState:
     buss: bool = True              # transpose: Buss's optimal step scale
     bb_alpha0: float = 0.5         # gd-bb: first step size
     bb_alpha_min: float = 1e-3
-    bb_alpha_max: float = 1e3
+    bb_alpha_max: float = 1e8      # ~1/sigma_min^2 of a Jacobian with cond 1e4 (sigma_max ~ 1)
+    bb_memory: int = 3             # gd-bb: a_k = min of the last bb_memory values of s^T y / y^T y ...
+    bb_tau0: float = 0.5           # ... while cos^2(s, y) < tau (tau starts at bb_tau0)
+    bb_nonconvex_max: bool = False  # s^T y <= 0: bb_alpha_max (needs a line search) instead of the last a_k
+    # gd-bb's memory
     g_prev: np.ndarray | None = field(default=None, repr=False)
     s_prev: np.ndarray | None = field(default=None, repr=False)
     bb_alpha: float | None = None
+    bb_short: tuple = ()           # the last values of s^T y / y^T y, oldest first
+    bb_tau: float | None = None
 
     def reset(self) -> None:
         """Forget the step history (on a new target)."""
         self.g_prev = self.s_prev = None
-        self.bb_alpha = None
+        self.bb_alpha = self.bb_tau = None
+        self.bb_short = ()
 
     def took_step(self, s: np.ndarray) -> None:
         """The tangent step actually applied (q_k - q_{k-1}); only gd-bb uses it."""
@@ -110,11 +123,18 @@ def step_gd_bb(J, e, state, d_posture=None):
     g = -(J.T @ e)  # grad E
     a = state.bb_alpha if state.bb_alpha is not None else state.bb_alpha0
     if state.g_prev is not None and state.s_prev is not None:
-        y = g - state.g_prev
-        yy = float(y @ y)
-        sy = float(state.s_prev @ y)
-        if yy > 1e-300 and sy > 0.0:
-            a = sy / yy
+        s, y = state.s_prev, g - state.g_prev
+        sy, ss, yy = float(s @ y), float(s @ s), float(y @ y)
+        if sy > 0.0 and yy > 0.0:
+            a_short, a_long = sy / yy, ss / sy          # the lecture's formula, and BB's other one
+            state.bb_short = (state.bb_short + (a_short,))[-state.bb_memory:]
+            tau = state.bb_tau if state.bb_tau is not None else state.bb_tau0
+            if a_short / a_long < tau:                  # cos^2(s, y): s far from an eigenvector
+                a, state.bb_tau = min(state.bb_short), 0.9 * tau
+            else:
+                a, state.bb_tau = a_long, 1.1 * tau
+        elif state.bb_nonconvex_max:
+            a = state.bb_alpha_max
     a = min(max(a, state.bb_alpha_min), state.bb_alpha_max)
     state.bb_alpha = a
     state.g_prev = g

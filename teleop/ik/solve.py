@@ -2,12 +2,15 @@
 
 Each iteration: e, J at q; stop if converged; dq = method(J, e); the step alpha*dq is scaled down to at
 most `max_step` rad (or m) per joint, applied with integrate() and clamped into the joint limits; joints
-the step would push through a limit are taken out of J and the step recomputed (an active set). If the
-error E = 1/2|e|^2 grew, the step is halved (up to 20 times) before it is accepted; gd-bb, non-monotone by
-design, is only held to E <= max of its last 10 values. If no halving descends (near a singularity the
-Newton direction is dominated by 1/sigma_min), one steepest-descent step (J^T e, Buss-scaled) is tried;
-if that fails too the attempt ends "stalled" (a local stationary point). A closed form that meets a singular Jacobian
-raises SingularJacobianError inside; that attempt ends with status "singular".
+the step would push through a limit are taken out of J and the step recomputed (an active set). gd-bb
+instead takes a projected gradient step: joints held at a limit are taken out of J before its one step
+call (so its Barzilai-Borwein memory sees one function), the others are clamped onto a limit they would
+cross. If the error E = 1/2|e|^2 grew, the step is halved (up to 20 times) before it is accepted; gd-bb,
+non-monotone by design, is only held to E <= max of its last 10 values (Grippo-Lampariello-Lucidi), and
+on s^T y <= 0 it tries bb_alpha_max, cut back by this search (the SPG rule). If no halving descends (near
+a singularity the Newton direction is dominated by 1/sigma_min), one steepest-descent step (J^T e,
+Buss-scaled) is tried; if that fails too the attempt ends "stalled" (a local stationary point). A closed
+form that meets a singular Jacobian raises SingularJacobianError inside; that attempt ends "singular".
 
 Converged: position error <= tol_pos and rotation error <= tol_rot; for a tall task (fewer joints than
 task rows: F(q) = 0 has no exact solution in general) also the least-squares optimum |J^T e| <= tol_grad.
@@ -72,7 +75,8 @@ def solve(robot: Robot, target, method: str = "dls", task: str | Task = "pose", 
     tall = tk.dim > robot.nv
 
     def attempt(q_init):
-        st = replace(base_state)
+        # gd-bb: on s^T y <= 0 jump to bb_alpha_max and let the line search below cut it back (SPG's rule)
+        st = replace(base_state, bb_nonconvex_max=True)
         st.reset()
         return _attempt(robot, tk, tgt, m, st, q_init, alpha, tol_pos, tol_rot, tol_grad, max_iters, max_step,
                         q_rest, tall)
@@ -130,6 +134,30 @@ def _limited_step(robot, m, st, J, e, q, d_post, alpha, max_step):
         Jw = Jtry
 
 
+def _projected_gradient_step(robot, m, st, J, e, q, alpha, max_step):
+    """gd-bb's step with joint limits: a projected gradient. A joint held at a limit (q_i on it, -grad E_i
+    pointing out) is taken out of J before the one call of the step, so the gradient the Barzilai-Borwein
+    memory sees is the projected gradient, the same function from one iteration to the next (the active
+    set of _limited_step calls the step again with a changing set and mixed BB's s/y pairs: its a_k fell
+    to bb_alpha_min at a limit). A joint the step would carry past a limit is clamped onto it by the
+    caller (the projection), so s, the step really taken, is reported after clamping."""
+    Jw = J
+    if robot.limit_q_idx.size:
+        iq = robot.limit_q_idx
+        qa, d = q[iq], (J.T @ e)[robot.limit_v_idx]  # d = -grad E, the direction of the step
+        held = ((qa <= robot.lower[iq]) & (d < 0)) | ((qa >= robot.upper[iq]) & (d > 0))
+        if held.any():
+            Jw = J.copy()
+            Jw[:, robot.limit_v_idx[held]] = 0.0
+    dq = alpha * m.step(Jw, e, st, None)
+    big = float(np.max(np.abs(dq))) if dq.size else 0.0
+    if not np.isfinite(big):
+        return None
+    if big > max_step:
+        dq *= max_step / big
+    return dq
+
+
 def _descend(robot, measure, q, dq, bound):
     """Halve dq until E at the new (clamped) q is <= bound; returns (q, e, J, E) of the last try."""
     for _ in range(MAX_HALVINGS + 1):
@@ -162,7 +190,10 @@ def _attempt(robot, tk, tgt, m, st, q, alpha, tol_pos, tol_rot, tol_grad, max_it
             break
         d_post = None if q_rest is None else robot.difference(q, q_rest)
         try:
-            dq = _limited_step(robot, m, st, J, e, q, d_post, alpha, max_step)
+            if m.name == "gd-bb":
+                dq = _projected_gradient_step(robot, m, st, J, e, q, alpha, max_step)
+            else:
+                dq = _limited_step(robot, m, st, J, e, q, d_post, alpha, max_step)
         except SingularJacobianError:
             status = "singular"
             break
