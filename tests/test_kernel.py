@@ -145,26 +145,32 @@ def test_closed_forms_beyond_gram_precision_still_solve_the_task(arm7):
     assert n > 0
 
 
-def test_gd_bb_memory_matches_over_a_sequence_of_steps(arm7):
+@pytest.mark.parametrize("nonconvex_max", [False, True])
+def test_gd_bb_memory_matches_over_a_sequence_of_steps(arm7, nonconvex_max):
+    """ABBmin's memory (the last short steps, tau, alpha) equal step by step, from far targets (where
+    s^T y <= 0 happens) as from near ones."""
     from teleop.ik.kernel import _kernel as k
     rng = np.random.default_rng(2)
     task = make_task("pose")
-    tgt = arm7.fk(arm7.random_q(rng))
-    q = arm7.clamp(arm7.integrate(arm7.random_q(rng), np.zeros(arm7.nv)))
-    st, mem = StepState(), k.StepMemory(arm7.nv)
-    qk = q.copy()
-    for i in range(30):
-        e, J = task.error_jacobian(arm7, q, tgt)
-        ref = METHODS["gd-bb"].step(J, e, st, None)
-        _, dq = _kstep("gd-bb", J, e, None, st, mem)
-        assert np.linalg.norm(dq - ref) <= 1e-10 * (1 + np.linalg.norm(ref))
-        assert mem.bb_alpha == pytest.approx(st.bb_alpha, rel=1e-10)
-        q_new = arm7.integrate(q, ref)
-        s = arm7.difference(q, q_new)
-        st.took_step(s)
-        mem.took_step(s)
-        q = q_new
-    del qk
+    for trial in range(6):
+        tgt = arm7.fk(arm7.random_q(rng))
+        q = arm7.random_q(rng)
+        st, mem = StepState(bb_nonconvex_max=nonconvex_max), k.StepMemory(arm7.nv)
+        for i in range(40):
+            e, J = task.error_jacobian(arm7, q, tgt)
+            ref = METHODS["gd-bb"].step(J, e, st, None)
+            _, dq = _kstep("gd-bb", J, e, None, st, mem)
+            assert np.linalg.norm(dq - ref) <= 1e-10 * (1 + np.linalg.norm(ref)), (trial, i)
+            assert mem.bb_alpha == pytest.approx(st.bb_alpha, rel=1e-10)
+            assert mem.bb_short == pytest.approx(list(st.bb_short), rel=1e-10)
+            if st.bb_tau is not None:
+                assert mem.bb_tau == pytest.approx(st.bb_tau, rel=1e-12)
+            step = ref * min(1.0, 0.3 / max(1e-300, np.abs(ref).max()))  # bounded, as the solver's max_step
+            q_new = arm7.integrate(q, step)
+            s = arm7.difference(q, q_new)
+            st.took_step(s)
+            mem.took_step(s)
+            q = q_new
 
 
 @pytest.mark.parametrize("robot_name", ROBOTS[1:])

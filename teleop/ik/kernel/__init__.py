@@ -39,7 +39,7 @@ else:
 
 CHOICES = ("auto", "on", "off")
 STEP_FIELDS = ("rcond", "damping", "lm_weight", "posture_weight", "buss", "bb_alpha0", "bb_alpha_min",
-               "bb_alpha_max")
+               "bb_alpha_max", "bb_memory", "bb_tau0", "bb_nonconvex_max")
 _said = False
 
 
@@ -138,8 +138,11 @@ class Solver:
             p.method, p.task = k.method_id(method), self.TASKS[task]
             p.alpha, p.tol_pos, p.tol_rot, p.tol_grad = alpha, tol_pos, tol_rot, tol_grad
             p.max_iters, p.max_step = int(max_iters), float(max_step)
-            if state is not None:
-                p.step = step_params(state)
+            from teleop.ik.methods import StepState
+            # as solve(): gd-bb jumps to bb_alpha_max on s^T y <= 0 and the line search cuts it back
+            sp = step_params(state or StepState())
+            sp.bb_nonconvex_max = True
+            p.step = sp
             self._params[key] = p
         return p
 

@@ -91,14 +91,21 @@ static const char *METHOD_NAMES[N_METHODS] = {"pinv", "left-pinv", "right-pinv",
 struct StepParams {  // teleop.ik.methods.StepState's parameters
   double rcond = 1e-6, damping = 3e-3, lm_weight = 1.0, posture_weight = 0.0;
   bool buss = true;
-  double bb_alpha0 = 0.5, bb_alpha_min = 1e-3, bb_alpha_max = 1e3;
+  double bb_alpha0 = 0.5, bb_alpha_min = 1e-3, bb_alpha_max = 1e8;
+  int bb_memory = 3;
+  double bb_tau0 = 0.5;
+  bool bb_nonconvex_max = false;
 };
 
-struct StepMemory {  // gd-bb's memory (StepState.g_prev, s_prev, bb_alpha)
+static const int BB_MEMORY_MAX = 64;
+
+struct StepMemory {  // gd-bb's memory (StepState.g_prev, s_prev, bb_alpha, bb_short, bb_tau)
   VecX g_prev, s_prev;
-  bool has_g = false, has_s = false, has_alpha = false;
-  double bb_alpha = 0.0;
-  void reset() { has_g = has_s = has_alpha = false; }
+  bool has_g = false, has_s = false, has_alpha = false, has_tau = false;
+  double bb_alpha = 0.0, bb_tau = 0.0;
+  double bb_short[BB_MEMORY_MAX];  // the last values of s^T y / y^T y, oldest first
+  int n_short = 0;
+  void reset() { has_g = has_s = has_alpha = has_tau = false; n_short = 0; }
   void took_step(const VecX &s) {
     if (has_g) { s_prev = s; has_s = true; }
   }
@@ -281,8 +288,29 @@ struct Stepper {
         double a = mem.has_alpha ? mem.bb_alpha : p.bb_alpha0;
         if (mem.has_g && mem.has_s) {
           y = g - mem.g_prev;
-          const double yy = y.squaredNorm(), sy = mem.s_prev.dot(y);
-          if (yy > 1e-300 && sy > 0.0) a = sy / yy;
+          const double sy = mem.s_prev.dot(y), ss = mem.s_prev.squaredNorm(), yy = y.squaredNorm();
+          if (sy > 0.0 && yy > 0.0) {
+            const double a_short = sy / yy, a_long = ss / sy;  // the lecture's formula, and BB's other one
+            const int cap = std::max(1, std::min(p.bb_memory, BB_MEMORY_MAX));
+            if (mem.n_short >= cap) {  // keep the last cap values
+              const int drop = mem.n_short - cap + 1;
+              for (int i = drop; i < mem.n_short; ++i) mem.bb_short[i - drop] = mem.bb_short[i];
+              mem.n_short -= drop;
+            }
+            mem.bb_short[mem.n_short++] = a_short;
+            const double tau = mem.has_tau ? mem.bb_tau : p.bb_tau0;
+            if (a_short / a_long < tau) {  // cos^2(s, y) small: the smallest recent short step (ABBmin)
+              a = mem.bb_short[0];
+              for (int i = 1; i < mem.n_short; ++i) a = std::min(a, mem.bb_short[i]);
+              mem.bb_tau = 0.9 * tau;
+            } else {
+              a = a_long;
+              mem.bb_tau = 1.1 * tau;
+            }
+            mem.has_tau = true;
+          } else if (p.bb_nonconvex_max) {
+            a = p.bb_alpha_max;
+          }
         }
         a = std::min(std::max(a, p.bb_alpha_min), p.bb_alpha_max);
         mem.bb_alpha = a; mem.has_alpha = true;
@@ -730,6 +758,26 @@ struct Solver {
 
   // alpha * step scaled to |dq|_inf <= max_step, with the joints it would push through a limit taken out
   // (an active set). Returns 0 ok, 1 not finite, 2 singular (text in err).
+  // gd-bb's projected gradient step (teleop.ik.solve._projected_gradient_step): joints held at a limit
+  // (on it, -grad E pointing out) are taken out of J before the one step call. 0 ok, 1 not finite.
+  int projected_step(const SolveParams &sp, StepMemory &mem, std::string &err) {
+    Jw = J;
+    if (!iq.empty()) {
+      g.noalias() = J.transpose() * e;
+      for (size_t k = 0; k < iq.size(); ++k) {
+        const double qa = q(iq[k]), d = g(iv[k]);
+        if ((qa <= lower(iq[k]) && d < 0) || (qa >= upper(iq[k]) && d > 0)) Jw.col(iv[k]).setZero();
+      }
+    }
+    err = stepper.step(sp.method, Jw, e, nullptr, sp.step, mem, dq);
+    if (!err.empty()) return 2;
+    dq *= sp.alpha;
+    const double big = dq.size() ? dq.cwiseAbs().maxCoeff() : 0.0;
+    if (!std::isfinite(big)) return 1;
+    if (big > sp.max_step) dq *= sp.max_step / big;
+    return 0;
+  }
+
   int limited_step(const SolveParams &sp, StepMemory &mem, std::string &err) {
     Jw = J;
     std::fill(blocked.begin(), blocked.end(), 0);
@@ -795,7 +843,7 @@ struct Solver {
       if ((pe <= sp.tol_pos && re <= sp.tol_rot) || (tall && g.norm() <= sp.tol_grad)) { status = "converged"; break; }
       if (it >= sp.max_iters) break;
       std::string err;
-      const int rc = limited_step(sp, mem, err);
+      const int rc = sp.method == GD_BB ? projected_step(sp, mem, err) : limited_step(sp, mem, err);
       if (rc == 2) { status = "singular"; break; }
       if (rc == 1) { status = "stalled"; break; }
       double bound = E;
@@ -863,7 +911,9 @@ NB_MODULE(_kernel, m) {
       .def_rw("rcond", &StepParams::rcond).def_rw("damping", &StepParams::damping)
       .def_rw("lm_weight", &StepParams::lm_weight).def_rw("posture_weight", &StepParams::posture_weight)
       .def_rw("buss", &StepParams::buss).def_rw("bb_alpha0", &StepParams::bb_alpha0)
-      .def_rw("bb_alpha_min", &StepParams::bb_alpha_min).def_rw("bb_alpha_max", &StepParams::bb_alpha_max);
+      .def_rw("bb_alpha_min", &StepParams::bb_alpha_min).def_rw("bb_alpha_max", &StepParams::bb_alpha_max)
+      .def_rw("bb_memory", &StepParams::bb_memory).def_rw("bb_tau0", &StepParams::bb_tau0)
+      .def_rw("bb_nonconvex_max", &StepParams::bb_nonconvex_max);
 
   nb::class_<StepMemory>(m, "StepMemory")
       .def("__init__", [](StepMemory *s, int n) {
@@ -874,7 +924,11 @@ NB_MODULE(_kernel, m) {
       .def("took_step", [](StepMemory &s, In1 d) { s.took_step(VecX(cvec(d, d.shape(0), "s"))); },
            nb::arg("s").noconvert())
       .def_ro("has_g", &StepMemory::has_g).def_ro("has_s", &StepMemory::has_s)
-      .def_prop_ro("bb_alpha", [](const StepMemory &s) { return s.has_alpha ? s.bb_alpha : NaN; });
+      .def_prop_ro("bb_alpha", [](const StepMemory &s) { return s.has_alpha ? s.bb_alpha : NaN; })
+      .def_prop_ro("bb_tau", [](const StepMemory &s) { return s.has_tau ? s.bb_tau : NaN; })
+      .def_prop_ro("bb_short", [](const StepMemory &s) {
+        return std::vector<double>(s.bb_short, s.bb_short + s.n_short);
+      });
 
   // One step on given (J, e): the per-call check against teleop.ik.methods.
   m.def("step", [](const std::string &method, In2 J_, In1 e_, nb::object d_post_, const StepParams &p,
