@@ -308,10 +308,7 @@ class _OurLane(_Lane):
         cfg = dataclasses.replace(stream.cfg, ik=dataclasses.replace(stream.cfg.ik, method=name))
         self.ctl = Controller(stream.robot, controller_params(cfg), q_rest=stream.q_rest)
         self.timed = _TimedController(self.ctl)
-        self._kr = None
-        if self.ctl.kernel is not None:
-            from teleop.ik.kernel import kernel_robot
-            self._kr = kernel_robot(stream.robot)
+
         arm = SimulatedArm(stream.robot, stream.q0, stream.dt, cfg.sim.lag_tau_s)
         self.pipe = Pipeline(self.timed, arm, cfg.shaping.to_shaping_config())
         self.ref_mismatch = 0
@@ -323,18 +320,16 @@ class _OurLane(_Lane):
             self.rows = np.zeros(stream.n, row_dtype(stream.robot.nq, stream.robot.nv))
             self.filler = RowFiller(stream.robot.nq, stream.robot.nv, name, float(stream.t[0]), stream.t0_unix_ns)
 
-    def measure(self, k: int, q, ref):
-        T, goal = super().measure(k, q, ref)
-        if goal is not None and self._kr is not None:
-            # the same measure, computed as the lane's kernel computes it (its FK rounds as its log's does)
-            self.err_p[k], self.err_r[k] = self._kr.pose_errors(q, np.ascontiguousarray(goal.homogeneous))
-        return T, goal
-
     def tick(self, k: int, t: float, target, ref) -> None:
         pipe = self.pipe
         q = pipe.q
         self.measure(k, q, ref)
         ref_used, q_cmd, status = pipe.step(target, t)
+        st = pipe.state
+        if self.ctl.kernel is not None and st.goal is not None:
+            # the same measure (|p_goal - p_ee|, angle) at the same q, as the lane's C++ kernel computed it
+            # in its tick and wrote it to the log: its FK and the goal's rotation round in their own last bits
+            self.err_p[k], self.err_r[k] = st.err_pos_m, st.err_rot_rad
         self.times[k] = self.timed.last_ns
         self.status[k] = status
         if ref_used.kind != ref.kind or (ref.position_m is not None and not (

@@ -255,7 +255,9 @@ def test_slow_circle_table_equals_its_written_logs(slow_circle):
         assert np.array_equal(log.deadline_s, np.arange(d["ticks"]) * (1.0 / 1000.0))  # the stream's t
         pos, rot = _recomputed(log.err_pos_m[s:]), _recomputed(log.err_rot_rad[s:])
         assert pos == r["pos_err_m"] and rot == r["rot_err_rad"], name
-        dist = np.linalg.norm([robot.difference(a, b) for a, b in zip(log.q[s:], logs["placo"].q[s:])], axis=1)
+        # per row, as compare computes it (a norm over axis=1 sums in another order: the last bit differs)
+        dist = np.array([float(np.linalg.norm(robot.difference(a, b)))
+                         for a, b in zip(log.q[s:], logs["placo"].q[s:])])
         assert {"mean": float(dist.mean()), "max": float(dist.max())} == r["joint_dist_to_placo_rad"], name
         labels = {int(st): st.label for st in Status}
         codes, counts = np.unique(log.status, return_counts=True)

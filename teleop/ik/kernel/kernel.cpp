@@ -12,7 +12,6 @@
 
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
-#include <nanobind/stl/pair.h>
 #include <nanobind/stl/string.h>
 #include <nanobind/stl/vector.h>
 
@@ -984,16 +983,6 @@ NB_MODULE(_kernel, m) {
         se3_to(T, To.data());
         Jo = J;
       }, nb::arg("q").noconvert(), nb::arg("T").noconvert(), nb::arg("J").noconvert())
-      .def("pose_errors", [](Robot &r, In1 q_, In2 Tt_) {
-        auto q = cvec(q_, r.nq, "q");
-        const pin::SE3 tgt = se3_of(cmat(Tt_, 4, 4, "T_target").data());
-        pin::SE3 T; MatX J(6, r.nv);
-        r.fk_jacobian(q, T, J);
-        double dp, dr;
-        distance(T, tgt, dp, dr);
-        return std::make_pair(dp, dr);
-      }, nb::arg("q").noconvert(), nb::arg("T_target").noconvert(),
-         "(|p_target - p_ee|, angle(R_ee^T R_target)) at q, computed as the kernel's tick does")
       .def("task", [](Robot &r, const std::string &task, In1 q_, In2 Tt_, Arr1 e_, Arr2 J_) {
         auto q = cvec(q_, r.nq, "q");
         const pin::SE3 tgt = se3_of(cmat(Tt_, 4, 4, "T_target").data());
