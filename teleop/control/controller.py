@@ -389,6 +389,10 @@ class KernelState:
     def inhibit(self, value: bool) -> None:
         self.c.inhibit = bool(value)
 
+    def write_poses(self, out: np.ndarray) -> bool:
+        """goal and end-effector poses into out (14: p, quat xyzw of each) for a log row; True with a goal."""
+        return self.c.write_poses(out)
+
     def __getattr__(self, name):  # v, err, err_pos_m, err_rot_rad, iterations, captured, fault, faults, ...
         return getattr(self.c, name)
 

@@ -25,6 +25,7 @@ class RowFiller:
         self.f["method"][...] = _METHOD[method]
         self.t0_mono, self.t0_ns = t0_monotonic_s, t0_unix_ns
         self._quat = np.empty(4)
+        self._poses = np.empty(14)
 
     def fill(self, tick: int, deadline_index: int, deadline_s: float, lateness_s: float, compute_s: float,
              target, ref, st, q, q_cmd, status) -> np.ndarray:
@@ -50,14 +51,23 @@ class RowFiller:
         if ref.position_m is not None:
             f["ref_p"][...] = ref.position_m
             f["ref_quat"][...] = ref.quat_xyzw
-        if st.goal is not None:
-            f["goal_p"][...] = st.goal.translation
-            f["goal_quat"][...] = pin.Quaternion(st.goal.rotation).coeffs()
+        poses = getattr(st, "write_poses", None)
+        if poses is not None:  # the kernel's state (teleop.control.controller.KernelState): one call
+            if poses(self._poses):
+                f["goal_p"][...] = self._poses[0:3]
+                f["goal_quat"][...] = self._poses[3:7]
+            f["ee_p"][...] = self._poses[7:10]
+            f["ee_quat"][...] = self._poses[10:14]
+        else:
+            goal, T_ee = st.goal, st.T_ee
+            if goal is not None:
+                f["goal_p"][...] = goal.translation
+                f["goal_quat"][...] = pin.Quaternion(goal.rotation).coeffs()
+            f["ee_p"][...] = T_ee.translation
+            f["ee_quat"][...] = pin.Quaternion(T_ee.rotation).coeffs()
         f["q"][...] = q
         f["q_cmd"][...] = q_cmd
         f["v_cmd"][...] = st.v
-        f["ee_p"][...] = st.T_ee.translation
-        f["ee_quat"][...] = pin.Quaternion(st.T_ee.rotation).coeffs()
         f["err"][...] = st.err
         f["err_pos_m"][...] = st.err_pos_m
         f["err_rot_rad"][...] = st.err_rot_rad

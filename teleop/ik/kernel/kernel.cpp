@@ -1023,6 +1023,17 @@ NB_MODULE(_kernel, m) {
       .def("T_ee", [](const CtlState &s, Arr2 out) { se3_to(s.T_ee, mat(out, 4, 4, "out").data()); },
            nb::arg("out").noconvert())
       .def_ro("has_T_ee", &CtlState::has_T_ee)
+      .def("write_poses", [](const CtlState &s, Arr1 out_) {
+        // [goal p (3), goal quat xyzw (4), ee p (3), ee quat xyzw (4)] for a log row; returns has_goal
+        auto o = vec(out_, 14, "out");
+        if (s.has_goal) {
+          o.segment<3>(0) = s.goal.translation();
+          o.segment<4>(3) = Eigen::Quaterniond(s.goal.rotation()).coeffs();
+        }
+        o.segment<3>(7) = s.T_ee.translation();
+        o.segment<4>(10) = Eigen::Quaterniond(s.T_ee.rotation()).coeffs();
+        return s.has_goal;
+      }, nb::arg("out").noconvert())
       .def_ro("engaged", &CtlState::engaged).def_ro("has_clutch", &CtlState::has_clutch)
       .def_ro("cond_prev", &CtlState::cond_prev).def_ro("cond", &CtlState::cond)
       .def_ro("singular_halt", &CtlState::singular_halt)
