@@ -180,3 +180,17 @@ def test_bench_tracik_reports_success_and_times(arm7):
     assert d["status"] == {"converged": 5, "timeout": 1}
     assert 0 < d["time_s"]["median"] <= d["time_s"]["p99"] <= d["time_s"]["max"]
     assert d["epsilon"] == tracik_epsilon() and d["version"] == "0.0.3"
+
+
+@needs_pytracik
+def test_bench_ik_adds_trac_ik_beside_placo_and_the_kernel(arm7):
+    from teleop import bench
+
+    d = bench.bench_ik(arm7, n=5, methods=["dls", "placo", "trac-ik"], start="near", progress=False,
+                       paths=("numpy",))
+    assert list(d["methods"]) == ["dls (numpy)", "placo", "trac-ik"]
+    assert d["tracik_timeout_s"] == pytest.approx(0.005)
+    for r in d["methods"].values():
+        assert r["median_time_vs_tracik"] is not None and r["converged"] <= 5
+    assert d["methods"]["trac-ik"]["median_time_vs_tracik"] == 1.0
+    assert "vs trac-ik" in bench.format_ik_table(d)
