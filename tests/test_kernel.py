@@ -239,6 +239,45 @@ def test_tick_in_lockstep_with_the_numpy_tick(arm7, method):
     assert row_goal is not None and np.allclose(row_goal.homogeneous, sa.goal.homogeneous, atol=1e-12)
 
 
+@pytest.mark.parametrize("method", ["dls", "pinv", "transpose"])
+def test_tick_in_lockstep_through_a_singular_stretch(arm7, method):
+    """A target beyond reach while tracking: the arm stretches toward it, the condition number climbs
+    through the slowdown range to the singular halt. Statuses and commands stay those of the numpy tick
+    (the kernel computes the eigenvalues there; below the thresholds its certified bound stands in, which
+    cond_bounded counts)."""
+    import pinocchio as pin
+    from teleop.control.controller import Controller, ControllerParams, Status
+    from teleop.control.shaping import Reference
+    from teleop.sim import SimulatedArm
+
+    q0 = arm7.middle()
+    T0 = arm7.fk(q0)
+    quat = pin.Quaternion(T0.rotation).coeffs().copy()
+    far = T0.translation + np.array([1.5, 0.4, 0.3])
+    ca = Controller(arm7, ControllerParams(dt=0.001, method=method, kernel="off"))
+    cb = Controller(arm7, ControllerParams(dt=0.001, method=method, kernel="on"))
+    sa, sb = ca.initial_state(), cb.initial_state()
+    arm = SimulatedArm(arm7, q0, 0.001)
+    seen = set()
+    for k in range(4000):
+        t = k * 0.001
+        u = min(1.0, max(0.0, (k - 200) / 2000))  # hold at the arm, then slide the target out of reach
+        p = (1 - u) * T0.translation + u * far
+        ref = Reference(kind="interpolated", t_s=t, position_m=p, quat_xyzw=quat, u=0.5, age_s=0.0,
+                        new_target=k % 16 == 0, session="s", seq=k // 16, receive_time_s=t, mode="absolute",
+                        engaged=True, frame="world")
+        q = arm.q
+        sa, qa, ta = ca.tick(sa, q, ref, t)
+        sb, qb, tb = cb.tick(sb, q, ref, t)
+        assert ta == tb, (k, ta, tb, sa.cond_prev, sb.cond_prev)
+        assert np.abs(qa - qb).max() <= 1e-9, k
+        seen.add(ta)
+        arm.step(qa)
+    assert Status.SINGULAR_SLOWDOWN in seen or Status.SINGULAR_HALT in seen, seen
+    if method != "pinv":
+        assert 0 < sb.cond_bounded < 4000
+
+
 def test_kernel_state_copies_are_independent(arm7):
     from teleop.control.controller import Controller, ControllerParams
     ctl = Controller(arm7, ControllerParams(kernel="on"))

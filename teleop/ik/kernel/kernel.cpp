@@ -143,14 +143,18 @@ struct Stepper {
     const double eps = std::numeric_limits<double>::epsilon();
     for (sweeps = 0; sweeps < 60; ++sweeps) {
       bool rotated = false;
+      // squared column norms, fresh each sweep and updated exactly by each rotation within it
+      for (Eigen::Index i = 0; i < r; ++i) sigma(i) = B.col(i).squaredNorm();
       for (Eigen::Index i = 0; i + 1 < r; ++i)
         for (Eigen::Index j = i + 1; j < r; ++j) {
-          const double a = B.col(i).squaredNorm(), b = B.col(j).squaredNorm(), c = B.col(i).dot(B.col(j));
+          const double a = sigma(i), b = sigma(j), c = B.col(i).dot(B.col(j));
           if (std::abs(c) <= eps * std::sqrt(a * b) || c == 0.0) continue;
           rotated = true;
           const double zeta = (b - a) / (2.0 * c);
           const double t = std::copysign(1.0, zeta) / (std::abs(zeta) + std::sqrt(1.0 + zeta * zeta));
           const double cs = 1.0 / std::sqrt(1.0 + t * t), sn = cs * t;
+          sigma(i) = a - t * c;  // the rotation zeroes c: the norms move by -/+ t c
+          sigma(j) = b + t * c;
           for (Eigen::Index k = 0; k < B.rows(); ++k) {
             const double bi = B(k, i), bj = B(k, j);
             B(k, i) = cs * bi - sn * bj; B(k, j) = sn * bi + cs * bj;
@@ -180,6 +184,26 @@ struct Stepper {
   double cond_from_sigma() const {
     const double smax = sigma.maxCoeff(), smin = sigma.minCoeff();
     return smin <= 0.0 ? INF : smax / smin;
+  }
+
+  // An upper bound on cond(J), cheap: cond(J)^2 = lam_max / lam_min of the Gram matrix G <= trace(G) trace(G^-1),
+  // trace(G^-1) = |L^-1|_F^2 from G's Cholesky factor L. Infinity when G is not positive definite.
+  double cond_upper_bound(const MatX &J, bool tall_side) {
+    if (tall_side) G.noalias() = J.transpose() * J; else G.noalias() = J * J.transpose();
+    llt.compute(G);
+    if (llt.info() != Eigen::Success) return INF;
+    const Eigen::Index k = G.rows();
+    // |L^-1|_F^2 by forward substitution, column by column of the identity
+    double inv2 = 0.0;
+    for (Eigen::Index c = 0; c < k; ++c) {
+      auto xb = x_m.head(k);
+      xb.setZero();
+      xb(c) = 1.0;
+      llt.matrixL().solveInPlace(xb);
+      inv2 += xb.squaredNorm();
+    }
+    const double b2 = G.trace() * inv2;
+    return std::isfinite(b2) && b2 > 0.0 ? std::sqrt(b2) * (1.0 + 1e-9) : INF;
   }
 
   // Gram matrix of the smaller side and its eigenvalues: cond(J) = sqrt(lam_max / lam_min).
@@ -460,7 +484,9 @@ struct CtlState {  // ControllerState
   bool has_fault = false;
   long faults = 0;
   bool fault_braking = false;
-  double cond = NaN;  // the condition number of this tick's task Jacobian (nan when no IK step ran)
+  double cond = NaN;  // the condition number of this tick's task Jacobian (nan when no IK step ran), or its
+                     // certified upper bound when that is below the singularity thresholds
+  long cond_bounded = 0;  // ticks whose cond was such a bound
 };
 
 static double uniform_scale(const VecX &v, const VecX &limit) {
@@ -611,9 +637,16 @@ struct Controller {
           if (post) robot.difference(q_ik, q_rest, d_post);
           std::string err = stepper.step(p.method, J, e, post ? &d_post : nullptr, p.step, st.mem, dq);
           if (k == 0) {  // cond(J): pinv has the singular values already, the others ask the Gram matrix
+            // Below min(cond_slowdown, cond_halt) the value of cond changes nothing the controller does (no
+            // scaling, no halt, and the next tick's "moving away" test gives the same answer for any stored
+            // value between cond and that threshold; see docs/METHODS.md), so a certified upper bound under
+            // the threshold stands in for the eigenvalues there.
             double c;
+            const double thr = std::min(p.cond_slowdown, p.cond_halt);
             if (p.method == PINV) {
               c = stepper.cond_from_sigma();
+            } else if ((c = stepper.cond_upper_bound(J, J.rows() > J.cols())) < thr) {
+              st.cond_bounded += 1;
             } else {
               c = stepper.gram_cond(J, J.rows() > J.cols());
               if (c < 0.0) {
@@ -1036,6 +1069,7 @@ NB_MODULE(_kernel, m) {
       }, nb::arg("out").noconvert())
       .def_ro("engaged", &CtlState::engaged).def_ro("has_clutch", &CtlState::has_clutch)
       .def_ro("cond_prev", &CtlState::cond_prev).def_ro("cond", &CtlState::cond)
+      .def_ro("cond_bounded", &CtlState::cond_bounded)
       .def_ro("singular_halt", &CtlState::singular_halt)
       .def_ro("err_pos_m", &CtlState::err_pos_m).def_ro("err_rot_rad", &CtlState::err_rot_rad)
       .def_ro("iterations", &CtlState::iterations).def_ro("captured", &CtlState::captured)
