@@ -103,6 +103,13 @@ def cmd_bench(args) -> int:
                                  ee=args.ee, seed=args.seed)
         _emit(args, res, bench.format_record_table(res))
         return 0
+    if args.what == "zenoh":
+        from teleop.bench_zenoh import bench_zenoh, format_zenoh_table
+
+        res = bench_zenoh(duration_s=args.duration, rate_hz=args.rate,
+                          target_rate_hz=args.target_rate, method=methods[0] if methods else "dls")
+        _emit(args, res, format_zenoh_table(res))
+        return 0
     raise TeleopError(f"unknown benchmark {args.what!r}")
 
 
@@ -122,8 +129,10 @@ def _run_config(args):
             sets += ["source.kind=udp", f"source.url={src}"]
         elif src.startswith("scripted:"):
             sets += ["source.kind=scripted", f"source.trajectory={src.split(':', 1)[1]}"]
+        elif src.startswith("zenoh:"):
+            sets += ["source.kind=zenoh", f"zenoh.target_key={src.split(':', 1)[1]}"]
         else:
-            raise TeleopError(f"--source {src!r}: expected udp://HOST:PORT or scripted:NAME")
+            raise TeleopError(f"--source {src!r}: expected udp://HOST:PORT, zenoh:KEY or scripted:NAME")
     return load(args.config, sets)
 
 
@@ -134,12 +143,17 @@ def _out_dir(cfg, out: str | None) -> Path:
 
 
 def cmd_run(args) -> int:
-    from teleop.runner import Run, format_summary, run
+    from teleop.runner import Run, format_summary, publishes_state, run
+    from teleop.zenoh_net import state_prefix
 
     cfg = _run_config(args)
     built = Run.build(cfg)
     where = (f"udp://{built.source.address[0]}:{built.source.address[1]}" if cfg.source.kind == "udp"
              else f"scripted:{cfg.source.trajectory}")
+    if cfg.source.kind == "zenoh":
+        where = f"zenoh:{cfg.zenoh.target_key} ({built.net.endpoints.describe()})"
+    if built.net is not None and publishes_state(cfg):
+        where += f"; state on zenoh:{state_prefix(cfg.zenoh.target_key, cfg.zenoh.state_prefix)}/state"
     say = sys.stderr if args.json else sys.stdout
     first = lambda: print(f"teleop run: first tick done; {cfg.loop.rate_hz:g} Hz, method {cfg.ik.method}, "  # noqa: E731
                           f"source {where}", file=say, flush=True)
@@ -165,11 +179,22 @@ def cmd_info(args) -> int:
 
 
 # ------------------------------------------------------------------ teleop stream
+def _zenoh_endpoints(args):
+    """--connect / --listen / --scouting of `stream` and `watch` (zenoh only)."""
+    from teleop.zenoh_net import Endpoints
+
+    return Endpoints.client_side(args.connect, args.listen, args.scouting)
+
+
 def cmd_stream(args) -> int:
+    zen = args.to.startswith("zenoh:")
+    if not zen and (args.connect or args.listen or args.scouting):
+        raise TeleopError("--connect, --listen and --scouting are for --to zenoh:KEY")
+    endpoints = _zenoh_endpoints(args) if zen else None
     if args.keyboard:
         from teleop.keyboard import run_keyboard
 
-        res = run_keyboard(args.to, rate_hz=args.rate, mode=args.mode)
+        res = run_keyboard(args.to, rate_hz=args.rate, mode=args.mode, endpoints=endpoints)
         _emit(args, res, f"\nsent {res['sent']} targets, session {res['session']}")
         return 0
     from teleop.sender import stream_trajectory
@@ -182,12 +207,27 @@ def cmd_stream(args) -> int:
         params["centre"] = tuple(float(x) for x in args.centre.replace(",", " ").split())
     traj = make_trajectory(args.trajectory, **params)
     st = stream_trajectory(args.to, traj, args.rate, args.duration, jitter_s=args.jitter, loss=args.loss,
-                           reorder=args.reorder, duplicate=args.duplicate, seed=args.seed, mode=args.mode)
+                           reorder=args.reorder, duplicate=args.duplicate, seed=args.seed, mode=args.mode,
+                           endpoints=endpoints)
     d = {k: getattr(st, k) for k in ("session", "generated", "sent", "dropped_by_loss", "reordered", "duplicated")}
     _emit(args, d, f"teleop stream: {d['generated']} targets to {args.to} at {args.rate:g} Hz "
-                   f"({d['sent']} datagrams sent, {d['dropped_by_loss']} dropped by --loss, {d['reordered']} "
-                   f"reordered, {d['duplicated']} duplicated), session {d['session']}")
+                   f"({d['sent']} {'samples' if zen else 'datagrams'} sent, {d['dropped_by_loss']} dropped by "
+                   f"--loss, {d['reordered']} reordered, {d['duplicated']} duplicated), session {d['session']}")
     return 0
+
+
+# ------------------------------------------------------------------ teleop watch
+def cmd_watch(args) -> int:
+    from teleop.watch import check_url, format_watch, watch
+
+    res = watch(check_url(args.prefix), _zenoh_endpoints(args), duration_s=args.duration or None,
+                raw=sys.stdout if args.raw else None, out=sys.stderr if (args.raw or args.json) else sys.stdout,
+                interval_s=args.interval, stale_s=args.stale, until_final=args.until_final)
+    if not args.raw:
+        _emit(args, res, format_watch(res))
+    else:
+        print(format_watch(res), file=sys.stderr)
+    return 0 if res["arms"] else 1
 
 
 # ------------------------------------------------------------------ teleop demo
@@ -242,6 +282,14 @@ def _offline_demo(args) -> int:
     return 0
 
 
+def _zenoh_flags(s) -> None:
+    s.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="zenoh: connect to this endpoint (repeatable; default tcp/127.0.0.1:7447, the run's default)")
+    s.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="zenoh: listen on this endpoint (repeatable; default none; beyond the host it warns)")
+    s.add_argument("--scouting", action="store_true", help="zenoh: multicast scouting on (discover peers on the LAN)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleop", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -268,8 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=cmd_ik)
 
     s = sub.add_parser("bench", help="benchmarks: ik (offline IK), tick (controller tick vs placo's), "
-                                     "loop (the live loop's timing), record (Recorder.put, the sinks' throughput)")
-    s.add_argument("what", choices=["ik", "tick", "loop", "record"])
+                                     "loop (the live loop's timing), record (Recorder.put, the sinks' throughput), "
+                                     "zenoh (sender -> applied latency over zenoh, the loop's lateness beside UDP)")
+    s.add_argument("what", choices=["ik", "tick", "loop", "record", "zenoh"])
     s.add_argument("--robot", help="URDF path (default configs/robots/arm7.urdf)")
     s.add_argument("--ee", help="end-effector frame (default 'ee')")
     s.add_argument("--n", type=int, help="ik: number of poses (default 1000); tick: same as --ticks")
@@ -277,7 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--warmup", type=int, default=500, help="tick: untimed ticks before the timed ones")
     s.add_argument("--interleave", choices=["pairs", "all"], default="pairs",
                    help="tick: each method beside its own placo (pairs, default) or every lane in one pass (all)")
-    s.add_argument("--duration", type=float, default=60.0, help="loop: seconds per variant")
+    s.add_argument("--duration", type=float, default=60.0, help="loop, zenoh: seconds per variant")
+    s.add_argument("--target-rate", type=float, default=97.0,
+                   help="zenoh: targets per second (default 97: not a divisor of the loop rate, so every phase occurs)")
     s.add_argument("--rate", type=float, default=1000.0, help="loop: Hz; record: the rows' rate and the paced puts'")
     s.add_argument("--record", action="store_true",
                    help="loop: record the live loop (MCAP + Rerun, a temporary folder); report drops, rows written")
@@ -297,7 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("run", help="the live teleop loop on the simulated arm")
     s.add_argument("--config", help="TOML config (default: built-in defaults, see configs/default.toml)")
-    s.add_argument("--source", help="udp://127.0.0.1:PORT or scripted:NAME (circle, figure8, line, waypoints, hold)")
+    s.add_argument("--source", help="udp://127.0.0.1:PORT, zenoh:KEY (endpoints: [zenoh] / --set zenoh.listen=...) "
+                                    "or scripted:NAME (circle, figure8, line, waypoints, hold)")
     s.add_argument("--rate", type=float, help="loop rate, Hz (loop.rate_hz)")
     s.add_argument("--duration", type=float, help="seconds, 0 = until Ctrl-C (run.duration_s)")
     s.add_argument("--method", help="IK method (ik.method)")
@@ -313,8 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_info)
 
-    s = sub.add_parser("stream", help="send targets over UDP: a scripted trajectory or the keyboard")
-    s.add_argument("--to", required=True, help="udp://HOST:PORT")
+    s = sub.add_parser("stream", help="send targets over UDP or zenoh: a scripted trajectory or the keyboard")
+    s.add_argument("--to", required=True, help="udp://HOST:PORT or zenoh:KEY (e.g. zenoh:teleop/arm/target)")
     s.add_argument("--trajectory", default="figure8", help="circle, figure8, line, waypoints, hold")
     s.add_argument("--rate", type=float, default=60.0, help="Hz")
     s.add_argument("--duration", type=float, default=10.0, help="s")
@@ -330,8 +382,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duplicate", type=float, default=0.0, help="fraction of targets sent twice")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--keyboard", action="store_true", help="drive the target from the terminal")
+    _zenoh_flags(s)
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_stream)
+
+    s = sub.add_parser("watch", help="monitor remote runs over zenoh: status, errors, rates (zenoh:KEY_PREFIX)")
+    s.add_argument("prefix", metavar="zenoh:KEY_PREFIX",
+                   help="e.g. zenoh:teleop/arm (reads KEY_PREFIX/state); wildcards watch several arms: zenoh:teleop/*")
+    s.add_argument("--duration", type=float, default=0.0, help="s; 0 = until Ctrl-C")
+    s.add_argument("--until-final", action="store_true", help="exit when every arm seen has ended its run")
+    s.add_argument("--interval", type=float, default=0.5, help="display refresh, s")
+    s.add_argument("--stale", type=float, default=1.0, help="an arm silent this long is marked STALE, s")
+    s.add_argument("--raw", action="store_true", help="print every state payload (one JSON line each) on stdout")
+    _zenoh_flags(s)
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_watch)
 
     from teleop.compare import add_compare_parser
     from teleop.replay import add_replay_parser

@@ -104,9 +104,9 @@ class ShapingSection(_Section):
 
 @dataclass(frozen=True)
 class SourceConfig(_Section):
-    kind: str = _f("scripted", "", doc="target source", choices=("udp", "scripted"))
+    kind: str = _f("scripted", "", doc="target source", choices=("udp", "scripted", "zenoh"))
     url: str = _f("udp://127.0.0.1:5555", "", doc="udp://HOST:PORT the udp source listens on")
-    max_per_poll: int = _f(64, "datagrams", 1, 10000, "read at most this many datagrams per poll")
+    max_per_poll: int = _f(64, "datagrams", 1, 10000, "read at most this many datagrams per poll (zenoh: also its receive buffer)")
     session: str = _f("", "", doc="accept only this session id; empty = accept sender restarts")
     allow: str = _f("", "", doc="udp: comma-separated sender addresses / networks to accept (e.g. '127.0.0.1,10.0.0.0/24'); empty = any")
     trajectory: str = _f("figure8", "", doc="scripted trajectory, centred on the initial ee pose", choices=TRAJECTORY_NAMES)
@@ -139,6 +139,17 @@ class RecordConfig(_Section):
 
 
 @dataclass(frozen=True)
+class ZenohSection(_Section):
+    target_key: str = _f("teleop/arm/target", "key", doc="zenoh source: the key expression targets arrive on (no wildcards)")
+    state_prefix: str = _f("", "key", doc="the state goes to STATE_PREFIX/state; empty = target_key without its trailing /target")
+    state: str = _f("auto", "", doc="publish the run's state: auto = when the source is zenoh", choices=("auto", "on", "off"))
+    state_rate_hz: float = _f(100.0, "Hz", 0, 10000, "state rate (every round(loop.rate_hz / this)-th tick)", lo_open=True)
+    listen: str = _f("tcp/127.0.0.1:7447", "", doc="comma-separated zenoh endpoints the run listens on; empty = none")
+    connect: str = _f("", "", doc="comma-separated zenoh endpoints the run connects to (a router, the operator's device)")
+    multicast_scouting: bool = _f(False, "", doc="zenoh multicast scouting: discover peers on the LAN")
+
+
+@dataclass(frozen=True)
 class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
@@ -149,6 +160,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     run: RunConfig = field(default_factory=RunConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
+    zenoh: ZenohSection = field(default_factory=ZenohSection)
 
     def to_dict(self) -> dict:
         return {s.name: getattr(self, s.name).to_dict() for s in dataclasses.fields(self)}
@@ -246,6 +258,27 @@ def _cross(values: dict, origin: dict) -> None:
         parse_udp_url(v["source.url"])
     except InputError:
         require(False, "source.url", "udp://HOST:PORT")
+    _cross_zenoh(v, require)
+
+
+def _cross_zenoh(v: dict, require) -> None:
+    from teleop.zenoh_net import check_key, split_endpoints
+
+    for key, wild in (("zenoh.target_key", False), ("zenoh.state_prefix", False)):
+        try:
+            if v[key] or key == "zenoh.target_key":
+                check_key(v[key], key, wildcards=wild)
+        except InputError:
+            require(False, key, "a zenoh key expression without wildcards ('/'-separated non-empty chunks; "
+                    "no '*', '$', '#', '?' or spaces)")
+    for key in ("zenoh.listen", "zenoh.connect"):
+        try:
+            split_endpoints(v[key], key)
+        except InputError:
+            require(False, key, "comma-separated zenoh endpoints PROTO/ADDRESS (e.g. tcp/127.0.0.1:7447)")
+    if v["source.kind"] == "zenoh":
+        require(not v["source.allow"], "source.allow", "empty with the zenoh source (it has no sender address: "
+                "restrict zenoh.listen, or use zenoh's access control)", "source.kind")
 
 
 def load(path=None, overrides: dict | list | tuple | None = None) -> Config:

@@ -1,9 +1,9 @@
 """Keyboard teleoperation: drive the target pose from a terminal (`teleop stream --keyboard`).
 
 `run_keyboard` puts the terminal on `input_fd` into raw mode, reads keys without blocking
-(select() with a timeout) and sends the current target with `UdpSender.send_target` at a fixed
-`rate_hz`, whether or not a key is pressed. One session id for the whole run, seq 0, 1, 2, ...,
-sender time `t` = `time.monotonic()` at the send (so a receiver on the same host can compare it
+(select() with a timeout) and sends the current target with `send_target` of a UdpSender (a
+ZenohSender for zenoh:KEY) at a fixed `rate_hz`, whether or not a key is pressed. One session id
+for the whole run, seq 0, 1, 2, ..., sender time `t` = `time.monotonic()` at the send (so a receiver on the same host can compare it
 with its own monotonic clock). A single status line, rewritten with '\\r', shows the position,
 roll/pitch/yaw in degrees, the engaged flag, the last seq and the measured send rate.
 
@@ -50,7 +50,7 @@ import numpy as np
 
 from teleop.errors import InputError
 from teleop.pose import quat_mul
-from teleop.sender import UdpSender
+from teleop.sender import make_sender
 from teleop.stream import MODES, QUAT_NORM_TOL
 
 HELP = ("keys: w/s +x/-x  a/d +y/-y  r/f +z/-z  i/k j/l u/o rotate x/y/z  "
@@ -191,8 +191,9 @@ class _Stop(Exception):
 def run_keyboard(url: str, rate_hz: float = 60.0, step_m: float = 0.005, step_rad: float = 0.05,
                  start_position=(0.3, 0.0, 0.5), start_quat_xyzw=(1, 0, 0, 0),
                  mode: str = "relative", input_fd: int | None = None, output=None,
-                 max_duration_s: float | None = None) -> dict:
-    """Stream keyboard-driven targets to udp://HOST:PORT until a quit key (or max_duration_s).
+                 max_duration_s: float | None = None, endpoints=None) -> dict:
+    """Stream keyboard-driven targets to udp://HOST:PORT (or zenoh:KEY, through the zenoh `endpoints`)
+    until a quit key (or max_duration_s).
 
     rate_hz: send rate (a target every 1/rate_hz s, keys or not). step_m / step_rad: one key's
     move (m) / rotation (rad). start_position, start_quat_xyzw (x, y, z, w): the start pose, also
@@ -225,7 +226,7 @@ def run_keyboard(url: str, rate_hz: float = 60.0, step_m: float = 0.005, step_ra
               "engages": 0, "releases": 0, "recentres": 0, "send_errors": 0, "overruns": 0,
               "duration_s": 0.0, "quit": None}
     period = 1.0 / rate_hz
-    with UdpSender(url) as tx:
+    with make_sender(url, endpoints=endpoints) as tx:
         counts["session"] = tx.session
         seq = 0
 

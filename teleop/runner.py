@@ -71,6 +71,7 @@ class Run:
     sim: SimulatedArm
     source: object
     q0: np.ndarray
+    net: object = None  # the run's zenoh session (teleop.zenoh_net.ZenohNode) when it uses zenoh
 
     @classmethod
     def build(cls, cfg: Config, clock=time.monotonic) -> "Run":
@@ -80,14 +81,43 @@ class Run:
         ctl = Controller(robot, controller_params(cfg), q_rest=np.asarray(q_rest, float))
         sim = SimulatedArm(robot, q0, 1.0 / cfg.loop.rate_hz, cfg.sim.lag_tau_s)
         sc = cfg.source
-        if sc.kind == "udp":
+        net = open_zenoh_node(cfg) if sc.kind == "zenoh" else None
+        if net is not None:
+            src = zenoh_source(cfg, net, clock)
+        elif sc.kind == "udp":
             allow = [a.strip() for a in sc.allow.split(",") if a.strip()] or None
             src = UdpSource.from_url(sc.url, max_per_poll=sc.max_per_poll, clock=clock, session=sc.session or None,
                                      allow=allow)
         else:
             src = ScriptedSource(scripted_trajectory(cfg, robot.fk(q0)), rate_hz=sc.rate_hz, jitter_s=sc.jitter_s,
                                  clock=clock, loss=sc.loss)
-        return cls(cfg, robot, ctl, sim, src, q0)
+        if net is None and publishes_state(cfg):
+            net = open_zenoh_node(cfg)
+        return cls(cfg, robot, ctl, sim, src, q0, net)
+
+
+def publishes_state(cfg: Config) -> bool:
+    """zenoh.state: "on", or "auto" with the zenoh source."""
+    return cfg.zenoh.state == "on" or (cfg.zenoh.state == "auto" and cfg.source.kind == "zenoh")
+
+
+def open_zenoh_node(cfg: Config):
+    """The run's zenoh session (zenoh.listen / zenoh.connect), the network face of its source and state."""
+    from teleop.zenoh_net import Endpoints, ZenohNode
+
+    return ZenohNode(Endpoints.from_config(cfg.zenoh))
+
+
+def zenoh_source(cfg: Config, net, clock):
+    """The ZenohSource on zenoh.target_key in the run's session (which is closed if it cannot subscribe)."""
+    from teleop.sources.zenoh import ZenohSource
+
+    try:
+        return ZenohSource(cfg.zenoh.target_key, net.session, max_per_poll=cfg.source.max_per_poll, clock=clock,
+                           session_id=cfg.source.session or None)
+    except BaseException:
+        net.close()
+        raise
 
 
 def record_meta(r: "Run") -> dict:
@@ -113,6 +143,13 @@ def make_recorder(r: "Run", out_dir: Path, live_viewer: bool = False):
         sinks.append(("teleop.record.mcap_sink:McapSink", {"tf_every": rc.tf_every}))
     if rc.rerun or live_viewer:
         sinks.append(("teleop.record.rerun_sink:RerunSink", {"transform_every": rc.tf_every, "live": live_viewer}))
+    if r.net is not None and publishes_state(r.cfg):
+        from teleop.zenoh_net import state_prefix
+
+        zc = r.cfg.zenoh
+        sinks.append(("teleop.record.zenoh_sink:ZenohStateSink",
+                      {"connect": r.net.writer_endpoint, "key": state_prefix(zc.target_key, zc.state_prefix) + "/state",
+                       "every": max(1, round(r.cfg.loop.rate_hz / zc.state_rate_hz)), "run_id": Path(out_dir).name}))
     if not sinks:
         return None
     return Recorder(row_dtype(r.robot.nq, r.robot.nv), out_dir, sinks, capacity=rc.ring_rows, flush_s=rc.flush_s,
@@ -191,6 +228,8 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
         src.close()
         if rec is not None:
             report = rec.stop(timeout=10.0)  # a writer stuck on a full disk is terminated, then killed
+        if r.net is not None:  # after the writer: its state publisher goes out through this session
+            r.net.close()
     summary = _summary(r, stats, err_p, err_r, delays, status_counts, events, stop["signal"], rate)
     summary["faults"] = int(pipe.state.faults)
     summary["fault"] = pipe.state.fault
@@ -270,11 +309,13 @@ def format_summary(s: dict) -> str:
         f"max {f(te['max'], 1e3)} mm;  rotation max {f(tr['max'])} rad",
         f"receive -> applied: p50 {f(d['p50'])} ms  max {f(d['max'])} ms (plus one input period of interpolation)",
     ]
-    if src["kind"] == "udp":
+    if src["kind"] in ("udp", "zenoh"):
         rej = {k: v for k, v in src.get("rejected", {}).items() if v}
-        lines.append(f"datagrams: read {src.get('read')}  accepted {src.get('accepted')}  returned "
-                     f"{src.get('returned')}  superseded {src.get('superseded')}  rejected {rej or 0}  "
-                     f"flood {src.get('flood')}  kernel drops {src.get('kernel_drops')}")
+        zen = src["kind"] == "zenoh"
+        lines.append(f"{'zenoh payloads' if zen else 'datagrams'}: read {src.get('read')}  accepted "
+                     f"{src.get('accepted')}  returned {src.get('returned')}  superseded {src.get('superseded')}  "
+                     f"rejected {rej or 0}  flood {src.get('flood')}  {'queue' if zen else 'kernel'} drops "
+                     f"{src.get('kernel_drops')}")
     else:
         lines.append(f"scripted targets: emitted {src.get('emitted')}  returned {src.get('returned')}")
     lines.append("status: " + ", ".join(f"{k} {v}" for k, v in s["status_counts"].items()))

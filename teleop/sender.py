@@ -1,6 +1,6 @@
-"""The sending side of target stream v1 (teleop.stream): UdpSender and stream_trajectory.
+"""The sending side of target stream v1 (teleop.stream): UdpSender, ZenohSender and stream_trajectory.
 
-stream_trajectory plays a trajectory to udp://HOST:PORT at a fixed rate, optionally impaired
+stream_trajectory plays a trajectory to udp://HOST:PORT (or zenoh:KEY) at a fixed rate, optionally impaired
 (jitter, loss, adjacent reordering, duplication) from a seeded RNG, so a receiver can be tested
 against a known, reproducible mix. Each call is a new sender start: a new session id.
 """
@@ -11,6 +11,7 @@ import math
 import socket
 import time
 import uuid
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +26,30 @@ def new_session_id() -> str:
     return uuid.uuid4().hex[:12]
 
 
-class UdpSender:
+class _TargetSender:
+    """send_target on top of a subclass's send(bytes) and session."""
+
+    session: str
+
+    def send(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    def send_target(self, seq: int, sender_time_s: float, position_m, quat_xyzw,
+                    mode: str = "absolute", engaged: bool = True, frame: str = "world") -> bytes:
+        """Encode one target of this sender's session and send it; returns the payload."""
+        data = encode_target(self.session, seq, sender_time_s, position_m, quat_xyzw,
+                             mode=mode, engaged=engaged, frame=frame)
+        self.send(data)
+        return data
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class UdpSender(_TargetSender):
     """Fire-and-forget datagrams to udp://HOST:PORT (unconnected socket: no receiver is fine)."""
 
     def __init__(self, url: str, session: str | None = None):
@@ -42,22 +66,67 @@ class UdpSender:
         """Send raw bytes as one datagram (no checks: tests use it to send bad datagrams)."""
         self._sock.sendto(data, self.address)
 
-    def send_target(self, seq: int, sender_time_s: float, position_m, quat_xyzw,
-                    mode: str = "absolute", engaged: bool = True, frame: str = "world") -> bytes:
-        """Encode one target of this sender's session and send it; returns the datagram."""
-        data = encode_target(self.session, seq, sender_time_s, position_m, quat_xyzw,
-                             mode=mode, engaged=engaged, frame=frame)
-        self.send(data)
-        return data
-
     def close(self) -> None:
         self._sock.close()
 
-    def __enter__(self) -> UdpSender:
-        return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+class ZenohSender(_TargetSender):
+    """Target-stream-v1 payloads published on a zenoh key ("zenoh:KEY"): express (no batching), real-time
+    priority, congestion control "drop" (a congested link loses targets, it never blocks the operator).
+
+    endpoints: teleop.zenoh_net.Endpoints (default: connect to tcp/127.0.0.1:7447, listen on nothing).
+    wait_s: the constructor waits up to this long for a subscriber on the key (the run), so the first
+      targets are not published to nobody; `matched` says whether one was there. Fire-and-forget after that.
+    send() raises OSError when zenoh refuses the put (as a socket error would).
+    """
+
+    def __init__(self, url: str, session: str | None = None, endpoints=None, wait_s: float = 5.0):
+        import zenoh
+
+        from teleop.zenoh_net import Endpoints, check_key, open_session, parse_zenoh_url
+
+        self.url = url
+        self.key = check_key(parse_zenoh_url(url), "zenoh target key")
+        self.session = session if session is not None else new_session_id()
+        self.endpoints = endpoints if endpoints is not None else Endpoints.client_side()
+        self._z = open_session(self.endpoints, who="teleop stream")
+        try:
+            self._pub = self._z.declare_publisher(self.key, encoding=zenoh.Encoding.APPLICATION_JSON, express=True,
+                                                  priority=zenoh.Priority.REAL_TIME,
+                                                  congestion_control=zenoh.CongestionControl.DROP)
+        except BaseException:
+            self._z.close()
+            raise
+        self._error = zenoh.ZError
+        t_end = time.monotonic() + max(0.0, float(wait_s))
+        while not self._pub.matching_status.matching and time.monotonic() < t_end:
+            time.sleep(0.005)
+        self.matched = bool(self._pub.matching_status.matching)
+        if not self.matched:
+            warnings.warn(f"teleop stream: no subscriber on zenoh key {self.key!r} after {wait_s:g} s ("
+                          f"{self.endpoints.describe()}); is the run up and reachable? Sending anyway",
+                          stacklevel=2)
+
+    def send(self, data: bytes) -> None:
+        """Publish raw bytes as one sample (no checks: tests use it to send bad payloads)."""
+        try:
+            self._pub.put(data)
+        except self._error as exc:
+            raise OSError(f"zenoh put on {self.key}: {exc}") from None
+
+    def close(self) -> None:
+        """Undeclare and close the session (what was put is flushed first)."""
+        try:
+            self._pub.undeclare()
+        finally:
+            self._z.close()
+
+
+def make_sender(url: str, session: str | None = None, endpoints=None):
+    """UdpSender for udp://HOST:PORT, ZenohSender for zenoh:KEY (endpoints: zenoh only)."""
+    if url.startswith("zenoh:"):
+        return ZenohSender(url, session=session, endpoints=endpoints)
+    return UdpSender(url, session=session)
 
 
 @dataclass
@@ -81,7 +150,7 @@ def stream_trajectory(url: str, trajectory, rate_hz: float, duration_s: float,
                       jitter_s: float = 0.0, loss: float = 0.0, reorder: float = 0.0,
                       duplicate: float = 0.0, seed: int = 0, session: str | None = None,
                       mode: str = "absolute", engaged: bool = True, frame: str = "world",
-                      clock=time.monotonic, sleep=time.sleep) -> StreamStats:
+                      clock=time.monotonic, sleep=time.sleep, endpoints=None) -> StreamStats:
     """Send floor(duration_s · rate_hz) targets; target k is due at start + k / rate_hz + u_k,
     u_k ~ U(−jitter_s, +jitter_s) (seconds), carries t = k / rate_hz + u_k and trajectory(t).
 
@@ -90,6 +159,8 @@ def stream_trajectory(url: str, trajectory, rate_hz: float, duration_s: float,
     sent right after the next surviving one; a duplicated datagram is sent twice in a row.
     seed fixes the jitter and the impairments. session: default a new random id per call.
     clock / sleep: injectable (seconds) so tests can run without real waiting.
+    url may also be zenoh:KEY (ZenohSender; endpoints: teleop.zenoh_net.Endpoints, default connect to
+    tcp/127.0.0.1:7447); the schedule starts once the sender has found the run (or waited for it).
     """
     rate_hz, duration_s = float(rate_hz), float(duration_s)
     if not (math.isfinite(rate_hz) and rate_hz > 0):
@@ -107,7 +178,7 @@ def stream_trajectory(url: str, trajectory, rate_hz: float, duration_s: float,
 
     rng = np.random.default_rng(seed)
     n = int(math.floor(duration_s * rate_hz + 1e-9))
-    with UdpSender(url, session=session) as tx:
+    with make_sender(url, session=session, endpoints=endpoints) as tx:
         stats = StreamStats(session=tx.session)
 
         def emit(data: bytes, r_dup: float) -> None:

@@ -211,6 +211,25 @@ def _vector(key, xs, n) -> list[float]:
     return [_number(key, x) for x in xs]
 
 
+def admit_payload(data: bytes, receive_time_s: float, gate: "SessionGate", counters: StreamCounters,
+                  newest: Target | None) -> Target | None:
+    """One payload a source has read (already counted in counters.read): checked (decode_datagram), put
+    through the session rule (gate) and counted (accepted, or rejected by reason; a newer accepted one
+    supersedes `newest`). Returns the newest accepted target so far: the new one, or `newest` unchanged.
+    The one accounting path of every stream source (UdpSource, ZenohSource)."""
+    try:
+        target = decode_datagram(data, receive_time_s)
+        if gate.admit(target):
+            counters.session_changes += 1
+    except StreamReject as rej:
+        counters.rejected[rej.reason] += 1
+        return newest
+    counters.accepted += 1
+    if newest is not None:  # the gate only admits newer targets: this one supersedes
+        counters.superseded += 1
+    return target
+
+
 class SessionGate:
     """The stateful session and sequence rules (see docs/FORMATS.md, "Session rule").
 

@@ -44,7 +44,8 @@ def test_frozen():
 
 
 def test_schema_complete():
-    assert set(config.SECTIONS) == {"loop", "robot", "ik", "safety", "shaping", "source", "sim", "run", "record"}
+    assert set(config.SECTIONS) == {"loop", "robot", "ik", "safety", "shaping", "source", "sim", "run", "record",
+                                   "zenoh"}
     for key, f in config.FIELDS.items():
         m = f.metadata
         assert m["doc"], key

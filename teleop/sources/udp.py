@@ -14,7 +14,7 @@ from urllib.parse import urlsplit
 
 from teleop.errors import InputError, TeleopError
 from teleop.sources.base import Target
-from teleop.stream import MAX_DATAGRAM_BYTES, SessionGate, StreamCounters, StreamReject, decode_datagram
+from teleop.stream import MAX_DATAGRAM_BYTES, SessionGate, StreamCounters, admit_payload
 
 DEFAULT_RCVBUF_BYTES = 256 * 1024  # Linux doubles it and caps it at net.core.rmem_max
 _SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
@@ -145,17 +145,7 @@ class UdpSource:
             if self._stamp is not None:
                 t_recv = min(now, self._stamp + to_mono)
                 self._stamp = None
-            try:
-                target = decode_datagram(data, t_recv)
-                if self._gate.admit(target):
-                    c.session_changes += 1
-            except StreamReject as rej:
-                c.rejected[rej.reason] += 1
-                continue
-            c.accepted += 1
-            if newest is not None:  # the gate only admits newer targets: this one supersedes
-                c.superseded += 1
-            newest = target
+            newest = admit_payload(data, t_recv, self._gate, c, newest)
         if n == self.max_per_poll:
             c.flood += 1
         if newest is not None:
