@@ -341,3 +341,21 @@ def test_without_the_kernel_the_numpy_path_runs_and_says_so_once(tmp_path):
                          cwd=os.path.dirname(os.path.dirname(__file__)))
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["converged"] is True
+
+
+def test_a_kernel_run_records_its_path_and_replays_bit_identically(tmp_path):
+    """The run's fingerprint names the compiled path; the replay takes that path and is bit-identical; a
+    replay forced onto the numpy path is a what-if (a changed config key), never silently the same."""
+    from teleop.config import load
+    from teleop.replay import load_log, replay
+    from teleop.runner import run
+
+    cfg = load(None, {"source.trajectory": "circle", "run.duration_s": 0.5, "record.rerun": False})
+    run(cfg, out_dir=tmp_path / "run", install_signals=False)
+    log = load_log(tmp_path / "run")
+    assert log.fingerprint["ik_kernel"] == "compiled" and log.config.ik.kernel == "auto"
+    r = replay(log)
+    assert r["bit_identical"] and r["fingerprint"]["match"], r["fingerprint"]
+    off = replay(log, overrides=["ik.kernel=off"])
+    assert off["what_if"] and "ik.kernel" in off["config_changes"]
+    assert "ik_kernel" in off["fingerprint"]["differs"]
