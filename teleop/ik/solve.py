@@ -140,12 +140,9 @@ def _limited_step(robot, m, st, J, e, q, d_post, alpha, max_step):
     blocked = None
     Jw = J
     while True:
-        dq = alpha * m.step(Jw, e, st, d_post)
-        big = float(np.max(np.abs(dq))) if dq.size else 0.0
-        if not np.isfinite(big):
+        dq = _bounded(alpha * m.step(Jw, e, st, d_post), max_step)
+        if dq is None:
             return None
-        if big > max_step:
-            dq *= max_step / big
         if robot.limit_q_idx.size == 0:
             return dq
         qn = robot.integrate(q, dq)[robot.limit_q_idx]
@@ -177,7 +174,11 @@ def _projected_gradient_step(robot, m, st, J, e, q, alpha, max_step):
         if held.any():
             Jw = J.copy()
             Jw[:, robot.limit_v_idx[held]] = 0.0
-    dq = alpha * m.step(Jw, e, st, None)
+    return _bounded(alpha * m.step(Jw, e, st, None), max_step)
+
+
+def _bounded(dq: np.ndarray, max_step: float) -> np.ndarray | None:
+    """dq scaled down to |dq|_inf <= max_step, or None when it is not finite."""
     big = float(np.max(np.abs(dq))) if dq.size else 0.0
     if not np.isfinite(big):
         return None

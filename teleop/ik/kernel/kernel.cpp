@@ -215,6 +215,32 @@ struct Stepper {
     return -1.0;  // regular
   }
 
+  // dq = J^T S^-1 e with S (m x m) factored in `fac`, plus the posture term z - J^T S^-1 J z when asked: the right
+  // pseudo-inverse (S = J J^T) and damped least squares on a wide or square J (S = J J^T + lambda^2 I).
+  template <class Fac>
+  void solve_right(const Fac &fac, const MatX &J, const VecX &e, bool post, Eigen::Ref<VecX> dq) {
+    x_m = fac.solve(e);
+    dq.noalias() = J.transpose() * x_m;
+    if (post) {
+      u.head(m).noalias() = J * z;
+      x_m = fac.solve(u.head(m));
+      dq += z;
+      dq.noalias() -= J.transpose() * x_m;
+    }
+  }
+  // dq = S^-1 J^T e with S (n x n) factored in `fac`, plus z - S^-1 J^T J z: the left pseudo-inverse
+  // (S = J^T J) and damped least squares on a tall J (S = J^T J + lambda^2 I).
+  template <class Fac>
+  void solve_left(const Fac &fac, const MatX &J, const VecX &e, bool post, Eigen::Ref<VecX> dq) {
+    x_n.noalias() = J.transpose() * e;
+    dq = fac.solve(x_n);
+    if (post) {
+      x_m.noalias() = J * z;
+      x_n.noalias() = J.transpose() * x_m;
+      dq += z - fac.solve(x_n);
+    }
+  }
+
   // dq for one method. Returns "" or an error text (a closed form meeting a singular J).
   std::string step(int method, const MatX &J, const VecX &e, const VecX *d_post, const StepParams &p,
                    StepMemory &mem, Eigen::Ref<VecX> dq) {
@@ -239,13 +265,7 @@ struct Stepper {
         double c = gram_cond(J, true);
         if (c >= 0.0) return "left pseudo-inverse: condition number " + std::to_string(c) + " exceeds 1e+08";
         lu.compute(G);
-        x_n.noalias() = J.transpose() * e;
-        dq = lu.solve(x_n);
-        if (post) {
-          x_m.noalias() = J * z;
-          x_n.noalias() = J.transpose() * x_m;
-          dq += z - lu.solve(x_n);
-        }
+        solve_left(lu, J, e, post, dq);
         return "";
       }
       case RIGHT_PINV: {
@@ -255,42 +275,15 @@ struct Stepper {
         double c = gram_cond(J, false);
         if (c >= 0.0) return "right pseudo-inverse: condition number " + std::to_string(c) + " exceeds 1e+08";
         lu.compute(G);
-        x_m = lu.solve(e);
-        dq.noalias() = J.transpose() * x_m;
-        if (post) {
-          u.head(m).noalias() = J * z;
-          x_m = lu.solve(u.head(m));
-          dq += z;
-          dq.noalias() -= J.transpose() * x_m;
-        }
+        solve_right(lu, J, e, post, dq);
         return "";
       }
       case DLS: {
         const double lam2 = p.damping * p.damping + p.lm_weight * 0.5 * e.squaredNorm();
-        if (m <= n) {
-          G.noalias() = J * J.transpose();
-          G.diagonal().array() += lam2;
-          llt.compute(G);
-          x_m = llt.solve(e);
-          dq.noalias() = J.transpose() * x_m;
-          if (post) {
-            u.head(m).noalias() = J * z;
-            x_m = llt.solve(u.head(m));
-            dq += z;
-            dq.noalias() -= J.transpose() * x_m;
-          }
-        } else {
-          G.noalias() = J.transpose() * J;
-          G.diagonal().array() += lam2;
-          llt.compute(G);
-          x_n.noalias() = J.transpose() * e;
-          dq = llt.solve(x_n);
-          if (post) {
-            x_m.noalias() = J * z;
-            x_n.noalias() = J.transpose() * x_m;
-            dq += z - llt.solve(x_n);
-          }
-        }
+        if (m <= n) G.noalias() = J * J.transpose(); else G.noalias() = J.transpose() * J;
+        G.diagonal().array() += lam2;
+        llt.compute(G);
+        if (m <= n) solve_right(llt, J, e, post, dq); else solve_left(llt, J, e, post, dq);
         return "";
       }
       case TRANSPOSE: {
