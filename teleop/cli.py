@@ -88,7 +88,7 @@ def cmd_bench(args) -> int:
     if args.what == "loop":
         if methods and len(methods) != 1:
             raise TeleopError(f"bench loop runs one method, got --methods {args.methods!r}")
-        res = bench.bench_loop(duration_s=args.duration, rate_hz=args.rate,
+        res = bench.bench_loop(duration_s=60.0 if args.duration is None else args.duration, rate_hz=args.rate,
                                method=methods[0] if methods else "dls", record=args.record, realtime=args.realtime,
                                cpu=args.cpu, urdf=args.robot, ee=args.ee)
         _emit(args, res, bench.format_loop_table(res))
@@ -102,6 +102,22 @@ def cmd_bench(args) -> int:
                                  rate_hz=args.rate, method=methods[0] if methods else "dls", urdf=args.robot,
                                  ee=args.ee, seed=args.seed)
         _emit(args, res, bench.format_record_table(res))
+        return 0
+    if args.what == "filters":
+        from teleop import bench_filters as bf
+
+        names = [m.strip() for m in args.scenarios.split(",") if m.strip()] if args.scenarios else bf.NOISY
+        seeds = [int(x) for x in args.seeds.split(",") if x.strip()] if args.seeds else []
+        res = bf.bench_filters(names, seconds=8.0 if args.duration is None else args.duration, seeds=seeds,
+                               say=lambda m: print(m, file=sys.stderr, flush=True))
+        _emit(args, res, bf.format_filters_table(res))
+        return 0
+    if args.what == "serve":
+        from teleop import bench_serve
+
+        res = bench_serve.bench_serve(duration_s=20.0 if args.duration is None else args.duration, rate_hz=args.rate,
+                                      say=lambda m: print(m, file=sys.stderr, flush=True))
+        _emit(args, res, bench_serve.format_serve_table(res))
         return 0
     raise TeleopError(f"unknown benchmark {args.what!r}")
 
@@ -133,17 +149,51 @@ def _out_dir(cfg, out: str | None) -> Path:
     return Path(out or cfg.run.out or Path("logs") / _time.strftime("%Y%m%d-%H%M%S"))
 
 
+def _check_serve_ports(host: str, ports) -> None:
+    """TeleopError unless each port is a free TCP port on host (the served viewer would fail silently)."""
+    import socket
+
+    if ports[0][1] == ports[1][1]:
+        raise TeleopError(f"--serve-port and --serve-grpc-port must differ, both are {ports[0][1]}")
+    for flag, port in ports:
+        if not 1 <= port <= 65535:
+            raise TeleopError(f"{flag} {port}: a TCP port is 1..65535")
+        try:
+            infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        except socket.gaierror as exc:
+            raise TeleopError(f"--serve-bind {host!r}: {exc}") from None
+        with socket.socket(infos[0][0], socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a TIME_WAIT is no obstacle; a listener is
+            try:
+                s.bind(infos[0][4])
+            except OSError as exc:
+                raise TeleopError(f"{flag} {port}: cannot listen on {host}:{port} ({exc.strerror or exc})") from None
+
+
 def cmd_run(args) -> int:
     from teleop.runner import Run, format_summary, run
 
+    if args.serve and args.viewer:
+        raise TeleopError("--viewer and --serve: choose one (the native viewer or the web viewer)")
+    if args.serve:
+        _check_serve_ports(args.serve_bind, (("--serve-port", args.serve_port),
+                                             ("--serve-grpc-port", args.serve_grpc_port)))
     cfg = _run_config(args)
     built = Run.build(cfg)
     where = (f"udp://{built.source.address[0]}:{built.source.address[1]}" if cfg.source.kind == "udp"
              else f"scripted:{cfg.source.trajectory}")
     say = sys.stderr if args.json else sys.stdout
-    first = lambda: print(f"teleop run: first tick done; {cfg.loop.rate_hz:g} Hz, method {cfg.ik.method}, "  # noqa: E731
-                          f"source {where}", file=say, flush=True)
-    summary = run(cfg, out_dir=_out_dir(cfg, args.out), on_first_tick=first, built=built, live_viewer=args.viewer)
+    serve, live = None, ""
+    if args.serve:
+        from teleop.record.rerun_sink import serve_url
+
+        serve = {"bind": args.serve_bind, "grpc_port": args.serve_grpc_port, "web_port": args.serve_port}
+        live = (f"teleop run: live view at {serve_url(serve)}" + (f" (listening on {args.serve_bind}: open it with "
+                f"this machine's address)" if args.serve_bind != "127.0.0.1" else "") + "\n")
+    first = lambda: print(f"{live}teleop run: first tick done; {cfg.loop.rate_hz:g} Hz, "  # noqa: E731
+                          f"method {cfg.ik.method}, source {where}", file=say, flush=True)
+    summary = run(cfg, out_dir=_out_dir(cfg, args.out), on_first_tick=first, built=built, live_viewer=args.viewer,
+                  serve=serve)
     _emit(args, summary, format_summary(summary))
     rec = summary.get("record") or {}
     failed = summary.get("errors") or rec.get("lost") or rec.get("drops") or rec.get("sink_errors")
@@ -172,8 +222,25 @@ def cmd_stream(args) -> int:
         res = run_keyboard(args.to, rate_hz=args.rate, mode=args.mode)
         _emit(args, res, f"\nsent {res['sent']} targets, session {res['session']}")
         return 0
-    from teleop.sender import stream_trajectory
+    from teleop.sender import stream_scenario, stream_trajectory
     from teleop.sources.scripted import make_trajectory
+
+    if args.scenario:
+        from teleop.config import load
+
+        cfg = load(args.scenario)
+        if cfg.source.kind != "scripted":
+            raise TeleopError(f"--scenario {args.scenario}: its [source] is {cfg.source.kind!r}, not a scripted "
+                              "operator to replay")
+        st = stream_scenario(args.to, cfg, args.duration, mode=args.mode)
+        sc = cfg.source
+        d = {k: getattr(st, k) for k in ("session", "generated", "sent", "dropped_by_loss")}
+        d["scenario"] = args.scenario
+        _emit(args, d, f"teleop stream: scenario {args.scenario} ({sc.trajectory} at {sc.rate_hz:g} Hz, noise "
+                       f"{1e3 * sc.noise_m:g} mm / {sc.noise_rad:g} rad, jitter +-{1e3 * sc.jitter_s:g} ms, loss "
+                       f"{100 * sc.loss:g} %, bursts {100 * sc.burst_prob:g} %) to {args.to}: {d['generated']} "
+                       f"targets, {d['sent']} sent, {d['dropped_by_loss']} lost, session {d['session']}")
+        return 0
 
     params = {"circle": {"radius": args.radius, "period_s": args.period},
               "figure8": {"amplitude": args.amplitude, "period_s": args.period},
@@ -268,8 +335,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=cmd_ik)
 
     s = sub.add_parser("bench", help="benchmarks: ik (offline IK), tick (controller tick vs placo's), "
-                                     "loop (the live loop's timing), record (Recorder.put, the sinks' throughput)")
-    s.add_argument("what", choices=["ik", "tick", "loop", "record"])
+                                     "loop (the live loop's timing), record (Recorder.put, the sinks' throughput), "
+                                     "filters (input filters: jerk and lag per scenario), serve (the loop's "
+                                     "lateness with the web viewer attached)")
+    s.add_argument("what", choices=["ik", "tick", "loop", "record", "filters", "serve"])
+    s.add_argument("--scenarios", help="filters: comma-separated scenario names (default: the noisy ones)")
+    s.add_argument("--seeds", help="filters: also run each scenario's filter with these source seeds (e.g. 2,3,4)")
     s.add_argument("--robot", help="URDF path (default configs/robots/arm7.urdf)")
     s.add_argument("--ee", help="end-effector frame (default 'ee')")
     s.add_argument("--n", type=int, help="ik: number of poses (default 1000); tick: same as --ticks")
@@ -277,7 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--warmup", type=int, default=500, help="tick: untimed ticks before the timed ones")
     s.add_argument("--interleave", choices=["pairs", "all"], default="pairs",
                    help="tick: each method beside its own placo (pairs, default) or every lane in one pass (all)")
-    s.add_argument("--duration", type=float, default=60.0, help="loop: seconds per variant")
+    s.add_argument("--duration", type=float, help="loop: seconds per variant (default 60); filters: simulated "
+                                                    "seconds per run (default 8); serve: seconds per variant (20)")
     s.add_argument("--rate", type=float, default=1000.0, help="loop: Hz; record: the rows' rate and the paced puts'")
     s.add_argument("--record", action="store_true",
                    help="loop: record the live loop (MCAP + Rerun, a temporary folder); report drops, rows written")
@@ -305,6 +377,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="run folder (default logs/<timestamp>)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override any config key (repeatable)")
     s.add_argument("--viewer", action="store_true", help="also stream the recording to a live Rerun viewer")
+    s.add_argument("--serve", action="store_true",
+                   help="serve Rerun's web viewer, connected to the live run (open the URL it prints)")
+    s.add_argument("--serve-bind", default="127.0.0.1", metavar="HOST",
+                   help="--serve: address the web viewer and its gRPC server listen on (default 127.0.0.1; "
+                        "0.0.0.0 shows the run to the local network)")
+    s.add_argument("--serve-port", type=int, default=9090, metavar="PORT", help="--serve: the web page's port")
+    s.add_argument("--serve-grpc-port", type=int, default=9877, metavar="PORT",
+                   help="--serve: the port of the gRPC server the page reads the run from")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_run)
 
@@ -330,6 +410,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duplicate", type=float, default=0.0, help="fraction of targets sent twice")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--keyboard", action="store_true", help="drive the target from the terminal")
+    s.add_argument("--scenario", metavar="TOML", help="replay a scenario's scripted operator (its [source]: "
+                   "trajectory, rate, jitter, loss, noise, bursts, seed), e.g. configs/scenarios/hand_90hz.toml")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_stream)
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import tomli_w
 
+from teleop.control.filters import FILTERS
 from teleop.control.shaping import ShapingConfig
 from teleop.errors import ConfigError, InputError
 from teleop.ik.methods import METHODS
@@ -97,6 +98,14 @@ class ShapingSection(_Section):
     max_period_s: float = _f(0.2, "s", 0, 10, "longer intervals are pauses, ignored; >= min_period_s", lo_open=True)
     default_period_s: float = _f(1.0 / 60.0, "s", 0, 10, "input period before one is measured; in [min, max]_period_s", lo_open=True)
     period_smoothing: float = _f(0.1, "", 0, 1, "weight of each new interval in the period's running average", lo_open=True)
+    filter: str = _f("none", "", doc="input filter on the shaped reference (docs/FORMATS.md, Input filter)", choices=FILTERS)
+    min_cutoff_hz: float = _f(4.0, "Hz", 0, 1000, "one-euro: position cutoff at rest", lo_open=True)
+    min_cutoff_rot_hz: float = _f(4.0, "Hz", 0, 1000, "one-euro: orientation cutoff at rest", lo_open=True)
+    beta: float = _f(20.0, "Hz/(m/s)", 0, 1e4, "one-euro: cutoff increase per m/s of reference speed")
+    beta_rot: float = _f(2.0, "Hz/(rad/s)", 0, 1e4, "one-euro: cutoff increase per rad/s of angular speed")
+    d_cutoff_hz: float = _f(1.0, "Hz", 0, 1000, "one-euro: cutoff of the speed estimate", lo_open=True)
+    filter_order: int = _f(1, "", 1, 8, "one-euro: smoothing stages in cascade at the adaptive cutoff; 1 = the classic filter")
+    filter_lead: float = _f(0.0, "", 0, 1, "one-euro: fraction of the cascade's delay at rest cancelled by its lead term")
 
     def to_shaping_config(self) -> ShapingConfig:
         return ShapingConfig(**dataclasses.asdict(self))
@@ -113,9 +122,16 @@ class SourceConfig(_Section):
     rate_hz: float = _f(60.0, "Hz", 0, 10000, "scripted target rate", lo_open=True)
     jitter_s: float = _f(0.003, "s", 0, 1, "scripted send-time jitter (uniform, +-); < 0.5 / rate_hz")
     loss: float = _f(0.0, "", 0, 1, "fraction of scripted targets lost (seeded), as on a lossy link", hi_open=True)
+    noise_m: float = _f(0.0, "m", 0, 1, "scripted position noise, standard deviation per axis (seeded), as a hand tracker's")
+    noise_rad: float = _f(0.0, "rad", 0, 1, "scripted orientation noise, standard deviation per axis of a rotation vector")
+    burst_prob: float = _f(0.0, "", 0, 1, "probability that a scripted target starts a delivery burst", hi_open=True)
+    burst_s: float = _f(0.0, "s", 0, 10, "a burst holds the targets back this long, then they arrive together")
+    seed: int = _f(0, "", 0, 2**32 - 1, "seed of the scripted source's jitter, loss, noise and bursts")
     radius_m: float = _f(0.1, "m", 0, 10, "circle radius", lo_open=True)
     period_s: float = _f(8.0, "s", 0, 3600, "trajectory period", lo_open=True)
     amplitude_m: float = _f(0.1, "m", 0, 10, "figure8 / line amplitude", lo_open=True)
+    wobble_rad: float = _f(0.0, "rad", 0, math.pi, "scripted orientation wobble about z: amplitude (0 = fixed orientation)")
+    wobble_period_s: float = _f(8.0, "s", 0, 3600, "period of the orientation wobble", lo_open=True)
 
 
 @dataclass(frozen=True)

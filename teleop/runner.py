@@ -53,12 +53,21 @@ def scripted_trajectory(cfg: Config, T_world_ee0, mode: str = "absolute"):
     params = {"circle": {"radius": sc.radius_m, "period_s": sc.period_s},
               "figure8": {"amplitude": sc.amplitude_m, "period_s": sc.period_s},
               "line": {"amplitude": sc.amplitude_m, "period_s": sc.period_s}}.get(sc.trajectory, {})
+    if sc.wobble_rad:
+        params |= {"wobble_rad": sc.wobble_rad, "wobble_period_s": sc.wobble_period_s}
     if mode == "relative":
         return make_trajectory(sc.trajectory, **params)
     p0, quat0 = pq_from_se3(T_world_ee0)
     probe = make_trajectory(sc.trajectory, quat_xyzw=tuple(quat0), **params)
     centre = p0 - (probe(0.0)[0] - np.asarray(probe.centre))
     return make_trajectory(sc.trajectory, centre=tuple(centre), quat_xyzw=tuple(quat0), **params)
+
+
+def scripted_options(cfg: Config) -> dict:
+    """ScriptedSource's keyword arguments from cfg.source: rate, jitter, loss, noise, bursts, seed."""
+    sc = cfg.source
+    return dict(rate_hz=sc.rate_hz, jitter_s=sc.jitter_s, loss=sc.loss, noise_m=sc.noise_m, noise_rad=sc.noise_rad,
+                burst_prob=sc.burst_prob, burst_s=sc.burst_s, seed=sc.seed)
 
 
 @dataclass
@@ -85,8 +94,7 @@ class Run:
             src = UdpSource.from_url(sc.url, max_per_poll=sc.max_per_poll, clock=clock, session=sc.session or None,
                                      allow=allow)
         else:
-            src = ScriptedSource(scripted_trajectory(cfg, robot.fk(q0)), rate_hz=sc.rate_hz, jitter_s=sc.jitter_s,
-                                 clock=clock, loss=sc.loss)
+            src = ScriptedSource(scripted_trajectory(cfg, robot.fk(q0)), clock=clock, **scripted_options(cfg))
         return cls(cfg, robot, ctl, sim, src, q0)
 
 
@@ -98,12 +106,13 @@ def record_meta(r: "Run") -> dict:
     return {"urdf_text": robot.urdf_text, "urdf_path": str(robot.urdf_path or ""), "joint_names": robot.joint_names,
             "nq": robot.nq, "nv": robot.nv, "ee_frame": robot.ee_frame, "rate_hz": cfg.loop.rate_hz,
             "method": cfg.ik.method, "config": cfg.to_dict(), "q0": [float(x) for x in r.q0],
-            "seeds": {"scripted_jitter": 0}, "t0_unix_ns": time.time_ns(), "task": "pose",
+            "seeds": {"scripted_jitter": cfg.source.seed}, "t0_unix_ns": time.time_ns(), "task": "pose",
             "fingerprint": fingerprint()}
 
 
-def make_recorder(r: "Run", out_dir: Path, live_viewer: bool = False):
-    """The Recorder (shared-memory ring + writer process) with the configured sinks, or None."""
+def make_recorder(r: "Run", out_dir: Path, live_viewer: bool = False, serve: dict | None = None):
+    """The Recorder (shared-memory ring + writer process) with the configured sinks, or None. serve: the
+    served web viewer's {"bind", "grpc_port", "web_port"} (teleop.record.rerun_sink.RerunSink)."""
     from teleop.record.recorder import Recorder
     from teleop.record.schema import row_dtype
 
@@ -111,8 +120,11 @@ def make_recorder(r: "Run", out_dir: Path, live_viewer: bool = False):
     sinks = []
     if rc.mcap:
         sinks.append(("teleop.record.mcap_sink:McapSink", {"tf_every": rc.tf_every}))
-    if rc.rerun or live_viewer:
-        sinks.append(("teleop.record.rerun_sink:RerunSink", {"transform_every": rc.tf_every, "live": live_viewer}))
+    if rc.rerun or live_viewer or serve:
+        kw = {"transform_every": rc.tf_every, "live": live_viewer}
+        if serve:
+            kw["serve"] = dict(serve)
+        sinks.append(("teleop.record.rerun_sink:RerunSink", kw))
     if not sinks:
         return None
     return Recorder(row_dtype(r.robot.nq, r.robot.nv), out_dir, sinks, capacity=rc.ring_rows, flush_s=rc.flush_s,
@@ -120,9 +132,10 @@ def make_recorder(r: "Run", out_dir: Path, live_viewer: bool = False):
 
 
 def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run | None = None,
-        install_signals: bool = True, live_viewer: bool = False) -> dict:
+        install_signals: bool = True, live_viewer: bool = False, serve: dict | None = None) -> dict:
     """Run the live loop for cfg.run.duration_s (0: until Ctrl-C / SIGTERM). Returns the summary.
-    With out_dir, every tick is recorded (MCAP, Rerun) by a writer process, off the hot path."""
+    With out_dir, every tick is recorded (MCAP, Rerun) by a writer process, off the hot path; live_viewer also
+    streams to a native Rerun viewer, serve ({"bind", "grpc_port", "web_port"}) to a served web viewer."""
     from teleop.record.rows import RowFiller
 
     os.umask(os.umask(0) | 0o022)  # log files never group/world writable, whatever umask we were given
@@ -139,7 +152,7 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     pipe = Pipeline(r.controller, r.sim, cfg.shaping.to_shaping_config())
     src = r.source
     last = {"mode": HALT, "n": 0, "fault_tick": None}
-    rec = make_recorder(r, out_dir, live_viewer) if out_dir is not None else None
+    rec = make_recorder(r, out_dir, live_viewer, serve) if out_dir is not None else None
     filler = RowFiller(r.robot.nq, r.robot.nv, cfg.ik.method, 0.0, 0)
     put = rec.put if rec is not None else None
     loop = FixedRateLoop(rate, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,

@@ -1,8 +1,10 @@
-"""The sending side of target stream v1 (teleop.stream): UdpSender and stream_trajectory.
+"""The sending side of target stream v1 (teleop.stream): UdpSender, stream_trajectory and stream_scenario.
 
 stream_trajectory plays a trajectory to udp://HOST:PORT at a fixed rate, optionally impaired
 (jitter, loss, adjacent reordering, duplication) from a seeded RNG, so a receiver can be tested
-against a known, reproducible mix. Each call is a new sender start: a new session id.
+against a known, reproducible mix. stream_scenario replays a scenario's scripted operator (its sensor
+noise, bursts, loss and jitter included: `teleop stream --scenario`). Each call is a new sender start:
+a new session id.
 """
 
 from __future__ import annotations
@@ -144,4 +146,42 @@ def stream_trajectory(url: str, trajectory, rate_hz: float, duration_s: float,
                 emit(data, r_dup)
         if held is not None:  # nothing came after it: it goes out late but in order
             emit(*held)
+    return stats
+
+
+def stream_scenario(url: str, cfg, duration_s: float, mode: str = "relative", session: str | None = None,
+                    clock=time.monotonic, sleep=time.sleep) -> StreamStats:
+    """Replay a scenario's scripted operator (cfg.source: trajectory, rate, jitter, loss, sensor noise, delivery
+    bursts, seed; teleop.sources.scripted.ScriptedSource) over UDP for duration_s: every emission the scripted
+    source would hand the loop is sent at the moment it would arrive, with its seq, sender time and (noisy)
+    pose; a burst's targets go out back to back when it ends; a lost one is not sent (dropped_by_loss).
+    Relative mode (default): the trajectory's motion from the origin (applied at the arm's pose on engage);
+    absolute: placed at the initial end-effector pose of cfg's robot, as `teleop run` places it."""
+    from teleop.runner import scripted_options, scripted_trajectory
+    from teleop.sources.scripted import ScriptedSource
+
+    duration_s = float(duration_s)
+    if not (math.isfinite(duration_s) and duration_s >= 0):
+        raise InputError(f"duration_s must be >= 0, got {duration_s!r}")
+    T_ee0 = None
+    if mode == "absolute":
+        from teleop.robot import Robot
+
+        robot = Robot.from_urdf(cfg.robot.urdf_path(), cfg.robot.ee)
+        q0 = robot.middle() if not cfg.robot.q0 else robot.clamp(robot.check_q(cfg.robot.q0))
+        T_ee0 = robot.fk(q0)
+    src = ScriptedSource(scripted_trajectory(cfg, T_ee0, mode), mode=mode, clock=clock, **scripted_options(cfg))
+    with UdpSender(url, session=session) as tx:
+        stats = StreamStats(session=tx.session)
+        start = clock()
+        for arrival_s, target in src.emissions(duration_s):
+            wait = start + arrival_s - clock()
+            if wait > 0:
+                sleep(wait)
+            stats.generated += 1
+            if target is None:
+                stats.dropped_by_loss += 1
+                continue
+            tx.send_target(target.seq, target.sender_time_s, target.position_m, target.quat_xyzw, mode=mode)
+            stats.sent += 1
     return stats

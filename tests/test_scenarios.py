@@ -33,7 +33,9 @@ from teleop.sources.scripted import ScriptedSource, make_trajectory
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS_DIR = ROOT / "configs" / "scenarios"
 DATA = Path(__file__).resolve().parent / "data"
-SCENARIOS = ("slow_circle", "fast_figure8", "singular_reach", "unreachable", "jumps", "lossy_30hz")
+SCENARIOS = ("slow_circle", "fast_figure8", "singular_reach", "unreachable", "jumps", "lossy_30hz",
+             "hand_90hz", "phone_30hz", "vr_60hz")
+NOISY = ("hand_90hz", "phone_30hz", "vr_60hz")  # the noisy operators (tests/test_filters.py measures them)
 KEPT = ("slow_circle", "jumps", "lossy_30hz")   # the recordings in tests/data
 RUN_S = 1.5
 
@@ -64,6 +66,14 @@ def test_the_scenarios_are_valid_configs_with_their_parameters():
     assert 1.0 / s["jumps"].rate_hz > c["jumps"].shaping.max_period_s  # each interval is a pause: jumps
     assert c["jumps"].safety.hold_after_s > 1.0 / s["jumps"].rate_hz
     assert s["lossy_30hz"].kind == "udp" and c["lossy_30hz"].shaping.default_period_s == pytest.approx(1 / 30)
+    h, ph, vr = s["hand_90hz"], s["phone_30hz"], s["vr_60hz"]
+    assert (h.rate_hz, h.noise_m, h.noise_rad) == (90.0, 0.002, 0.0087)  # 2 mm / 0.5 deg
+    assert math.isclose(math.degrees(h.noise_rad), 0.5, rel_tol=0.01)
+    assert (ph.rate_hz, ph.loss) == (30.0, 0.02) and ph.burst_prob > 0 and ph.burst_s > 0
+    assert (vr.rate_hz, vr.jitter_s) == (60.0, 0.005)
+    for name in NOISY:
+        assert c[name].shaping.filter == "one-euro" and s[name].kind == "scripted"
+        assert c[name].shaping.default_period_s == pytest.approx(1.0 / s[name].rate_hz)
     for cfg in c.values():  # the rest is the defaults
         assert cfg.robot == load(None).robot and cfg.ik == load(None).ik and cfg.loop == load(None).loop
 
@@ -300,3 +310,59 @@ def test_kept_recording_replays_bit_identically(name):
         f"{name}: the replay differs from the recording on the recorded environment ({rep['differences']}); "
         "if the controller's arithmetic changed on purpose, remake it with tests/data/make_recordings.py")
     assert rep["ticks"] == log.ticks and not rep["what_if"]
+
+
+# ---------------------------------------------------------------------------- teleop stream --scenario
+@pytest.mark.parametrize("name", NOISY)
+def test_teleop_stream_replays_the_noisy_scenario(name):
+    """stream_scenario sends the scripted operator's emissions over UDP: every one that is not lost, in order,
+    with its seq, sender time and (noisy) pose bit for bit, each when it would arrive (a fake clock: the sleeps
+    it asks for add up to the arrival times); a burst's targets back to back."""
+    import socket
+
+    from teleop.runner import scripted_options
+    from teleop.sender import stream_scenario
+    from teleop.stream import decode_datagram
+
+    cfg = _cfg(name)
+    now, waits = [0.0], []
+
+    def sleep(dt):
+        waits.append(dt)
+        now[0] += dt
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:
+        rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        rx.bind(("127.0.0.1", 0))
+        st = stream_scenario(f"udp://127.0.0.1:{rx.getsockname()[1]}", cfg, 2.0, clock=lambda: now[0], sleep=sleep)
+        rx.settimeout(0.5)
+        got = []
+        while len(got) < st.sent:
+            got.append(decode_datagram(rx.recv(2048), 0.0))
+    want = list(ScriptedSource(scripted_trajectory(cfg, None, "relative"), mode="relative", clock=lambda: 0.0,
+                               **scripted_options(cfg)).emissions(2.0))
+    sent = [t for _, t in want if t is not None]
+    assert st.generated == len(want) and st.dropped_by_loss == len(want) - len(sent) and st.sent == len(sent)
+    assert [(t.seq, t.sender_time_s) for t in got] == [(t.seq, t.sender_time_s) for t in sent]
+    for a, b in zip(got, sent):
+        assert np.array_equal(a.position_m, b.position_m) and np.allclose(a.quat_xyzw, b.quat_xyzw, atol=1e-15)
+        assert a.mode == "relative" and a.session == st.session
+    assert now[0] == pytest.approx(max(d for d, _ in want))  # the last one went out when it arrives
+    if cfg.source.burst_prob:
+        arrivals = [d for d, t in want if t is not None]
+        assert any(a == b for a, b in zip(arrivals, arrivals[1:]))  # back to back: a burst
+
+
+def test_teleop_stream_scenario_cli(capsys):
+    import socket
+
+    from teleop.cli import main
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:
+        rx.bind(("127.0.0.1", 0))
+        url = f"udp://127.0.0.1:{rx.getsockname()[1]}"
+        assert main(["stream", "--to", url, "--scenario", str(SCENARIOS_DIR / "vr_60hz.toml"), "--duration", "0.2",
+                     "--json"]) == 0
+        d = json.loads(capsys.readouterr().out)
+        assert d["sent"] == d["generated"] - d["dropped_by_loss"] >= 10
+        assert main(["stream", "--to", url, "--scenario", str(SCENARIOS_DIR / "lossy_30hz.toml")]) == 2  # udp source

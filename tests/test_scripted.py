@@ -191,3 +191,88 @@ def test_trajectories_return_fresh_arrays():
     p[0] = 99.0
     q[0] = 99.0
     assert traj(0.0)[0][0] == C[0] and traj(0.0)[1][0] == 0.0
+
+
+# ---------------------------------------------------------------- sensor noise, delivery bursts, emissions()
+def _poll(src, clock, duration_s, step_s=0.001):
+    return run(src, clock, duration_s, step_s)
+
+
+def _angle(q0, q1) -> float:
+    return 2.0 * math.acos(min(1.0, abs(float(np.dot(q0, q1)))))
+
+
+def test_noise_is_seeded_per_emission_and_the_rest_is_unchanged():
+    traj = make_trajectory("circle", centre=C, wobble_rad=0.2)
+    c0, c1, c2 = FakeClock(), FakeClock(), FakeClock()
+    clean = ScriptedSource(traj, rate_hz=90.0, jitter_s=0.001, clock=c0, seed=4)
+    noisy = ScriptedSource(traj, rate_hz=90.0, jitter_s=0.001, clock=c1, seed=4, noise_m=0.002, noise_rad=0.0087)
+    a, b = _poll(clean, c0, 20.0), _poll(noisy, c1, 20.0)
+    assert [(t.seq, t.sender_time_s, t.receive_time_s) for t in a] == [(t.seq, t.sender_time_s, t.receive_time_s)
+                                                                         for t in b]  # same timing
+    dp = np.array([y.position_m - x.position_m for x, y in zip(a, b)])
+    da = np.array([_angle(x.quat_xyzw, y.quat_xyzw) for x, y in zip(a, b)])
+    assert len(dp) > 1700
+    assert np.allclose(dp.std(axis=0), 0.002, rtol=0.1) and np.allclose(dp.mean(axis=0), 0.0, atol=2e-4)
+    # the angle of a rotation vector with N(0, s^2) per axis has an RMS of sqrt(3) s
+    assert math.sqrt(float(np.mean(da ** 2))) == pytest.approx(math.sqrt(3) * 0.0087, rel=0.1)
+    assert all(abs(np.linalg.norm(t.quat_xyzw) - 1.0) < 1e-12 for t in b)
+    # emission k's noise does not depend on how often the source is polled
+    slow = ScriptedSource(traj, rate_hz=90.0, jitter_s=0.001, clock=c2, seed=4, noise_m=0.002, noise_rad=0.0087)
+    by_seq = {t.seq: t for t in b}
+    picked = _poll(slow, c2, 20.0, step_s=0.025)
+    assert slow.counters.superseded > 0
+    for t in picked:
+        assert np.array_equal(t.position_m, by_seq[t.seq].position_m)
+        assert np.array_equal(t.quat_xyzw, by_seq[t.seq].quat_xyzw)
+
+
+def test_bursts_hold_targets_back_and_deliver_them_together():
+    traj = make_trajectory("circle", centre=C)
+    clock = FakeClock()
+    src = ScriptedSource(traj, rate_hz=30.0, jitter_s=0.003, clock=clock, seed=2, burst_prob=0.05, burst_s=0.08)
+    got = _poll(src, clock, 30.0)
+    c = src.counters
+    assert c.emitted == c.returned + c.superseded + c.lost and c.superseded > 0
+    every = [t for _, t in ScriptedSource(traj, rate_hz=30.0, jitter_s=0.003, clock=FakeClock(), seed=2,
+                                          burst_prob=0.05, burst_s=0.08).emissions(30.0)]
+    late = np.array([t.receive_time_s - t.sender_time_s for t in every])
+    assert late.max() == pytest.approx(0.08)  # held back up to burst_s (the burst starter the longest)
+    assert 0.02 < np.mean(late > 0) < 0.3  # a burst start (5 %) holds 2-3 targets
+    gaps = np.diff([t.receive_time_s for t in got])
+    assert gaps.max() > 0.08 and 0.02 < np.median(gaps) < 0.045  # gaps where bursts held the stream
+    again_clock = FakeClock()
+    again = ScriptedSource(traj, rate_hz=30.0, jitter_s=0.003, clock=again_clock, seed=2, burst_prob=0.05,
+                           burst_s=0.08)
+    assert [(t.seq, t.receive_time_s) for t in _poll(again, again_clock, 30.0)] == [(t.seq, t.receive_time_s)
+                                                                                  for t in got]
+    plain_clock, none_clock = FakeClock(), FakeClock()
+    plain = _poll(ScriptedSource(traj, rate_hz=30.0, jitter_s=0.003, clock=plain_clock, seed=2), plain_clock, 5.0)
+    off = _poll(ScriptedSource(traj, rate_hz=30.0, jitter_s=0.003, clock=none_clock, seed=2, burst_prob=0.0,
+                               burst_s=0.08), none_clock, 5.0)
+    assert [(t.seq, t.sender_time_s) for t in off] == [(t.seq, t.sender_time_s) for t in plain]
+
+
+def test_emissions_are_what_poll_hands_out():
+    traj = make_trajectory("figure8", centre=C)
+    kw = dict(rate_hz=60.0, jitter_s=0.004, seed=7, loss=0.1, noise_m=0.001, noise_rad=0.003, burst_prob=0.05,
+              burst_s=0.06)
+    clock = FakeClock()
+    polled = _poll(ScriptedSource(traj, clock=clock, **kw), clock, 5.0)
+    every = list(ScriptedSource(traj, clock=FakeClock(), **kw).emissions(5.0))
+    arrivals = [d for d, _ in every]
+    assert arrivals == sorted(arrivals) and len(every) == 300  # 5 s at 60 Hz, lost ones included (None)
+    lost = [d for d, t in every if t is None]
+    assert 0 < len(lost) < 60
+    by_seq = {t.seq: (d, t) for d, t in every if t is not None}
+    for t in polled:  # each polled target is an emission, polled at the first tick at or after its arrival
+        d, e = by_seq[t.seq]
+        assert e.sender_time_s == t.sender_time_s and np.array_equal(e.position_m, t.position_m)
+        assert np.array_equal(e.quat_xyzw, t.quat_xyzw) and d <= t.receive_time_s < d + 0.001 + 1e-9
+
+
+@pytest.mark.parametrize("kw", [{"noise_m": -1.0}, {"noise_rad": math.nan}, {"burst_s": -0.1},
+                                {"burst_prob": 1.0}, {"burst_prob": -0.1}])
+def test_noise_and_burst_parameters_are_checked(kw):
+    with pytest.raises(InputError):
+        ScriptedSource(make_trajectory("hold"), **kw)

@@ -27,6 +27,16 @@ Scheme (one input period of delay, on purpose):
 
 ``Reference.new_target`` is True at the call at which a target first shapes the reference (it is applied
 in the same call it is handed in); ``applied_delay_s`` = t - receive time then.
+
+Input filter (``filter``, see teleop.control.filters): "none" (the default) hands the shaped pose out as is;
+"one-euro" passes it, at every call, through the One Euro filter (``min_cutoff_hz``, ``min_cutoff_rot_hz``,
+``beta``, ``beta_rot``, ``d_cutoff_hz``; ``filter_order`` stages, ``filter_lead``) whose memory is
+``ShapingState.filter``. The filter runs on the shaped 1 kHz reference, not on the targets, so it smooths the
+kinks the interpolation puts at each noisy sample, and it is continuous through everything the shaping does:
+extrapolation, holds after a loss, a segment restarted by a new session or mode (the reference it is fed has
+no jump, so neither has its output). A fresh ``ShapingState()`` (the Pipeline's restart while halted or for a
+new relative session) restarts it at its input. Reference.u, kind and age_s are the shaping's; position_m /
+quat_xyzw are the filtered pose (read-only arrays).
 """
 
 from __future__ import annotations
@@ -37,6 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from teleop.control.filters import FILTERS, OneEuroState, one_euro_step
 from teleop.errors import InputError
 from teleop.pose import quat_mul
 from teleop.sources.base import Target
@@ -55,6 +66,14 @@ class ShapingConfig:
     max_period_s: float = 0.2  # intervals longer than this are pauses, not a rate: ignored
     default_period_s: float = 1.0 / 60.0  # T before any interval was measured
     period_smoothing: float = 0.1  # weight of each new interval in the exponential average of T
+    filter: str = "none"  # input filter: "none" or "one-euro" (teleop.control.filters)
+    min_cutoff_hz: float = 4.0  # One Euro: the position cutoff at rest (Hz)
+    min_cutoff_rot_hz: float = 4.0  # One Euro: the orientation cutoff at rest (Hz)
+    beta: float = 20.0  # One Euro: cutoff increase per m/s of reference speed (Hz per m/s)
+    beta_rot: float = 2.0  # One Euro: cutoff increase per rad/s of angular speed (Hz per rad/s)
+    d_cutoff_hz: float = 1.0  # One Euro: cutoff of the speed estimate (Hz)
+    filter_order: int = 1  # One Euro: smoothing stages in cascade at the adaptive cutoff (1: the classic filter)
+    filter_lead: float = 0.0  # One Euro: fraction of the cascade's delay at rest cancelled by its lead term
 
     def __post_init__(self):
         for name in ("max_extrapolation_s", "max_extrapolation_m", "max_extrapolation_rad"):
@@ -68,6 +87,20 @@ class ShapingConfig:
             raise InputError(f"ShapingConfig.default_period_s must be in [{lo}, {hi}] s, got {d!r}")
         if not (0 < self.period_smoothing <= 1):
             raise InputError(f"ShapingConfig.period_smoothing must be in (0, 1], got {self.period_smoothing!r}")
+        if self.filter not in FILTERS:
+            raise InputError(f"ShapingConfig.filter must be one of {', '.join(FILTERS)}, got {self.filter!r}")
+        for name in ("min_cutoff_hz", "min_cutoff_rot_hz", "d_cutoff_hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise InputError(f"ShapingConfig.{name} must be a finite number > 0, got {v!r}")
+        if not (isinstance(self.filter_order, int) and 1 <= self.filter_order <= 8):
+            raise InputError(f"ShapingConfig.filter_order must be an integer in [1, 8], got {self.filter_order!r}")
+        if not (math.isfinite(self.filter_lead) and 0 <= self.filter_lead <= 1):
+            raise InputError(f"ShapingConfig.filter_lead must be in [0, 1], got {self.filter_lead!r}")
+        for name in ("beta", "beta_rot"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise InputError(f"ShapingConfig.{name} must be a finite number >= 0, got {v!r}")
 
 
 DEFAULT_CONFIG = ShapingConfig()
@@ -95,6 +128,7 @@ class Segment:
     angle_rad: float
     u_max: float
     accepted: int  # targets that shaped the reference so far
+    still: bool = False  # p_a == p_b exactly: the position is p_a for every u (no rounding of the lerp)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -104,6 +138,7 @@ class ShapingState:
     segment: Segment | None = None  # None before the first target
     t_last_s: float = -math.inf  # t of the previous shape() call
     ignored: int = 0  # stale, duplicate or invalid targets
+    filter: OneEuroState | None = None  # the input filter's memory (None: not started, or filter "none")
 
     @property
     def newest(self) -> Target | None:
@@ -194,7 +229,7 @@ def _orientation(q_a, q_b, axis, angle, u) -> np.ndarray:
 def _pose(seg: Segment, u: float) -> tuple[np.ndarray, np.ndarray]:
     if not seg.moving or u == 0.0:
         return seg.p_a.copy(), seg.q_a.copy()
-    p = (1.0 - u) * seg.p_a + u * seg.p_b  # exact at both ends
+    p = seg.p_a.copy() if seg.still else (1.0 - u) * seg.p_a + u * seg.p_b  # exact at both ends, and when still
     return p, _orientation(seg.q_a, seg.q_b, seg.axis, seg.angle_rad, u)
 
 
@@ -245,7 +280,7 @@ def _accept(state: ShapingState, target: Target, p_b, q_b, t: float, cfg: Shapin
     if angle > 0:
         du = min(du, cfg.max_extrapolation_rad / angle)
     return Segment(target, True, t_start, period, est, p_a, q_a, p_b, q_b, axis, angle, 1.0 + du,
-                   seg.accepted + 1)
+                   seg.accepted + 1, bool(np.array_equal(p_a, p_b)))
 
 
 def shape(state: ShapingState, target: Target | None, t: float,
@@ -262,12 +297,16 @@ def shape(state: ShapingState, target: Target | None, t: float,
             ignored += 1
         else:
             seg, new = _accept(state, target, pq[0], pq[1], t, config), True
-    state = ShapingState(seg, t, ignored)
     if seg is None:
-        return state, Reference("none", t, None, None, math.nan, math.nan, False, None, -1, math.nan,
-                                None, False, "world")
+        return ShapingState(seg, t, ignored), Reference("none", t, None, None, math.nan, math.nan, False, None,
+                                                        -1, math.nan, None, False, "world")
     u, kind = _u(seg, t)
     p, q = _pose(seg, u)
+    fs = state.filter
+    if config.filter == "one-euro":
+        fs = one_euro_step(fs, p, q, t, config)
+        p, q = fs.p_out, fs.q_out
+    state = ShapingState(seg, t, ignored, fs)
     b = seg.newest
     return state, Reference(kind, t, p, q, u, t - b.receive_time_s, new, b.session, b.seq,
                             b.receive_time_s, b.mode, b.engaged, b.frame)

@@ -59,6 +59,7 @@ import json
 import math
 import os
 import re
+import signal
 import subprocess
 import sys
 import tempfile
@@ -96,6 +97,20 @@ SERIES = {  # entity -> (row field, scale, legend)
     "/series/status/ctl_mode": ("ctl_mode", 1.0, "mode (0 track, 1 hold, 2 halt)"),
 }
 JOINT_SERIES = {"/series/joints/q": "q", "/series/joints/q_cmd": "q_cmd"}
+
+
+def _url_host(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
+
+
+def serve_url(serve: dict, host: str | None = None) -> str:
+    """The page to open for a served run: the web viewer, told to connect to the run's gRPC server."""
+    from urllib.parse import quote
+
+    bind = str(serve.get("bind") or "127.0.0.1")
+    h = _url_host(host or ("127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind))
+    grpc = quote(f"rerun+http://{h}:{int(serve['grpc_port'])}/proxy", safe="")
+    return f"http://{h}:{int(serve['web_port'])}/?url={grpc}"
 
 
 def _status_labels() -> dict[int, str]:
@@ -193,11 +208,16 @@ class RerunSink:
     cannot be opened, is closed or becomes unreachable, it is dropped and ``viewer_error`` says why; the
     file is never held up by it. ``transform_every`` = k keeps /tf and /frames at the ticks with
     tick % k == 0 only (the series keep every tick); 1, the default, keeps every tick.
+
+    serve={"bind": HOST, "grpc_port": G, "web_port": W} (``teleop run --serve``) instead spawns Rerun's
+    gRPC server and web viewer (``rerun --serve-web``, both bound to HOST: 127.0.0.1 unless told otherwise)
+    and streams to it: a browser at ``serve_url(serve)`` shows the run live with its blueprint. The server
+    buffers what it was sent (late viewers get it all, up to its memory limit) and is stopped at close().
     """
 
     def __init__(self, run_dir, meta: dict, filename: str = "run.rrd", live: bool = False, *,
                  viewer_url: str | None = None, port: int = 9876, transform_every: int = 1,
-                 recording_id: str | None = None, batch_rows: int = 250):
+                 recording_id: str | None = None, batch_rows: int = 250, serve: dict | None = None):
         self.run_dir = Path(run_dir)
         # Rows are buffered and sent in batches of at least batch_rows (and at every flush): the live
         # writer hands over ~5 rows every 5 ms, and Rerun's per-call cost then dominates (measured:
@@ -212,6 +232,11 @@ class RerunSink:
         self._closed = False
         self._last_status: int | None = None
         self._frozen_pending = True
+        # The served web viewer gets every viewer_every-th tick only (a Wasm viewer on a busy machine ingests
+        # fewer than 1000 ticks/s and would fall ever further behind); the file and --viewer get every tick.
+        self.viewer_every = max(1, int((serve or {}).get("every", 10))) if serve else 1
+        self._to_file = self._to_viewer = True
+        self._viewer_memo = (None, True)  # the viewer pass's own (last status, frozen joints pending)
         self._status_labels = _status_labels()
 
         text = meta["urdf_text"]
@@ -231,6 +256,7 @@ class RerunSink:
         self.rec = rr.RecordingStream(APP_ID, recording_id=self.recording_id)
         self.viewer: rr.RecordingStream | None = None
         self.viewer_error: str | None = None
+        self.server: subprocess.Popen | None = None  # the served web viewer (serve=...), stopped at close()
         with self._urdf_file(text, self.meta.get("urdf_path")) as src:
             tree = UrdfTree.from_file_path(src, entity_path_prefix=ROBOT_PREFIX,
                                            static_transform_entity_path=TF_STATIC)
@@ -238,11 +264,14 @@ class RerunSink:
             self._map_joints(tree)
             self.blueprint = self._make_blueprint()
             self.rec.save(self.path, default_blueprint=self.blueprint)
-            if live:
+            if live or serve:
                 try:
+                    if serve:
+                        viewer_url = self._serve(serve)
                     self._open_viewer(viewer_url, port)
                 except Exception as exc:  # no viewer binary, no display...: record the file only
                     self.viewer, self.viewer_error = None, f"{type(exc).__name__}: {exc}"
+                    self._stop_server()
             for rec in self._streams():
                 rec.send_recording_name(str(meta.get("run_id", self.run_dir.name)))
                 self._send_properties(rec, text)
@@ -287,6 +316,34 @@ class RerunSink:
         self._tf_parents = tuple(j.parent for j, _, _ in self._moving)
         self._tf_children = tuple(j.child for j, _, _ in self._moving)
 
+    def _serve(self, serve: dict) -> str:
+        """Spawn `rerun --serve-web` (gRPC server + web viewer over HTTP, bound to serve["bind"]); returns the
+        gRPC URL the recording stream connects to. The server is a process group of its own (the venv's
+        `rerun` is a launcher that runs the real binary as its child): close() ends the group, which a writer
+        that is SIGKILLed cannot do (the server then outlives it, as a --viewer window does)."""
+        exe = Path(sys.executable).with_name("rerun")
+        bind = str(serve.get("bind") or "127.0.0.1")
+        grpc, web = int(serve["grpc_port"]), int(serve["web_port"])
+        self.server = subprocess.Popen(
+            [str(exe) if exe.is_file() else "rerun", "--serve-web", "--bind", bind, "--port", str(grpc),
+             "--web-viewer-port", str(web), "--server-memory-limit", str(serve.get("memory_limit", "25%"))],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        local = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
+        return f"rerun+http://{_url_host(local)}:{grpc}/proxy"
+
+    def _stop_server(self) -> None:
+        server, self.server = self.server, None
+        if server is None:
+            return
+        try:
+            os.killpg(server.pid, signal.SIGTERM)
+            server.wait(timeout=5.0)
+        except ProcessLookupError:
+            pass
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait(timeout=5.0)
+
     def _open_viewer(self, viewer_url: str | None, port: int) -> None:
         if viewer_url is None:
             # Spawned by hand rather than rr.spawn: the viewer's server binds 0.0.0.0 by default, and
@@ -304,8 +361,9 @@ class RerunSink:
         return [self.rec] if self.viewer is None else [self.rec, self.viewer]
 
     def _send(self, entity: str, indexes, columns) -> None:
-        self.rec.send_columns(entity, indexes=indexes, columns=columns)
-        if self.viewer is not None:
+        if self._to_file:
+            self.rec.send_columns(entity, indexes=indexes, columns=columns)
+        if self._to_viewer and self.viewer is not None:
             self.viewer.send_columns(entity, indexes=indexes, columns=columns)
 
     def _drop_viewer(self, exc: BaseException) -> None:
@@ -380,10 +438,23 @@ class RerunSink:
         for path, (_, _, legend) in SERIES.items():
             rec.log(path, rr.SeriesLines(names=legend), static=True)
 
+    def _eye(self) -> rrb.EyeControls3D:
+        """The 3-D view's opening camera: looking at the middle of base and end-effector (at q0) from the
+        front-right, above, at about the arm's reach, so the whole arm is in view."""
+        try:
+            ee = np.asarray(self.robot.fk(np.asarray(self.meta["q0"], float)).translation, float)
+        except Exception:  # no (usable) q0 in the meta: mid-range
+            ee = np.asarray(self.robot.fk(self.robot.middle()).translation, float)
+        reach = float(sum(np.linalg.norm(j.xyz) for j in self._joints)) or 1.0
+        target = 0.5 * ee
+        eye = target + 1.15 * reach * np.array([0.62, -0.62, 0.48])
+        return rrb.EyeControls3D(position=eye.tolist(), look_target=target.tolist(), eye_up=[0.0, 0.0, 1.0])
+
     def _make_blueprint(self) -> rrb.Blueprint:
         view3d = rrb.Spatial3DView(
             name="robot", origin="/", contents=["+ /**", "- /series/**", "- /events/**"],
-            spatial_information=rrb.SpatialInformation(target_frame=self.root_frame, show_axes=True))
+            spatial_information=rrb.SpatialInformation(target_frame=self.root_frame, show_axes=True),
+            eye_controls=self._eye())
         plots = rrb.Vertical(
             rrb.TimeSeriesView(name="error", origin="/series/error"),
             rrb.TimeSeriesView(name="timing (µs)", origin="/series/timing"),
@@ -422,7 +493,31 @@ class RerunSink:
         self._write_now(rows)
 
     def _write_now(self, rows: np.ndarray) -> None:
-        """Send a batch of rows as columns now."""
+        """Send a batch of rows as columns now: to the file and the viewer, or, with viewer_every = k > 1, all
+        of them to the file and the rows with tick % k == 0 to the viewer (each with its own status-change
+        and frozen-joint memory)."""
+        if self.viewer is None or self.viewer_every == 1:
+            self._write_rows(rows)
+            return
+        rows = np.asarray(rows).reshape(-1)
+        try:
+            self._to_viewer = False
+            self._write_rows(rows)
+            file_memo = (self._last_status, self._frozen_pending)
+            sub = rows[rows["tick"] % self.viewer_every == 0]
+            if len(sub):
+                self._to_file, self._to_viewer = False, True
+                self._last_status, self._frozen_pending = self._viewer_memo
+                written = self.rows_written
+                self._write_rows(sub)
+                self.rows_written = written
+                self._viewer_memo = (self._last_status, self._frozen_pending)
+                self._last_status, self._frozen_pending = file_memo
+        finally:
+            self._to_file = self._to_viewer = True
+
+    def _write_rows(self, rows: np.ndarray) -> None:
+        """Send a batch of rows as columns now (to the streams _send is pointed at)."""
         rows = np.asarray(rows)
         if rows.ndim == 0:
             rows = rows.reshape(1)
@@ -552,6 +647,7 @@ class RerunSink:
                 else:
                     self.viewer.disconnect()
                     self.viewer = None
+            self._stop_server()
 
     def __enter__(self) -> "RerunSink":
         return self

@@ -254,20 +254,41 @@ class ScriptedSource:
     Loss (a lossy link): with ``loss`` > 0 each emission is dropped with that probability (counted in
     ``counters.lost``; its seq k is never handed out), drawn from a second generator seeded with
     (seed, LOSS_STREAM), so the jitter, and with loss = 0 everything, is as without it.
+
+    Sensor noise (a hand tracker, a VR controller): with ``noise_m`` / ``noise_rad`` > 0 each emission's
+    pose is perturbed by n_p ~ N(0, noise_m² I₃) (metres, added in the target frame) and a rotation
+    exp(n_r), n_r ~ N(0, noise_rad² I₃) (radians, applied on the right: in the pose's own axes). The draws
+    come from a generator seeded with (seed, NOISE_STREAM), six numbers for every emission k whether it is
+    lost, superseded or returned: emission k's noise depends on (seed, k) only, and with the noise off
+    the targets are bit for bit those of the same source without it (same times, same losses).
+
+    Delivery bursts (a phone on Wi-Fi): with ``burst_prob`` > 0 an emission starts a burst with that
+    probability (drawn from (seed, BURST_STREAM)): it and every emission made within ``burst_s`` after it
+    are held back by the link and all arrive together at its end (their sender times and poses are those
+    of when they were made); a poll after that returns the newest, the others are superseded. An
+    emission inside a burst does not start another.
     """
 
     LOSS_STREAM = 1  # the loss generator's seed is (seed, LOSS_STREAM)
+    NOISE_STREAM = 2  # the noise generator's: (seed, NOISE_STREAM)
+    BURST_STREAM = 3  # the bursts': (seed, BURST_STREAM)
 
     def __init__(self, trajectory, rate_hz: float = 60.0, jitter_s: float = 0.003,
                  clock=time.monotonic, seed: int = 0, session: str = "scripted",
                  mode: str = "absolute", engaged: bool = True, frame: str = "world",
-                 start_time_s: float | None = None, loss: float = 0.0):
+                 start_time_s: float | None = None, loss: float = 0.0, noise_m: float = 0.0,
+                 noise_rad: float = 0.0, burst_prob: float = 0.0, burst_s: float = 0.0):
         rate_hz = _positive("rate_hz", rate_hz)
         if not (math.isfinite(jitter_s) and 0.0 <= jitter_s < 0.5 / rate_hz):
             raise InputError(f"jitter_s must be in [0, {0.5 / rate_hz:.4g}) at {rate_hz} Hz, "
                              f"got {jitter_s!r}")
         if not (isinstance(loss, (int, float)) and math.isfinite(loss) and 0.0 <= loss < 1.0):
             raise InputError(f"loss must be a probability in [0, 1), got {loss!r}")
+        for name, v in (("noise_m", noise_m), ("noise_rad", noise_rad), ("burst_s", burst_s)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise InputError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not (isinstance(burst_prob, (int, float)) and math.isfinite(burst_prob) and 0.0 <= burst_prob < 1.0):
+            raise InputError(f"burst_prob must be a probability in [0, 1), got {burst_prob!r}")
         if mode not in ("absolute", "relative"):
             raise InputError(f"mode must be 'absolute' or 'relative', got {mode!r}")
         self.trajectory = trajectory
@@ -278,27 +299,85 @@ class ScriptedSource:
         self._rng = np.random.default_rng(seed)
         self.loss = float(loss)
         self._loss_rng = np.random.default_rng((seed, self.LOSS_STREAM)) if self.loss > 0.0 else None
+        self.noise_m, self.noise_rad = float(noise_m), float(noise_rad)
+        noisy = self.noise_m > 0.0 or self.noise_rad > 0.0
+        self._noise_rng = np.random.default_rng((seed, self.NOISE_STREAM)) if noisy else None
+        self.burst_prob, self.burst_s = float(burst_prob), float(burst_s)
+        bursty = self.burst_prob > 0.0 and self.burst_s > 0.0
+        self._burst_rng = np.random.default_rng((seed, self.BURST_STREAM)) if bursty else None
+        self._burst_end = -math.inf        # the current burst's release time since start, seconds
         self._start = start_time_s
         self._k = 0                        # next emission index
         self._next_t = self._draw(0)       # its time since start, seconds
+        self._next_d = self._deliver(self._next_t)  # when it arrives (since start): t, or a burst's end
 
     def _draw(self, k: int) -> float:
         u = self._rng.uniform(-self.jitter_s, self.jitter_s) if self.jitter_s > 0 else 0.0
         return max(0.0, k / self.rate_hz + u)
+
+    def _deliver(self, t: float) -> float:
+        """The arrival time (since start) of an emission made at t: t, or the end of the burst holding it."""
+        if self._burst_rng is None:
+            return t
+        if t < self._burst_end:
+            return self._burst_end
+        if self._burst_rng.random() < self.burst_prob:
+            self._burst_end = t + self.burst_s
+            return self._burst_end
+        return t
+
+    def _noise(self):
+        """Emission k's noise draw (six numbers), or None without noise."""
+        return None if self._noise_rng is None else self._noise_rng.standard_normal(6)
+
+    def _pose(self, t_k: float, n) -> tuple[np.ndarray, np.ndarray]:
+        position, quat = self.trajectory(t_k)
+        position, quat = np.asarray(position), np.asarray(quat)
+        if n is None:
+            return position, quat
+        position = position + self.noise_m * n[:3]
+        r = self.noise_rad * n[3:]
+        angle = math.sqrt(float(r @ r))
+        if angle > 0.0:
+            s = math.sin(0.5 * angle) / angle
+            quat = quat_mul(quat, (r[0] * s, r[1] * s, r[2] * s, math.cos(0.5 * angle)))
+            quat = quat / np.linalg.norm(quat)
+        return position, quat
+
+    def emissions(self, until_s: float):
+        """Every emission arriving by `until_s` (s since start) not yet handed out, in order, as
+        (arrival time since start, Target with receive_time_s = that arrival time, or None if lost).
+        Advances the source: poll() and emissions() share one stream of emissions. A sender (teleop stream)
+        uses it to send each one at its arrival time; the counters are poll()'s, not touched here."""
+        while self._next_d <= until_s:
+            k, t_k, d_k, n = self._k, self._next_t, self._next_d, self._noise()
+            lost = self._loss_rng is not None and self._loss_rng.random() < self.loss
+            self._k += 1
+            self._next_t = self._draw(self._k)
+            self._next_d = self._deliver(self._next_t)
+            if lost:
+                yield d_k, None
+                continue
+            position, quat = self._pose(t_k, n)
+            yield d_k, Target(session=self.session, seq=k, sender_time_s=t_k, receive_time_s=d_k,
+                              mode=self.mode, engaged=self.engaged, position_m=position, quat_xyzw=quat,
+                              frame=self.frame)
 
     def poll(self) -> Target | None:
         now = self._clock()
         if self._start is None:
             self._start = now
         due, n_due, n_lost = None, 0, 0
-        while self._start + self._next_t <= now:  # absolute deadline: no float drift in now - start
+        while self._start + self._next_d <= now:  # absolute deadline: no float drift in now - start
+            n = self._noise()
             if self._loss_rng is not None and self._loss_rng.random() < self.loss:
                 n_lost += 1
             else:
-                due = (self._k, self._next_t)
+                due = (self._k, self._next_t, n)
                 n_due += 1
             self._k += 1
             self._next_t = self._draw(self._k)
+            self._next_d = self._deliver(self._next_t)
         if n_lost:
             self.counters.emitted += n_lost
             self.counters.lost += n_lost
@@ -307,11 +386,11 @@ class ScriptedSource:
         self.counters.emitted += n_due
         self.counters.superseded += n_due - 1
         self.counters.returned += 1
-        k, t_k = due
-        position, quat = self.trajectory(t_k)
+        k, t_k, n = due
+        position, quat = self._pose(t_k, n)
         return Target(session=self.session, seq=k, sender_time_s=t_k, receive_time_s=now,
-                      mode=self.mode, engaged=self.engaged, position_m=np.asarray(position),
-                      quat_xyzw=np.asarray(quat), frame=self.frame)
+                      mode=self.mode, engaged=self.engaged, position_m=position,
+                      quat_xyzw=quat, frame=self.frame)
 
     def close(self) -> None:
         pass
