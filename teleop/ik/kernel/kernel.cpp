@@ -143,6 +143,7 @@ struct Stepper {
     const double eps = std::numeric_limits<double>::epsilon();
     for (sweeps = 0; sweeps < 60; ++sweeps) {
       bool rotated = false;
+      double worst = 0.0;  // the largest |cos| between two columns met in this sweep
       // squared column norms, fresh each sweep and updated exactly by each rotation within it
       for (Eigen::Index i = 0; i < r; ++i) sigma(i) = B.col(i).squaredNorm();
       for (Eigen::Index i = 0; i + 1 < r; ++i)
@@ -150,6 +151,7 @@ struct Stepper {
           const double a = sigma(i), b = sigma(j), c = B.col(i).dot(B.col(j));
           if (std::abs(c) <= eps * std::sqrt(a * b) || c == 0.0) continue;
           rotated = true;
+          worst = std::max(worst, std::abs(c) / std::sqrt(a * b));
           const double zeta = (b - a) / (2.0 * c);
           const double t = std::copysign(1.0, zeta) / (std::abs(zeta) + std::sqrt(1.0 + zeta * zeta));
           const double cs = 1.0 / std::sqrt(1.0 + t * t), sn = cs * t;
@@ -164,7 +166,9 @@ struct Stepper {
             V(k, i) = cs * vi - sn * vj; V(k, j) = sn * vi + cs * vj;
           }
         }
-      if (!rotated) break;
+      // cyclic Jacobi converges quadratically: a sweep that started within 1e-8 of orthogonal columns leaves
+      // them within ~1e-16, so the sweep that would only confirm it is skipped
+      if (!rotated || worst < 1e-8) { ++sweeps; break; }
     }
     for (Eigen::Index k = 0; k < r; ++k) sigma(k) = B.col(k).norm();
   }
