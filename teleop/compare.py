@@ -326,9 +326,9 @@ class _OurLane(_Lane):
         self.measure(k, q, ref)
         ref_used, q_cmd, status = pipe.step(target, t)
         st = pipe.state
-        if self.ctl.kernel is not None and st.goal is not None:
-            # the same measure (|p_goal - p_ee|, angle) at the same q, as the lane's C++ kernel computed it
-            # in its tick and wrote it to the log: its FK and the goal's rotation round in their own last bits
+        if st.goal is not None:
+            # the same measure (|p_goal - p_ee|, angle) at the same q, as the lane's controller computed it in
+            # its tick and wrote it to the log (the C++ kernel's FK and goal rotation round in their own bits)
             self.err_p[k], self.err_r[k] = st.err_pos_m, st.err_rot_rad
         self.times[k] = self.timed.last_ns
         self.status[k] = status

@@ -299,22 +299,32 @@ def _cross_zenoh(v: dict, require) -> None:
                 "restrict zenoh.listen, or use zenoh's access control)", "source.kind")
 
 
+def read_keys(path) -> dict:
+    """{"section.key": value} of a TOML config file, every section and key checked to exist (ConfigError
+    naming the file and the key otherwise); the values are not checked here."""
+    where = str(path)
+    out = {}
+    for section, table in _read(path).items():
+        if section not in SECTIONS:
+            raise ConfigError(f"{where}: unknown section {section!r}{_hint(section, SECTIONS)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{where}: {section!r} must be a table ([{section}])")
+        for name, value in table.items():
+            key = f"{section}.{name}"
+            if key not in FIELDS:
+                raise ConfigError(f"{where}: unknown key {key!r}{_hint(key, FIELDS)}")
+            out[key] = value
+    return out
+
+
 def load(path=None, overrides: dict | list | tuple | None = None) -> Config:
     """Defaults, then the TOML file at ``path`` (if given), then ``overrides``; ConfigError on any problem."""
     values = {k: f.default for k, f in FIELDS.items()}
     origin: dict[str, str] = {}
     if path is not None:
         where = str(path)
-        for section, table in _read(path).items():
-            if section not in SECTIONS:
-                raise ConfigError(f"{where}: unknown section {section!r}{_hint(section, SECTIONS)}")
-            if not isinstance(table, dict):
-                raise ConfigError(f"{where}: {section!r} must be a table ([{section}])")
-            for name, value in table.items():
-                key = f"{section}.{name}"
-                if key not in FIELDS:
-                    raise ConfigError(f"{where}: unknown key {key!r}{_hint(key, FIELDS)}")
-                values[key], origin[key] = _check(key, value, where), where
+        for key, value in read_keys(path).items():
+            values[key], origin[key] = _check(key, value, where), where
     if isinstance(overrides, (list, tuple)):
         if bad := [item for item in overrides if "=" not in item]:
             raise ConfigError(f"--set {bad[0]}: expected key=value")

@@ -656,19 +656,15 @@ def compare_fingerprints(recorded: dict, current: dict | None = None) -> dict:
 def resolve_config(log: Log, overrides=None, config_path=None):
     """(Config, {key: [recorded, replayed]}): the recorded config, then the TOML file at config_path (its
     keys only), then overrides (["key=value"] or {key: value})."""
-    from teleop.config import FIELDS, _read
+    from teleop.config import FIELDS, read_keys
+    from teleop.errors import ConfigError
 
     extra: dict = {}
     if config_path is not None:
-        table = _read(config_path)
-        for section, t in table.items():
-            if not isinstance(t, dict):
-                raise ReplayError(f"{config_path}: {section!r} must be a table ([{section}])")
-            for k, v in t.items():
-                key = f"{section}.{k}"
-                if key not in FIELDS:
-                    raise ReplayError(f"{config_path}: unknown key {key!r}")
-                extra[key] = v
+        try:
+            extra.update(read_keys(config_path))
+        except ConfigError as exc:
+            raise ReplayError(str(exc)) from None
     if isinstance(overrides, dict):
         extra.update(overrides)
     elif overrides:

@@ -189,6 +189,28 @@ def test_kernel_kinematics_equal_pinocchio_python(robot_name, request):
         assert np.abs(J - Jp).max() <= 1e-14
 
 
+@pytest.mark.parametrize("robot_name", ROBOTS[1:])
+def test_kernel_tasks_and_singular_values_equal_the_numpy_ones(robot_name, request):
+    """The kernel's pose and position task (e, J) equal teleop.ik.tasks' at the same q and target; its
+    one-sided Jacobi singular values equal LAPACK's."""
+    from teleop.ik.kernel import _kernel as k
+    robot = request.getfixturevalue(robot_name)
+    kr = K.kernel_robot(robot)
+    rng = np.random.default_rng(6)
+    for _ in range(20):
+        q, T = robot.random_q(rng), robot.fk(robot.random_q(rng))
+        for tname, dim in (("pose", 6), ("position", 3)):
+            task = make_task(tname)
+            e_ref, J_ref = task.error_jacobian(robot, q, T if tname == "pose" else T.translation)
+            e, J = np.empty(dim), np.empty((dim, robot.nv))
+            kr.task(tname, q, np.ascontiguousarray(T.homogeneous), e, J)
+            assert np.abs(e - e_ref).max() <= 1e-12 and np.abs(J - J_ref).max() <= 1e-12
+            sigma = np.empty(min(J.shape))
+            assert k.jacobi_svd(J, sigma) >= 1
+            ref = np.linalg.svd(J_ref, compute_uv=False)
+            assert np.allclose(np.sort(sigma)[::-1], ref, rtol=1e-12, atol=1e-14 * ref[0])
+
+
 def test_arrays_are_never_converted_silently(arm7):
     kr = K.kernel_robot(arm7)
     T, J = np.empty((4, 4)), np.empty((6, arm7.nv))

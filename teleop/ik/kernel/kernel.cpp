@@ -1073,8 +1073,7 @@ NB_MODULE(_kernel, m) {
       .def_rw("inhibit", &CtlState::inhibit)
       .def_prop_ro("fault", [](const CtlState &s) { return s.has_fault ? nb::cast(s.fault) : nb::none(); })
       .def_ro("faults", &CtlState::faults).def_ro("fault_braking", &CtlState::fault_braking)
-      .def_prop_ro("bb_alpha", [](const CtlState &s) { return s.mem.has_alpha ? s.mem.bb_alpha : NaN; })
-      .def("reset_step_memory", [](CtlState &s) { s.mem.reset(); });
+      .def_prop_ro("bb_alpha", [](const CtlState &s) { return s.mem.has_alpha ? s.mem.bb_alpha : NaN; });
 
   nb::class_<Controller>(m, "Controller")
       .def("__init__", [](Controller *c, const std::string &xml, const std::vector<std::string> &lock, In1 q_ref,
