@@ -7,7 +7,7 @@ BENCH_STAMP := $(VENV)/.installed-bench
 
 .PHONY: demo test bench soak setup clean
 
-KERNEL_SRC := teleop/ik/kernel/kernel.cpp teleop/ik/kernel/CMakeLists.txt
+KERNEL_SRC := $(wildcard teleop/ik/kernel/*.cpp teleop/ik/kernel/*.hpp) teleop/ik/kernel/CMakeLists.txt
 
 # `pip install` builds the C++ kernel (about 1.5 min on 2 cores); when that build fails the package is
 # installed without it (TELEOP_KERNEL=OFF) and runs on its numpy path, saying so once per run.

@@ -930,7 +930,10 @@ static int method_id(const std::string &name) {
   throw nb::value_error(("unknown IK method '" + name + "'").c_str());
 }
 
+void bind_shaping(nb::module_ &m);  // shaping_bind.cpp: the reference shaping (shaping.hpp)
+
 NB_MODULE(_kernel, m) {
+  bind_shaping(m);
   m.doc() = "teleop's compiled tick and IK (C++ on Pinocchio); teleop/ik and teleop/control hold the numpy reference";
   m.attr("METHODS") = std::vector<std::string>(METHOD_NAMES, METHOD_NAMES + N_METHODS);
   m.def("method_id", &method_id);
