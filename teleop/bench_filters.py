@@ -199,8 +199,10 @@ def _variants(cfg) -> dict:
         "one-euro 1 Hz, beta 20": (classic | {"min_cutoff_hz": 1.0, "min_cutoff_rot_hz": 1.0, "beta": 20.0,
                                               "beta_rot": 2.0}, None),
         "one-euro 8 Hz": (classic | {"min_cutoff_hz": 8.0, "min_cutoff_rot_hz": 8.0, "beta": 0.0}, None),
-        f"order {sh.filter_order}, no lead": ({"filter_lead": 0.0}, None),
+        f"order {sh.filter_order}, no lead": ({"filter_lead": 0.0, "filter_lead2": 0.0}, None),
     }
+    if sh.filter_lead2 > 0.0:  # what the second-order lead term buys: the same cascade without it
+        out[f"order {sh.filter_order}, lead 1st only"] = ({"filter_lead2": 0.0}, None)
     try:
         import ruckig  # noqa: F401
     except ImportError:
@@ -242,7 +244,7 @@ def measure(name: str, seconds: float = DURATION_S, overrides: dict | None = Non
     out = {"scenario": name, "seconds": seconds, "settle_s": settle_s, "ticks": len(ref["ref_p"]) - k0,
            "source": {k: getattr(cfg.source, k) for k in ("trajectory", "rate_hz", "jitter_s", "noise_m",
                                                           "noise_rad", "loss", "burst_prob", "burst_s", "seed")},
-           "params": {k: getattr(sh, k) for k in ("filter", "filter_order", "filter_lead", "min_cutoff_hz",
+           "params": {k: getattr(sh, k) for k in ("filter", "filter_order", "filter_lead", "filter_lead2", "min_cutoff_hz",
                                                   "min_cutoff_rot_hz", "beta", "beta_rot", "d_cutoff_hz")},
            "none": _metrics(noisy, ref, dt, k0, j_none) | {"jerk_rms_clean": jerk_rms(ref["q_cmd"], dt, k0)},
            "variants": {}}
@@ -278,7 +280,8 @@ def bench_filters(names=NOISY, seconds: float = DURATION_S, seeds=(None,), say=N
             if say:
                 say(f"bench filters: {name}, seed {seed}")
             m = measure(name, seconds, overrides={"source.seed": seed})
-            d["seeds"][str(seed)] = {k: m[k] for k in ("jerk_ratio", "lag_ms", "lag_clean_ms", "err_rms_mm")}
+            d["seeds"][str(seed)] = {k: m[k] for k in ("jerk_ratio", "lag_ms", "lag_clean_ms", "err_rms_mm")} | {
+                "clamped": m["variants"]["scenario"]["clamped"]}
         res["scenarios"][name] = d
     return res
 
@@ -301,7 +304,7 @@ def format_filters_table(d: dict) -> str:
                      f"noise {1e3 * src['noise_m']:g} mm / {math.degrees(src['noise_rad']):.2g} deg, loss "
                      f"{100 * src['loss']:g} %, bursts {100 * src['burst_prob']:g} % x {1e3 * src['burst_s']:g} ms, "
                      f"seed {src['seed']}; its filter: {p['filter']} order {p['filter_order']}, lead "
-                     f"{p['filter_lead']:g}, cutoff {p['min_cutoff_hz']:g} / {p['min_cutoff_rot_hz']:g} Hz, beta "
+                     f"{p['filter_lead']:g}{f' + 2nd order {lead2:g}' if (lead2 := p.get('filter_lead2', 0.0)) else ''}, cutoff {p['min_cutoff_hz']:g} / {p['min_cutoff_rot_hz']:g} Hz, beta "
                      f"{p['beta']:g} / {p['beta_rot']:g}")
         lines.append(f"  {'filter':<24} {'jerk':>8} {'ratio':>7} {'lag ms':>7} {'clean':>7} {'rot':>6} "
                      f"{'err mm':>7} {'clamped':>8}")
@@ -314,7 +317,8 @@ def format_filters_table(d: dict) -> str:
                          f"{100 * v['clamped']:>7.0f}%")
         if s["seeds"]:
             lines.append("  its filter, other seeds: " + "; ".join(
-                f"{k}: ratio {v['jerk_ratio']:.3f}, lag {v['lag_ms']:.1f} ms" for k, v in s["seeds"].items()))
+                f"{k}: ratio {v['jerk_ratio']:.3f}, lag {v['lag_ms']:.1f} ms"
+                + (f" (clamped {100 * v['clamped']:.1f} %)" if v.get("clamped") else "") for k, v in s["seeds"].items()))
         lines.append("")
     return "\n".join(lines).rstrip()
 

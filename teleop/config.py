@@ -108,6 +108,7 @@ class ShapingSection(_Section):
     d_cutoff_hz: float = _f(1.0, "Hz", 0, 1000, "one-euro: cutoff of the speed estimate", lo_open=True)
     filter_order: int = _f(1, "", 1, 8, "one-euro: smoothing stages in cascade at the adaptive cutoff; 1 = the classic filter")
     filter_lead: float = _f(0.0, "", 0, 1, "one-euro: fraction of the cascade's delay at rest cancelled by its lead term")
+    filter_lead2: float = _f(0.0, "", 0, 1, "one-euro: weight of the second-order lead term (docs/FORMATS.md, Input filter)")
 
     def to_shaping_config(self) -> ShapingConfig:
         return ShapingConfig(**dataclasses.asdict(self))

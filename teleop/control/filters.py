@@ -14,14 +14,23 @@ lightly. At each call, with dt the time since the previous call (seconds):
     fc         = min_cutoff_hz + beta |v|
     s_1        = s_1 + alpha(fc) (x - s_1)               (the classic filter: the output is s_1)
 
-Two extensions, both off by default (``filter_order`` = 1, ``filter_lead`` = 0 is the classic filter):
+Three extensions, all off by default (``filter_order`` = 1, ``filter_lead`` = 0, ``filter_lead2`` = 0 is the
+classic filter):
 - ``filter_order`` = n: n such stages in cascade, all at the adaptive cutoff (s_k follows s_(k-1)): the
   roll-off steepens from 20 to 20 n dB/decade, which is what removes jerk (the third derivative weighs
   the noise by f³), at n times the delay at rest, n τ (τ = 1 / (2π fc));
 - ``filter_lead`` = λ in [0, 1]: the output is s_n + c (s_(n-1) - s_n), c = λ n, a lead (trend) term that
   cancels c τ of that delay (λ = 1: the transfer function at rest is (1 + nτs) / (1 + τs)^n, no delay at
   DC, the remaining delay growing as ω²). The price: the gain rises above 1 at mid frequencies (about
-  1 + n(n-1)(ωτ)²/2), so paths are drawn larger (a few per cent) and abrupt changes overshoot.
+  1 + n(n-1)(ωτ)²/2), so paths are drawn larger (a few per cent) and abrupt changes overshoot (34 % on a
+  step with n = 4);
+- ``filter_lead2`` = μ in [0, 1]: a second-order lead term on top, the output is
+  s_n + c d1 + c2 (d0 - d1), d1 = s_(n-1) - s_n, d0 = s_(n-2) - s_(n-1), c2 = μ n(n-1)/2 (s_0 is the input;
+  nothing for n = 1). Each stage gives s_(k-1) - s_k = τ s · s_k exactly in discrete time (τ = (1 - alpha) dt /
+  alpha = 1 / (2π fc)), so with λ = 1 the transfer function at rest is (1 + nτs + μ C(n,2) τ²s²) / (1 + τs)^n:
+  μ = 1 is 1 + O(s³) (exact on a parabola, but a phase lead: the output runs ahead as ω²); μ = 2(n+1)/(3n)
+  cancels the ω² growth of the delay of the first-order lead ((n³ - n) τ³ ω² / 3), leaving an ω⁴ one. The
+  roll-off is that of n - 2 stages and the overshoot larger (61 % on a step with n = 6, μ = 0.78).
   docs/BENCHMARKS.md ("Input filters") has what each costs and buys.
 
 Position: x in metres, one cutoff for the three axes from the norm of the velocity (m/s): an isotropic
@@ -29,7 +38,7 @@ filter, which bends no path. ``beta`` is Hz per m/s. Orientation (unit quaternio
 rotation manifold: the angular velocity is log(q_prev⁻¹ q) / dt (rad/s), low-passed the same way;
 fc_rot = min_cutoff_rot_hz + beta_rot |ω| (``beta_rot``: Hz per rad/s); each stage moves along the geodesic,
 s_k ← s_k ⊗ exp(alpha · log(s_k⁻¹ s_(k-1))) (a slerp by alpha), and the lead is
-s_n ⊗ exp(c log(s_n⁻¹ s_(n-1))).
+s_n ⊗ exp(c e1 + c2 (e0 - e1)), e1 = log(s_n⁻¹ s_(n-1)), e0 = log(s_(n-1)⁻¹ s_(n-2)) (c2 = 0: s_n ⊗ exp(c e1)).
 
 Properties the tests hold: exact on constant input (x == s_k leaves s_k bit for bit; a zero relative
 rotation leaves it bit for bit; the lead term is then exactly zero), the first call returns its input, a
@@ -53,7 +62,7 @@ TWO_PI = 2.0 * math.pi
 @dataclass(frozen=True, slots=True)
 class OneEuroParams:
     """Cutoffs in Hz; beta in Hz per m/s (position), beta_rot in Hz per rad/s (orientation); filter_order
-    >= 1 stages; filter_lead in [0, 1] (see the module docstring). Order 1, lead 0: the classic One Euro
+    >= 1 stages; filter_lead, filter_lead2 in [0, 1] (see the module docstring). Order 1, lead 0: the classic One Euro
     filter. The names are ShapingConfig's, which can be passed instead."""
 
     min_cutoff_hz: float = 4.0
@@ -63,6 +72,7 @@ class OneEuroParams:
     d_cutoff_hz: float = 1.0
     filter_order: int = 1
     filter_lead: float = 0.0
+    filter_lead2: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -153,6 +163,8 @@ def one_euro_step(state: OneEuroState | None, position_m, quat_xyzw, t_s: float,
     q = tuple(_floats(quat_xyzw))
     a_d = _alpha(params.d_cutoff_hz, dt)
     c = params.filter_lead * n  # the lead term cancels c stage delays (tau each) of the cascade's n
+    # the second-order lead term (none for a single stage, whose s_(n-2) does not exist)
+    c2 = params.filter_lead2 * (0.5 * n * (n - 1)) if n > 1 else 0.0
 
     # position: the speed estimate, the adaptive cutoff, the stages, the lead
     ix, iy, iz = state.p_in
@@ -163,15 +175,22 @@ def one_euro_step(state: OneEuroState | None, position_m, quat_xyzw, t_s: float,
     a = _alpha(params.min_cutoff_hz + params.beta * math.sqrt(vx * vx + vy * vy + vz * vz), dt)
     ux, uy, uz = px, py, pz
     stages = []
+    prev = prev2 = None
     for hx, hy, hz in state.p_st:
         hx += a * (ux - hx)
         hy += a * (uy - hy)
         hz += a * (uz - hz)
         stages.append((hx, hy, hz))
-        prev = (ux, uy, uz)
+        prev2, prev = prev, (ux, uy, uz)
         ux, uy, uz = hx, hy, hz
     p_st = tuple(stages)
-    p_hat = p_st[-1] if c == 0.0 else (ux + c * (prev[0] - ux), uy + c * (prev[1] - uy), uz + c * (prev[2] - uz))
+    if c2 == 0.0:
+        p_hat = p_st[-1] if c == 0.0 else (ux + c * (prev[0] - ux), uy + c * (prev[1] - uy), uz + c * (prev[2] - uz))
+    else:  # second-order lead: d1 = s_(n-1) - s_n, d2 = (s_(n-2) - s_(n-1)) - d1
+        d1x, d1y, d1z = prev[0] - ux, prev[1] - uy, prev[2] - uz
+        p_hat = (ux + (c * d1x + c2 * ((prev2[0] - prev[0]) - d1x)),
+                 uy + (c * d1y + c2 * ((prev2[1] - prev[1]) - d1y)),
+                 uz + (c * d1z + c2 * ((prev2[2] - prev[2]) - d1z)))
 
     # orientation, on the manifold: the same with slerps along geodesics
     rx, ry, rz = _log_rel(state.q_in, q)
@@ -182,17 +201,23 @@ def one_euro_step(state: OneEuroState | None, position_m, quat_xyzw, t_s: float,
     a_r = _alpha(params.min_cutoff_rot_hz + params.beta_rot * math.sqrt(wx * wx + wy * wy + wz * wz), dt)
     u = q
     qs = []
+    prev_q = prev2_q = None
     for h in state.q_st:
         ex, ey, ez = _log_rel(h, u)
-        prev_q = u
+        prev2_q, prev_q = prev_q, u
         u = _rotate_by(h, a_r * ex, a_r * ey, a_r * ez)
         qs.append(u)
     q_st = tuple(qs)
-    if c == 0.0:
-        q_hat = u
-    else:
+    if c2 == 0.0:
+        if c == 0.0:
+            q_hat = u
+        else:
+            ex, ey, ez = _log_rel(u, prev_q)
+            q_hat = _rotate_by(u, c * ex, c * ey, c * ez)
+    else:  # the same in the tangent spaces: e1 = log(s_n⁻¹ s_(n-1)), e2 = log(s_(n-1)⁻¹ s_(n-2)) - e1
         ex, ey, ez = _log_rel(u, prev_q)
-        q_hat = _rotate_by(u, c * ex, c * ey, c * ez)
+        fx, fy, fz = _log_rel(prev_q, prev2_q)
+        q_hat = _rotate_by(u, c * ex + c2 * (fx - ex), c * ey + c2 * (fy - ey), c * ez + c2 * (fz - ez))
 
     old_p, old_q = state.p_out, state.q_out  # unchanged outputs are handed out again (a constant input)
     p_out = old_p if list(p_hat) == old_p.tolist() else _ro(p_hat)

@@ -74,6 +74,7 @@ class ShapingConfig:
     d_cutoff_hz: float = 1.0  # One Euro: cutoff of the speed estimate (Hz)
     filter_order: int = 1  # One Euro: smoothing stages in cascade at the adaptive cutoff (1: the classic filter)
     filter_lead: float = 0.0  # One Euro: fraction of the cascade's delay at rest cancelled by its lead term
+    filter_lead2: float = 0.0  # One Euro: weight of the second-order lead term (1: the transfer function 1 + O(s³))
 
     def __post_init__(self):
         for name in ("max_extrapolation_s", "max_extrapolation_m", "max_extrapolation_rad"):
@@ -97,6 +98,8 @@ class ShapingConfig:
             raise InputError(f"ShapingConfig.filter_order must be an integer in [1, 8], got {self.filter_order!r}")
         if not (math.isfinite(self.filter_lead) and 0 <= self.filter_lead <= 1):
             raise InputError(f"ShapingConfig.filter_lead must be in [0, 1], got {self.filter_lead!r}")
+        if not (math.isfinite(self.filter_lead2) and 0 <= self.filter_lead2 <= 1):
+            raise InputError(f"ShapingConfig.filter_lead2 must be in [0, 1], got {self.filter_lead2!r}")
         for name in ("beta", "beta_rot"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
