@@ -3,7 +3,7 @@
 Unit: exact on constant input (the filter alone and through the shaping), the first call returns its input,
 dt <= 0 changes nothing, an old state can be stepped again with the same result (replay), orientation stays
 on the manifold (unit, sign-blind, along the geodesic), unit gain at rest, the cascade's delay n·tau and the
-lead cancelling it, continuity across target loss and session changes, restart on a fresh state.
+lead cancelling it, the second-order lead on a parabola, continuity across target loss and session changes, restart on a fresh state.
 
 Scenarios (teleop.bench_filters.measure: the real Pipeline, Controller and SimulatedArm in simulated time,
 8 s, measured after 2 s): on each noisy scenario the commanded joint jerk with its filter is <= 0.1 x without
@@ -29,7 +29,10 @@ from teleop.sources.base import Target
 DT = 0.001
 VARIANTS = [OneEuroParams(), OneEuroParams(filter_order=4, filter_lead=1.0, min_cutoff_hz=2.0, min_cutoff_rot_hz=2.0,
                                            beta=0.0, beta_rot=0.0),
-            OneEuroParams(filter_order=3, filter_lead=0.5, min_cutoff_hz=6.0, min_cutoff_rot_hz=3.0)]
+            OneEuroParams(filter_order=3, filter_lead=0.5, min_cutoff_hz=6.0, min_cutoff_rot_hz=3.0),
+            OneEuroParams(filter_order=6, filter_lead=1.0, filter_lead2=0.78, min_cutoff_hz=1.6, min_cutoff_rot_hz=1.6,
+                          beta=0.0, beta_rot=0.0),
+            OneEuroParams(filter_order=2, filter_lead=0.7, filter_lead2=0.5, min_cutoff_hz=5.0, min_cutoff_rot_hz=3.0)]
 
 
 def unit(q) -> np.ndarray:
@@ -97,8 +100,8 @@ def test_an_old_state_steps_again_to_the_same_result(params):
 def test_unit_gain_at_rest_and_orientation_on_the_manifold(params):
     p0, p1 = np.zeros(3), np.array([0.05, -0.02, 0.01])
     q0, q1 = qaxis([0, 0, 1], 0.1), qaxis([0, 0, 1], 0.9)
-    ps = [p0] * 50 + [p1] * 3000
-    qs = [q0] * 50 + [q1] * 3000
+    ps = [p0] * 50 + [p1] * 6000  # 6 s: 6 stages at 1.6 Hz take over 3 s to settle to 1e-8
+    qs = [q0] * 50 + [q1] * 6000
     _, out_p, out_q = run_filter(params, ps, qs)
     assert np.allclose(out_p[-1], p1, atol=1e-9) and angle_between(out_q[-1], q1) < 1e-8
     assert np.allclose(np.linalg.norm(out_q, axis=1), 1.0, atol=1e-12)
@@ -122,6 +125,27 @@ def test_the_cascade_delay_and_its_lead(order):
         _, out, _ = run_filter(params, ps, qs)
         lag_s = (ps[-1][0] - out[-1][0]) / v
         assert lag_s == pytest.approx(delay, abs=0.06 * tau + DT), (lead, lag_s)  # discrete time: within a tick
+
+
+@pytest.mark.parametrize("order", [2, 4, 6])
+def test_the_second_order_lead_on_a_parabola(order):
+    """On x = a t² / 2 the cascade with the first-order lead runs C(n, 2) tau² a behind (its transfer function is
+    1 - C(n, 2) (tau s)² + ...); filter_lead2 = l2 removes the fraction l2 of that (l2 = 1: nothing left). The
+    same on the rotation manifold, about a fixed axis: the output stays on that axis."""
+    acc, fc = 0.2, 5.0
+    ts = np.arange(4000) * DT
+    ps = [np.array([0.5 * acc * t * t, 0.0, 0.0]) for t in ts]
+    qs = [qaxis([0, 0, 1], 0.5 * acc * t * t) for t in ts]
+    tau = 1.0 / (2 * math.pi * fc)
+    behind = 0.5 * order * (order - 1) * tau * tau * acc
+    for l2 in (0.0, 0.5, 1.0):
+        params = OneEuroParams(min_cutoff_hz=fc, min_cutoff_rot_hz=fc, beta=0.0, beta_rot=0.0, filter_order=order,
+                               filter_lead=1.0, filter_lead2=l2)
+        _, out, out_q = run_filter(params, ps, qs)
+        assert ps[-1][0] - out[-1][0] == pytest.approx((1.0 - l2) * behind, abs=1e-9), l2
+        angle = 2.0 * math.atan2(out_q[-1][2], out_q[-1][3])
+        assert 0.5 * acc * ts[-1] ** 2 - angle == pytest.approx((1.0 - l2) * behind, abs=1e-6), l2
+        assert np.abs(out_q[:, :2]).max() < 1e-12
 
 
 def test_the_speed_raises_the_cutoff():
@@ -207,7 +231,7 @@ def test_a_fresh_state_restarts_the_filter_at_its_input():
 @pytest.mark.parametrize("kw", [{"filter": "kalman"}, {"min_cutoff_hz": 0.0}, {"min_cutoff_rot_hz": -1.0},
                                 {"d_cutoff_hz": math.nan}, {"beta": -1.0}, {"beta_rot": math.inf},
                                 {"filter_order": 0}, {"filter_order": 9}, {"filter_order": 2.0},
-                                {"filter_lead": 1.5}])
+                                {"filter_lead": 1.5}, {"filter_lead2": -0.1}, {"filter_lead2": 1.5}])
 def test_bad_filter_parameters_are_refused(kw):
     with pytest.raises(InputError):
         ShapingConfig(**kw)
@@ -216,10 +240,7 @@ def test_bad_filter_parameters_are_refused(kw):
 # ---------------------------------------------------------------- the noisy scenarios
 NOISY = ("hand_90hz", "phone_30hz", "vr_60hz")
 JERK_RATIO_MAX, LAG_MS_MAX, CLEAN_LAG_MS_MAX = 0.1, 20.0, 5.0
-LAG_NOT_MET = {  # measured (seed of the scenario file), see docs/BENCHMARKS.md "Input filters"
-    "hand_90hz": "2 mm / 0.5 deg at 90 Hz: the settings that keep the arm out of acceleration-limit chatter lag "
-                 "24 ms (4 stages, lead 1, 2.0 Hz); the faster ones (2.1-3 Hz, about 20-7 ms) chatter: jerk 0.5-0.8 x",
-}
+LAG_NOT_MET: dict[str, str] = {}  # name -> the measured miss (an xfail, strict), see docs/BENCHMARKS.md "Input filters"
 
 
 @lru_cache(maxsize=None)
@@ -250,7 +271,7 @@ def test_on_the_noise_free_scenario_the_filter_adds_at_most_5_ms(name):
     from teleop.bench_filters import measure, scenario_config
 
     sh = scenario_config(name).shaping
-    keys = ("filter", "filter_order", "filter_lead", "min_cutoff_hz", "min_cutoff_rot_hz", "beta", "beta_rot",
+    keys = ("filter", "filter_order", "filter_lead", "filter_lead2", "min_cutoff_hz", "min_cutoff_rot_hz", "beta", "beta_rot",
             "d_cutoff_hz")
     m = measure("slow_circle", overrides={f"shaping.{k}": getattr(sh, k) for k in keys})
     assert m["params"]["filter"] == "one-euro" and m["none"]["jerk_rms"] == m["none"]["jerk_rms_clean"]
