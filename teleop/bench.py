@@ -366,8 +366,9 @@ def _run_lanes(robot: Robot, lanes: list, refs: list, targets: list, dt: float, 
                     t1 = clock()
                 else:
                     ctl, st = lane["ctl"], lane["state"]
+                    lane_ref = ref if lane.get("refs") is None else lane["refs"][k]
                     t0 = clock()
-                    st, q_cmd, status = ctl.tick(st, q, ref, t)
+                    st, q_cmd, status = ctl.tick(st, q, lane_ref, t)
                     t1 = clock()
                     lane["state"] = st
                     lane["status"][status] += 1
@@ -446,7 +447,11 @@ def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, see
         cfg = _tick_config(name, dt, "on" if path == "compiled" else "off")
         ctl = Controller(robot, controller_params(cfg), q_rest=q0)
         label = name if path == "compiled" else f"{name} (numpy)"
+        # the kernel takes its references in its own form, as the compiled shaping hands them over: converted
+        # here, outside the timed region (the numpy lanes take the Python Reference objects)
+        lane_refs = None if ctl.kernel is None else [ctl.kernel.reference(r) for r in refs]
         return {"name": label, "method": name, "path": path, "ctl": ctl, "state": ctl.initial_state(),
+                "refs": lane_refs,
                 "alpha": ctl.alpha,
                 "status": np.zeros(len(Status), np.int64), "sim": SimulatedArm(robot, q0, dt, cfg.sim.lag_tau_s)}
 

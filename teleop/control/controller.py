@@ -349,15 +349,15 @@ def _se3_of(M: np.ndarray) -> pin.SE3:
 
 class KernelState:
     """ControllerState's interface over the kernel's state (a C++ object): the same fields, read from it.
-    ``copy()`` gives an independent state; ``session`` (relative mode) is kept here, on the Python side."""
+    ``copy()`` gives an independent state."""
 
-    __slots__ = ("c", "session", "_M")
+    __slots__ = ("c", "_M")
 
-    def __init__(self, c, session=None):
-        self.c, self.session, self._M = c, session, np.empty((4, 4))
+    def __init__(self, c):
+        self.c, self._M = c, np.empty((4, 4))
 
     def copy(self) -> "KernelState":
-        return KernelState(self.c.copy(), self.session)
+        return KernelState(self.c.copy())
 
     @property
     def mode(self) -> str:
@@ -414,21 +414,35 @@ class _KernelTick:
                               c(ctl.a_max, float), c(robot.lower, float), c(robot.upper, float),
                               [int(i) for i in robot.limit_q_idx], [int(i) for i in robot.limit_v_idx],
                               float(p.position_margin_rad))
-        self._q_cmd = np.empty(robot.nq)
+        self._kernel, self._TickReference = k, k.TickReference
+        self._ref, self._none = k.TickReference(), k.TickReference()  # the latter: kind 3, no reference
+        self._sessions: dict = {}
+        self._step = self.k.step
+
+    def reference(self, reference, out=None):
+        """The kernel's form (a TickReference) of a teleop.control.shaping.Reference (None: no reference);
+        into `out` when given. Relative-mode sessions get an id each, stable for this controller."""
+        if reference is None or reference.position_m is None or reference.kind == "none":
+            return None
+        r = self._kernel.TickReference() if out is None else out
+        rel = reference.mode == "relative"
+        session = -1
+        if rel:
+            session = self._sessions.setdefault(reference.session, len(self._sessions))
+        r.set(_KINDS[reference.kind], reference.age_s, reference.new_target, reference.position_m,
+              reference.quat_xyzw, rel, reference.engaged, session)
+        return r
 
     def tick(self, state: KernelState, q, reference, t: float):
-        """Controller.tick(state, q, reference, t) -> (state, q_command, status) on the kernel."""
-        q_cmd = self._q_cmd
-        if reference is None or reference.position_m is None or reference.kind == "none":
-            code = self.k.tick(state.c, q, q_cmd)
-        else:
-            rel = reference.mode == "relative"
-            code = self.k.tick_ref(state.c, q, q_cmd, _KINDS[reference.kind], reference.age_s,
-                                   reference.new_target, reference.position_m, reference.quat_xyzw, rel,
-                                   reference.engaged, rel and reference.session != state.session)
-            if rel:
-                state.session = reference.session
-        return state, q_cmd.copy(), _STATUSES[code]
+        """Controller.tick(state, q, reference, t) -> (state, q_command, status) on the kernel. `reference`: a
+        teleop.control.shaping.Reference, None, or already in the kernel's form (a TickReference, as the
+        compiled shaping hands it over; a default one is "no reference"): then the call goes straight into C++."""
+        if type(reference) is not self._TickReference:
+            reference = self.reference(reference, self._ref)
+            if reference is None:
+                reference = self._none
+        q_cmd, code = self._step(state.c, q, reference)
+        return state, q_cmd, _STATUSES[code]
 
 
 def _distance(T_a: pin.SE3, T_b: pin.SE3) -> tuple[float, float]:

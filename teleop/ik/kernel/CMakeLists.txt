@@ -22,6 +22,11 @@ find_package(Python 3.11 COMPONENTS Interpreter Development.Module REQUIRED)
 execute_process(COMMAND "${Python_EXECUTABLE}" -m nanobind --cmake_dir
                 OUTPUT_STRIP_TRAILING_WHITESPACE OUTPUT_VARIABLE nanobind_ROOT)
 find_package(nanobind CONFIG REQUIRED)
+execute_process(COMMAND "${Python_EXECUTABLE}" -c "import numpy; print(numpy.get_include())"
+                OUTPUT_STRIP_TRAILING_WHITESPACE OUTPUT_VARIABLE NUMPY_INCLUDE RESULT_VARIABLE _np)
+if(NOT _np EQUAL 0)
+  message(FATAL_ERROR "teleop kernel: numpy (a build requirement) is not importable")
+endif()
 
 # Every cmeel prefix on the build's path (the build environment holds pin, cmeel-eigen, cmeel-urdfdom-headers).
 execute_process(COMMAND "${Python_EXECUTABLE}" -c
@@ -42,7 +47,7 @@ message(STATUS "teleop kernel: pinocchio ${PINOCCHIO_INCLUDE}, eigen ${EIGEN_INC
 
 # NOMINSIZE: nanobind_add_module would compile with -Os otherwise (2-3 x slower).
 nanobind_add_module(_kernel NOMINSIZE kernel.cpp shaping_bind.cpp)
-target_include_directories(_kernel SYSTEM PRIVATE ${PINOCCHIO_INCLUDE} ${EIGEN_INCLUDE} ${URDFDOM_HEADERS_INCLUDE}
+target_include_directories(_kernel SYSTEM PRIVATE ${NUMPY_INCLUDE} ${PINOCCHIO_INCLUDE} ${EIGEN_INCLUDE} ${URDFDOM_HEADERS_INCLUDE}
                            ${PINOCCHIO_INCLUDE}/urdfdom)
 target_compile_definitions(_kernel PRIVATE BOOST_MPL_LIMIT_LIST_SIZE=30 BOOST_MPL_LIMIT_VECTOR_SIZE=30
                            PINOCCHIO_WITH_URDFDOM)

@@ -12,6 +12,11 @@
 
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
+
+// numpy's C API for the per-tick calls: reading a float64 array's data pointer costs a few checks, where
+// nanobind's ndarray caster (kept for everything else) costs about a microsecond per call of the tick.
+#define NPY_NO_DEPRECATED_API NPY_2_0_API_VERSION
+#include <numpy/arrayobject.h>
 #include <nanobind/stl/string.h>
 #include <nanobind/stl/vector.h>
 
@@ -55,6 +60,25 @@ static const double INF = std::numeric_limits<double>::infinity();
 static const double NaN = std::numeric_limits<double>::quiet_NaN();
 
 // ------------------------------------------------------------------ array helpers
+// A 1-d float64 C-contiguous numpy array of n entries: its data; else TypeError (dtype, layout, not an array)
+// or ValueError (size, read-only output). Never a conversion copy.
+static double *np_vec(PyObject *o, npy_intp n, const char *what, bool out) {
+  if (!PyArray_Check(o)) throw nb::type_error((std::string(what) + ": expected a numpy float64 array").c_str());
+  PyArrayObject *a = (PyArrayObject *)o;
+  if (PyArray_TYPE(a) != NPY_DOUBLE || PyArray_NDIM(a) != 1 || !PyArray_IS_C_CONTIGUOUS(a) || !PyArray_ISNOTSWAPPED(a))
+    throw nb::type_error((std::string(what) + ": expected a 1-d C-contiguous float64 array").c_str());
+  if (PyArray_DIM(a, 0) != n)
+    throw nb::value_error((std::string(what) + ": expected " + std::to_string(n) + " entries, got " +
+                           std::to_string(PyArray_DIM(a, 0))).c_str());
+  if (out && !PyArray_ISWRITEABLE(a)) throw nb::value_error((std::string(what) + ": the array is read-only").c_str());
+  return (double *)PyArray_DATA(a);
+}
+static PyObject *np_new(npy_intp n) {
+  PyObject *o = PyArray_SimpleNew(1, &n, NPY_DOUBLE);
+  if (!o) throw nb::python_error();
+  return o;
+}
+
 static Eigen::Map<VecX> vec(Arr1 &a, Eigen::Index n, const char *what) {
   if ((Eigen::Index)a.shape(0) != n)
     throw nb::value_error((std::string(what) + ": expected " + std::to_string(n) + " entries, got " +
@@ -245,6 +269,49 @@ struct Stepper {
     }
   }
 
+  // Damped least squares on a 6-row J (the pose task of an arm with n >= 6 joints) in fixed-size 6 x 6
+  // arithmetic: A = J J^T + lambda^2 I built from the columns (rank-one updates), its Cholesky factor, and
+  // dq = J^T A^-1 e (+ z - J^T A^-1 J z). The same factor bounds cond(J) for the controller: lambda_min(J J^T)
+  // = lambda_min(A) - lambda^2 >= 1 / trace(A^-1) - lambda^2 and lambda_max(J J^T) <= trace(J J^T), so
+  // cond(J)^2 <= trace(J J^T) / (1 / trace(A^-1) - lambda^2) (docs/METHODS.md); dls_bound holds that bound,
+  // or infinity where the subtraction would cancel more than three digits.
+  Mat6 A6;
+  double dls_bound = INF;
+  void dls6(const MatX &J, const VecX &e, bool post, double lam2, Eigen::Ref<VecX> dq) {
+    A6.setZero();
+    for (Eigen::Index k = 0; k < n; ++k) {
+      const auto c = J.col(k).head<6>();
+      A6.noalias() += c * c.transpose();
+    }
+    const double trG = A6.trace();
+    A6.diagonal().array() += lam2;
+    Eigen::LLT<Mat6> f(A6);
+    const Vec6 e6 = e.head<6>();
+    Vec6 x = f.solve(e6);
+    dq.noalias() = J.transpose() * x;
+    if (post) {
+      const Vec6 u6 = J * z;
+      x = f.solve(u6);
+      dq += z;
+      dq.noalias() -= J.transpose() * x;
+    }
+    if (f.info() != Eigen::Success) return;
+    // trace(A^-1) = |L^-1|_F^2, L^-1 by forward substitution (lower triangular, 21 entries)
+    const Mat6 &L = f.matrixLLT();  // L in the lower triangle
+    double trAinv = 0.0;
+    for (int j = 0; j < 6; ++j) {
+      double x[6];
+      for (int i = j; i < 6; ++i) {
+        double acc = i == j ? 1.0 : 0.0;
+        for (int k = j; k < i; ++k) acc -= L(i, k) * x[k];
+        x[i] = acc / L(i, i);
+        trAinv += x[i] * x[i];
+      }
+    }
+    const double lo_a = 1.0 / trAinv, lo = lo_a - lam2;
+    if (std::isfinite(lo) && lo >= 1e-3 * lo_a && trG > 0.0) dls_bound = std::sqrt(trG / lo) * (1.0 + 1e-9);
+  }
+
   // dq for one method. Returns "" or an error text (a closed form meeting a singular J).
   std::string step(int method, const MatX &J, const VecX &e, const VecX *d_post, const StepParams &p,
                    StepMemory &mem, Eigen::Ref<VecX> dq) {
@@ -284,6 +351,8 @@ struct Stepper {
       }
       case DLS: {
         const double lam2 = p.damping * p.damping + p.lm_weight * 0.5 * e.squaredNorm();
+        dls_bound = INF;
+        if (m == 6 && n >= 6) { dls6(J, e, post, lam2, dq); return ""; }
         if (m <= n) G.noalias() = J * J.transpose(); else G.noalias() = J.transpose() * J;
         G.diagonal().array() += lam2;
         llt.compute(G);
@@ -388,10 +457,21 @@ struct Robot {
   int nq, nv;
   pin::Data::Matrix6x J6;  // scratch Jacobian (6 x nv)
 
+  bool vector_space = false;  // every joint revolute (bounded) or prismatic: integrate is q + v, difference q1 - q0
+  VecX v_tmp;
+
   Robot(const std::string &xml, const std::vector<std::string> &lock, const VecX &q_ref,
         const std::string &ee_frame)
       : model(build_model(xml, lock, q_ref)), data(model), ee(find_frame(model, ee_frame)),
-        nq(model.nq), nv(model.nv), J6(6, model.nv) {}
+        nq(model.nq), nv(model.nv), J6(6, model.nv), v_tmp(model.nv) {
+    static const char *flat[] = {"JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned",
+                                 "JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned"};
+    vector_space = nq == nv;
+    for (pin::JointIndex i = 1; i < (pin::JointIndex)model.njoints && vector_space; ++i) {
+      const std::string name = model.joints[i].shortname();
+      vector_space = std::find(std::begin(flat), std::end(flat), name) != std::end(flat);
+    }
+  }
 
   // T_world_ee and the LOCAL frame Jacobian in one pass (teleop.robot.Robot.fk_jacobian).
   void fk_jacobian(const Eigen::Ref<const VecX> &q, pin::SE3 &T, MatX &J) {
@@ -400,11 +480,22 @@ struct Robot {
     J.setZero();
     pin::getFrameJacobian(model, data, ee, pin::LOCAL, J);
   }
+  // Pinocchio's integrate / difference; on a vector space the same arithmetic (q + v, q1 - q0) without the
+  // per-joint dispatch.
   void integrate(const Eigen::Ref<const VecX> &q, const Eigen::Ref<const VecX> &v, Eigen::Ref<VecX> out) {
-    pin::integrate(model, q, v, out);
+    if (vector_space) out = q + v; else pin::integrate(model, q, v, out);
+  }
+  // integrate(q, s v) without a temporary
+  void integrate_scaled(const Eigen::Ref<const VecX> &q, const VecX &v, double s, Eigen::Ref<VecX> out) {
+    if (vector_space) {
+      out = q + s * v;
+    } else {
+      v_tmp = s * v;
+      pin::integrate(model, q, v_tmp, out);
+    }
   }
   void difference(const Eigen::Ref<const VecX> &q0, const Eigen::Ref<const VecX> &q1, Eigen::Ref<VecX> out) {
-    pin::difference(model, q0, q1, out);
+    if (vector_space) out = q1 - q0; else pin::difference(model, q0, q1, out);
   }
 };
 
@@ -415,7 +506,8 @@ static void pose_task(const pin::SE3 &T, const MatX &Jl, const pin::SE3 &target,
   const pin::SE3 M = T.actInv(target);
   e = pin::log6(M).toVector();
   pin::Jlog6(M.inverse(), Jlog);
-  J.noalias() = Jlog * Jl;
+  J.resize(6, Jl.cols());  // no-op at the right size
+  for (Eigen::Index k = 0; k < Jl.cols(); ++k) J.col(k).head<6>().noalias() = Jlog * Jl.col(k).head<6>();
 }
 static void position_task(const pin::SE3 &T, const MatX &Jl, const pin::SE3 &target, VecX &e, MatX &J) {
   e = target.translation() - T.translation();
@@ -484,6 +576,18 @@ struct CtlState {  // ControllerState
   double cond = NaN;  // the condition number of this tick's task Jacobian (nan when no IK step ran), or its
                      // certified upper bound when that is below the singularity thresholds
   long cond_bounded = 0;  // ticks whose cond was such a bound
+  int session = -1;       // relative mode: the session id of the last reference (TickRef.session)
+};
+
+// A shaped reference in the kernel's own form (teleop.control.shaping.Reference's fields that the tick reads):
+// what the compiled shaping hands the tick, and what teleop.control.controller converts a Python Reference to.
+struct TickRef {
+  int kind = K_NONE;
+  double age_s = INF;
+  bool new_target = false;
+  double p[3] = {0, 0, 0}, q[4] = {0, 0, 0, 1};
+  bool relative = false, engaged = false;
+  int session = -1;  // relative mode: an id per session (a new id re-captures the clutch)
 };
 
 static double uniform_scale(const VecX &v, const VecX &limit) {
@@ -616,9 +720,12 @@ struct Controller {
     // ---- IK toward the goal (or braking)
     v_des.setZero();
     double cond = st.cond_prev;
-    if (st.has_goal) distance(T, st.goal, st.err_pos_m, st.err_rot_rad);
+    const bool ik = st.mode != HALT && st.has_goal;
+    bool rot_done = false;  // err_rot_rad: the angle of the task error's rotation part when the IK step runs
+    if (st.has_goal && !ik) distance(T, st.goal, st.err_pos_m, st.err_rot_rad);
+    if (ik) st.err_pos_m = (st.goal.translation() - T.translation()).norm();
     st.err.setZero();
-    if (st.mode != HALT && st.has_goal) {
+    if (ik) {
       std::string fault;
       try {
         q_ik = q;
@@ -626,7 +733,12 @@ struct Controller {
           if (k) robot.fk_jacobian(q_ik, Tk, Jl); else Tk = T;
           pose_task(Tk, Jl, st.goal, e, J, Jlog);
           if (!e.allFinite()) throw std::runtime_error("the task error is not finite");
-          if (k == 0) st.err = e;
+          if (k == 0) {
+            st.err = e;
+            // log6's rotation part is log3 of the same product R_ee^T R_goal that distance() takes
+            st.err_rot_rad = e.tail<3>().norm();
+            rot_done = true;
+          }
           st.iterations = k + 1;
           const double n = e.head<3>().norm();
           if (n > p.max_error_m) e *= p.max_error_m / n;
@@ -642,6 +754,9 @@ struct Controller {
             const double thr = std::min(p.cond_slowdown, p.cond_halt);
             if (p.method == PINV) {
               c = stepper.cond_from_sigma();
+            } else if (p.method == DLS && stepper.dls_bound < thr) {
+              c = stepper.dls_bound;
+              st.cond_bounded += 1;
             } else if ((c = stepper.cond_upper_bound(J, J.rows() > J.cols())) < thr) {
               st.cond_bounded += 1;
             } else {
@@ -655,7 +770,7 @@ struct Controller {
             st.cond = c;
           }
           if (!err.empty()) throw std::runtime_error("SingularJacobianError: " + err);
-          robot.integrate(q_ik, p.alpha * dq, q_next);
+          robot.integrate_scaled(q_ik, dq, p.alpha, q_next);
           robot.difference(q_ik, q_next, s);
           st.mem.took_step(s);
           q_ik = q_next;
@@ -667,6 +782,7 @@ struct Controller {
         fault = ex.what();
         if (fault.empty()) fault = "exception";
       }
+      if (!rot_done) distance(T, st.goal, st.err_pos_m, st.err_rot_rad);
       if (!fault.empty()) {
         st.faults += 1;
         if (!st.has_fault) { st.fault = "teleop.ik.kernel (C++) tick: " + fault + "\n"; st.has_fault = true; }
@@ -725,7 +841,7 @@ struct Controller {
       status = std::max(status, (int)REJECTED_INPUT);
     }
     st.v = v;
-    robot.integrate(q, v * p.dt, q_tmp);
+    robot.integrate_scaled(q, v, p.dt, q_tmp);
     for (Eigen::Index i = 0; i < q_tmp.size(); ++i) q_cmd(i) = std::min(std::max(q_tmp(i), lower(i)), upper(i));
     return rejected ? (int)REJECTED_INPUT : status;
   }
@@ -933,6 +1049,7 @@ static int method_id(const std::string &name) {
 void bind_shaping(nb::module_ &m);  // shaping_bind.cpp: the reference shaping (shaping.hpp)
 
 NB_MODULE(_kernel, m) {
+  if (_import_array() < 0) throw nb::python_error();
   bind_shaping(m);
   m.doc() = "teleop's compiled tick and IK (C++ on Pinocchio); teleop/ik and teleop/control hold the numpy reference";
   m.attr("METHODS") = std::vector<std::string>(METHOD_NAMES, METHOD_NAMES + N_METHODS);
@@ -1089,23 +1206,65 @@ NB_MODULE(_kernel, m) {
       .def_prop_ro("nq", [](const Controller &c) { return c.robot.nq; })
       .def_prop_ro("nv", [](const Controller &c) { return c.robot.nv; })
       .def("initial_state", &Controller::initial_state)
-      .def("tick", [](Controller &c, CtlState &st, In1 q_, Arr1 qcmd_) {
-        auto q = cvec(q_, c.robot.nq, "q");
-        auto qc = vec(qcmd_, c.robot.nq, "q_cmd");
+      // step(state, q, ref) -> (q_cmd, status code): one tick from the measured q (a float64 array of nq) and a
+      // TickReference (a default-constructed one, kind 3: no reference); q_cmd is a new array. Positional
+      // arguments only (nanobind's fast call).
+      .def("step", [](Controller &c, CtlState &st, nb::handle q_, const TickRef &r) {
+        const int nq = c.robot.nq;
+        Eigen::Map<const VecX> q(np_vec(q_.ptr(), nq, "q", false), nq);
+        PyObject *out = np_new(nq);
+        Eigen::Map<VecX> qc((double *)PyArray_DATA((PyArrayObject *)out), nq);
+        const bool new_session = r.relative && r.session != st.session;
+        if (r.relative) st.session = r.session;
+        int code;
+        try {
+          code = c.tick(st, q, r.kind, r.age_s, r.new_target, Eigen::Map<const Vec3>(r.p), r.q, r.relative, r.engaged,
+                        new_session, qc);
+        } catch (...) {
+          Py_DECREF(out);
+          throw;
+        }
+        PyObject *t = PyTuple_New(2);
+        PyTuple_SET_ITEM(t, 0, out);
+        PyTuple_SET_ITEM(t, 1, PyLong_FromLong(code));
+        return nb::steal(t);
+      })
+      .def("tick", [](Controller &c, CtlState &st, nb::handle q_, nb::handle qcmd_) {
+        const int nq = c.robot.nq;
+        Eigen::Map<const VecX> q(np_vec(q_.ptr(), nq, "q", false), nq);
+        Eigen::Map<VecX> qc(np_vec(qcmd_.ptr(), nq, "q_cmd", true), nq);
         static const double quat[4] = {0, 0, 0, 1};
         return c.tick(st, q, K_NONE, INF, false, Vec3::Zero(), quat, false, false, false, qc);
-      }, nb::arg("state"), nb::arg("q").noconvert(), nb::arg("q_cmd").noconvert(),
-         "a tick without a reference")
-      .def("tick_ref", [](Controller &c, CtlState &st, In1 q_, Arr1 qcmd_, int kind, double age_s, bool new_target,
-                          In1 pos_, In1 quat_, bool relative, bool engaged, bool new_session) {
-        auto q = cvec(q_, c.robot.nq, "q");
-        auto qc = vec(qcmd_, c.robot.nq, "q_cmd");
-        auto pos = cvec(pos_, 3, "position");
-        cvec(quat_, 4, "quaternion");
-        return c.tick(st, q, kind, age_s, new_target, Vec3(pos), quat_.data(), relative, engaged, new_session, qc);
-      }, nb::arg("state"), nb::arg("q").noconvert(), nb::arg("q_cmd").noconvert(), nb::arg("kind"), nb::arg("age_s"),
-         nb::arg("new_target"), nb::arg("position").noconvert(), nb::arg("quat_xyzw").noconvert(),
-         nb::arg("relative"), nb::arg("engaged"), nb::arg("new_session"));
+      }, nb::arg("state"), nb::arg("q"), nb::arg("q_cmd"), "a tick without a reference, into q_cmd")
+      .def("tick_ref", [](Controller &c, CtlState &st, nb::handle q_, nb::handle qcmd_, int kind, double age_s,
+                          bool new_target, nb::handle pos_, nb::handle quat_, bool relative, bool engaged,
+                          bool new_session) {
+        const int nq = c.robot.nq;
+        Eigen::Map<const VecX> q(np_vec(q_.ptr(), nq, "q", false), nq);
+        Eigen::Map<VecX> qc(np_vec(qcmd_.ptr(), nq, "q_cmd", true), nq);
+        Eigen::Map<const Vec3> pos(np_vec(pos_.ptr(), 3, "position", false));
+        const double *quat = np_vec(quat_.ptr(), 4, "quaternion", false);
+        return c.tick(st, q, kind, age_s, new_target, pos, quat, relative, engaged, new_session, qc);
+      }, nb::arg("state"), nb::arg("q"), nb::arg("q_cmd"), nb::arg("kind"), nb::arg("age_s"),
+         nb::arg("new_target"), nb::arg("position"), nb::arg("quat_xyzw"), nb::arg("relative"), nb::arg("engaged"),
+         nb::arg("new_session"), "a tick with a reference given field by field, into q_cmd");
+
+  nb::class_<TickRef>(m, "TickReference")
+      .def(nb::init<>())
+      .def("set", [](TickRef &r, int kind, double age_s, bool new_target, nb::handle p_, nb::handle q_, bool relative,
+                     bool engaged, int session) {
+        if (kind < K_INTERPOLATED || kind > K_NONE) throw nb::value_error("TickReference: kind must be 0..3");
+        const double *p = np_vec(p_.ptr(), 3, "position", false), *q = np_vec(q_.ptr(), 4, "quat_xyzw", false);
+        r.kind = kind; r.age_s = age_s; r.new_target = new_target;
+        std::copy(p, p + 3, r.p); std::copy(q, q + 4, r.q);
+        r.relative = relative; r.engaged = engaged; r.session = session;
+      }, nb::arg("kind"), nb::arg("age_s"), nb::arg("new_target"), nb::arg("position"), nb::arg("quat_xyzw"),
+         nb::arg("relative"), nb::arg("engaged"), nb::arg("session"))
+      .def_ro("kind", &TickRef::kind).def_ro("age_s", &TickRef::age_s).def_ro("new_target", &TickRef::new_target)
+      .def_ro("relative", &TickRef::relative).def_ro("engaged", &TickRef::engaged)
+      .def_ro("session", &TickRef::session)
+      .def_prop_ro("position_m", [](const TickRef &r) { return nb::make_tuple(r.p[0], r.p[1], r.p[2]); })
+      .def_prop_ro("quat_xyzw", [](const TickRef &r) { return nb::make_tuple(r.q[0], r.q[1], r.q[2], r.q[3]); });
 
   nb::class_<SolveParams>(m, "SolveParams")
       .def(nb::init<>())
