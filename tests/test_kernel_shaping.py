@@ -6,15 +6,19 @@ bit for bit (same float bits; 0.0 and -0.0 differ; NaN matches NaN). Nothing is 
 when numpy's BLAS computes np.linalg.norm as the kernel does (OpenBLAS's ddot with fused multiply-adds,
 which test_blas_norm_convention checks): the shaping's only BLAS call is the norm of B - A, whose last bit
 feeds u_max. On a BLAS that sums without FMA the lockstep falls back to a tolerance (NORM_FALLBACK_TOL),
-and test_blas_norm_convention bounds the norm itself (<= 1e-15 relative) on every machine.
+and test_blas_norm_convention bounds the norm itself (<= 1e-15 relative) on every machine. (Measured: with
+a plain-sum norm in the kernel every stream here still agreed bit for bit; the norm's last bit reaches the
+output only through u_max when the distance limit binds, so the fallback tolerance is a safety margin.)
 
 Streams: 60 Hz with jitter, 30 Hz with losses and bursts (several targets in one tick, targets stamped
 exactly at tick times), stale and duplicate seq, invalid targets, quaternion sign flips and non-unit
 quaternions, session / mode / engaged / frame changes, pauses longer than max_period_s (extrapolation then
-held), a single target held, a constant pose; each with filter "none" and "one-euro" (orders 1, 2, 4; lead 0,
-0.5, 1; beta 0 and > 0). reset() mid-stream, a copied Shaper, a config changed mid-stream (filter_order:
-the filter restarts), the validation messages, and the scripted scenarios hand_90hz, phone_30hz, vr_60hz
-through their own [shaping] configs. Values and counts only, never timing.
+held), a single target held, a constant pose; each with filter "none" and "one-euro" (orders 1, 2, 3, 4, 6,
+8; lead 0, 0.5, 1; lead2 0, 0.5, 0.78, 1; beta 0 and > 0). reset() mid-stream, a copied Shaper, a config
+changed mid-stream (filter_order: the filter restarts), the validation messages, the helpers the
+bit-identity rests on (libm's pow for x ** 2, the BLAS norm, _relative on many pairs), and the scripted
+scenarios hand_90hz, phone_30hz, vr_60hz through their own [shaping] configs. Values and counts only,
+never timing.
 """
 
 from __future__ import annotations
@@ -323,6 +327,13 @@ CONFIGS = {
     "euro4_lead1": ShapingConfig(filter="one-euro", filter_order=4, filter_lead=1.0, beta=0.0, beta_rot=0.0,
                                  min_cutoff_hz=2.2, min_cutoff_rot_hz=2.5),
     "euro4_lead1_beta": ShapingConfig(filter="one-euro", filter_order=4, filter_lead=1.0, beta=5.0, beta_rot=1.0),
+    "euro6_lead1_lead2": ShapingConfig(filter="one-euro", filter_order=6, filter_lead=1.0, filter_lead2=0.78,
+                                       min_cutoff_hz=1.6, min_cutoff_rot_hz=1.6, beta=0.0, beta_rot=0.0),
+    "euro2_lead2_1_beta": ShapingConfig(filter="one-euro", filter_order=2, filter_lead=0.5, filter_lead2=1.0),
+    "euro3_lead2_only": ShapingConfig(filter="one-euro", filter_order=3, filter_lead2=0.5, beta=3.0),
+    "euro1_lead2_ignored": ShapingConfig(filter="one-euro", filter_lead=1.0, filter_lead2=0.7),
+    "euro8_lead2": ShapingConfig(filter="one-euro", filter_order=8, filter_lead=1.0, filter_lead2=0.75,
+                                 min_cutoff_hz=6.0, min_cutoff_rot_hz=6.0, beta=1.0, beta_rot=0.5),
     "euro2_lead0_tight": ShapingConfig(filter="one-euro", filter_order=2, max_extrapolation_m=0.005,
                                        max_extrapolation_rad=0.01, period_smoothing=0.5, max_period_s=0.05,
                                        min_period_s=0.01, default_period_s=0.02),
@@ -399,7 +410,8 @@ def test_config_changed_mid_stream():
     from teleop.control.shaping_kernel import params_of
     ev, n = stream_60hz_jitter(seed=8)
     plan = {0: CONFIGS["euro1"], 800: CONFIGS["euro4_lead1_beta"], 1500: CONFIGS["none"],
-            2000: CONFIGS["euro2_lead05"], 2500: CONFIGS["euro4_lead1"]}
+            2000: CONFIGS["euro2_lead05"], 2300: CONFIGS["euro6_lead1_lead2"], 2500: CONFIGS["euro4_lead1"],
+            2700: CONFIGS["euro3_lead2_only"]}
     ls = Lockstep(plan[0])
     for i in range(n):
         if i in plan and i:
@@ -447,7 +459,8 @@ BAD = [("max_extrapolation_s", -1.0), ("max_extrapolation_m", math.nan), ("max_e
        ("default_period_s", 1e-5), ("period_smoothing", 0.0), ("period_smoothing", 1.5),
        ("period_smoothing", math.nan), ("min_cutoff_hz", 0.0), ("min_cutoff_rot_hz", -2.0),
        ("d_cutoff_hz", math.inf), ("filter_order", 0), ("filter_order", 9), ("filter_lead", 1.25),
-       ("filter_lead", math.nan), ("beta", -0.5), ("beta_rot", math.nan), ("max_extrapolation_s", 1e-7),
+       ("filter_lead", math.nan), ("filter_lead2", -0.1), ("filter_lead2", math.inf),
+       ("filter_lead2", 1.0000001), ("beta", -0.5), ("beta_rot", math.nan), ("max_extrapolation_s", 1e-7),
        ("default_period_s", 123456789.25)]
 
 

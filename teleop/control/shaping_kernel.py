@@ -20,7 +20,7 @@ from teleop.ik.kernel import _need
 # its default, or params_of refuses the config.
 FIELDS = ("max_extrapolation_s", "max_extrapolation_m", "max_extrapolation_rad", "min_period_s", "max_period_s",
           "default_period_s", "period_smoothing", "min_cutoff_hz", "min_cutoff_rot_hz", "beta", "beta_rot",
-          "d_cutoff_hz", "filter_order", "filter_lead")
+          "d_cutoff_hz", "filter_order", "filter_lead", "filter_lead2")
 MODES = {"absolute": 0, "relative": 1}
 
 

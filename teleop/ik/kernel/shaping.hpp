@@ -1,5 +1,5 @@
 // The reference shaping in C++: teleop/control/shaping.py (shape) and its One Euro input filter
-// (teleop/control/filters.py, one_euro_step), ported operation for operation so that, on identical inputs,
+// (teleop/control/filters.py, one_euro_step: orders 1-8, filter_lead, filter_lead2), ported operation for operation so that, on identical inputs,
 // every Reference field is bit-identical to the Python one (tests/test_kernel_shaping.py holds them together).
 //
 // Header-only, C++17 and <cmath>: no Pinocchio, no Eigen, no nanobind; no heap allocation per call (the
@@ -43,6 +43,7 @@ struct Params {
   double min_cutoff_hz = 4.0, min_cutoff_rot_hz = 4.0, beta = 20.0, beta_rot = 2.0, d_cutoff_hz = 1.0;
   int filter_order = 1;
   double filter_lead = 0.0;
+  double filter_lead2 = 0.0;  // the second-order lead term's weight (filters.py; none for one stage)
 };
 
 struct Target {
@@ -233,6 +234,7 @@ struct OneEuroState {
     const double q[4] = {quat[0], quat[1], quat[2], quat[3]};
     const double a_d = alpha(prm.d_cutoff_hz, dt);
     const double c = prm.filter_lead * n;
+    const double c2 = n > 1 ? prm.filter_lead2 * (0.5 * n * (n - 1)) : 0.0;
 
     // position
     const double ix = p_in[0], iy = p_in[1], iz = p_in[2];
@@ -241,19 +243,27 @@ struct OneEuroState {
     vy += a_d * ((py - iy) / dt - vy);
     vz += a_d * ((pz - iz) / dt - vz);
     const double a = alpha(prm.min_cutoff_hz + prm.beta * std::sqrt(vx * vx + vy * vy + vz * vz), dt);
-    double ux = px, uy = py, uz = pz, prev[3] = {px, py, pz};
+    double ux = px, uy = py, uz = pz, prev[3] = {px, py, pz}, prev2[3] = {px, py, pz};
     for (int k = 0; k < n; ++k) {
       double hx = p_st[k][0], hy = p_st[k][1], hz = p_st[k][2];
       hx += a * (ux - hx);
       hy += a * (uy - hy);
       hz += a * (uz - hz);
       p_st[k][0] = hx; p_st[k][1] = hy; p_st[k][2] = hz;
+      copy3(prev, prev2);
       prev[0] = ux; prev[1] = uy; prev[2] = uz;
       ux = hx; uy = hy; uz = hz;
     }
     double p_hat[3];
-    if (c == 0.0) { p_hat[0] = ux; p_hat[1] = uy; p_hat[2] = uz; }
-    else { p_hat[0] = ux + c * (prev[0] - ux); p_hat[1] = uy + c * (prev[1] - uy); p_hat[2] = uz + c * (prev[2] - uz); }
+    if (c2 == 0.0) {
+      if (c == 0.0) { p_hat[0] = ux; p_hat[1] = uy; p_hat[2] = uz; }
+      else { p_hat[0] = ux + c * (prev[0] - ux); p_hat[1] = uy + c * (prev[1] - uy); p_hat[2] = uz + c * (prev[2] - uz); }
+    } else {  // second-order lead: d1 = s_(n-1) - s_n, (s_(n-2) - s_(n-1)) - d1
+      const double d1x = prev[0] - ux, d1y = prev[1] - uy, d1z = prev[2] - uz;
+      p_hat[0] = ux + (c * d1x + c2 * ((prev2[0] - prev[0]) - d1x));
+      p_hat[1] = uy + (c * d1y + c2 * ((prev2[1] - prev[1]) - d1y));
+      p_hat[2] = uz + (c * d1z + c2 * ((prev2[2] - prev[2]) - d1z));
+    }
 
     // orientation, on the manifold
     double r[3];
@@ -263,20 +273,28 @@ struct OneEuroState {
     wy += a_d * (r[1] / dt - wy);
     wz += a_d * (r[2] / dt - wz);
     const double a_r = alpha(prm.min_cutoff_rot_hz + prm.beta_rot * std::sqrt(wx * wx + wy * wy + wz * wz), dt);
-    double u[4] = {q[0], q[1], q[2], q[3]}, prev_q[4] = {q[0], q[1], q[2], q[3]};
+    double u[4] = {q[0], q[1], q[2], q[3]}, prev_q[4] = {q[0], q[1], q[2], q[3]}, prev2_q[4] = {q[0], q[1], q[2], q[3]};
     for (int k = 0; k < n; ++k) {
       double e[3];
       log_rel(q_st[k], u, e);
+      copy4(prev_q, prev2_q);
       copy4(u, prev_q);
       rotate_by(q_st[k], a_r * e[0], a_r * e[1], a_r * e[2], q_st[k]);
       copy4(q_st[k], u);
     }
     double q_hat[4];
-    if (c == 0.0) copy4(u, q_hat);
-    else {
-      double e[3];
+    if (c2 == 0.0) {
+      if (c == 0.0) copy4(u, q_hat);
+      else {
+        double e[3];
+        log_rel(u, prev_q, e);
+        rotate_by(u, c * e[0], c * e[1], c * e[2], q_hat);
+      }
+    } else {  // in the tangent spaces: e = log(s_n^-1 s_(n-1)), f = log(s_(n-1)^-1 s_(n-2))
+      double e[3], f[3];
       log_rel(u, prev_q, e);
-      rotate_by(u, c * e[0], c * e[1], c * e[2], q_hat);
+      log_rel(prev_q, prev2_q, f);
+      rotate_by(u, c * e[0] + c2 * (f[0] - e[0]), c * e[1] + c2 * (f[1] - e[1]), c * e[2] + c2 * (f[2] - e[2]), q_hat);
     }
 
     // unchanged outputs are kept (Python hands the old array out again: == keeps 0.0 over -0.0)
@@ -318,6 +336,8 @@ inline void validate(const Params &c) {
     fail("ShapingConfig.filter_order must be an integer in [1, 8], got " + std::to_string(c.filter_order));
   if (!(std::isfinite(c.filter_lead) && 0 <= c.filter_lead && c.filter_lead <= 1))
     fail("ShapingConfig.filter_lead must be in [0, 1], got " + py_repr(c.filter_lead));
+  if (!(std::isfinite(c.filter_lead2) && 0 <= c.filter_lead2 && c.filter_lead2 <= 1))
+    fail("ShapingConfig.filter_lead2 must be in [0, 1], got " + py_repr(c.filter_lead2));
   const char *bn[2] = {"beta", "beta_rot"};
   const double bv[2] = {c.beta, c.beta_rot};
   for (int i = 0; i < 2; ++i)

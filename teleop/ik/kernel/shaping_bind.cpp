@@ -50,7 +50,8 @@ void bind_shaping(nb::module_ &m) {
       .def_rw("beta_rot", &sh::Params::beta_rot)
       .def_rw("d_cutoff_hz", &sh::Params::d_cutoff_hz)
       .def_rw("filter_order", &sh::Params::filter_order)
-      .def_rw("filter_lead", &sh::Params::filter_lead);
+      .def_rw("filter_lead", &sh::Params::filter_lead)
+      .def_rw("filter_lead2", &sh::Params::filter_lead2);
 
   nb::class_<sh::Target>(m, "ShapingTarget")
       .def("__init__",
