@@ -731,6 +731,80 @@ def _difference_reasons(r: dict) -> list[str]:
     return out
 
 
+def _compiled_pipeline(ctl, sim, cfg, log, robot):
+    """A function log -> rows running every tick of the replay in C++ (teleop.ik.kernel's Pipeline: the
+    compiled shaping, the kernel's tick and the simulated arm, operation for operation the Python chain's), or
+    None where that chain is not available (the numpy path, a shaping option the compiled shaping lacks, or
+    TELEOP_REPLAY_PYTHON=1): the Python loop then replays tick by tick."""
+    import os
+
+    if ctl.kernel is None or os.environ.get("TELEOP_REPLAY_PYTHON") == "1":
+        return None
+    from teleop.control.shaping_kernel import MODES, params_of
+    from teleop.ik.methods import METHODS
+    from teleop.record.schema import SESSION_BYTES, empty_row, row_dtype
+
+    k = ctl.kernel._kernel
+    if not hasattr(k, "Pipeline"):
+        return None
+    try:
+        sp = params_of(cfg.shaping.to_shaping_config())
+    except TeleopError:
+        return None
+
+    def run(log) -> np.ndarray:
+        pl = k.Pipeline(ctl.kernel.k, sp)
+        pl.set_sim(sim.dt, sim.beta, sim._v_max, sim._dv, sim._lower, sim._upper, sim._inv_c, sim._adt,
+                   np.ascontiguousarray(sim._lim_lower, float), np.ascontiguousarray(sim._lim_upper, float),
+                   [int(i) for i in sim._lim_q], [int(i) for i in sim._lim_v], sim.q, sim._v, sim._q_cmd_prev)
+        template = empty_row(robot.nq, robot.nv)
+        template["method"] = list(METHODS).index(cfg.ik.method)
+        dt = row_dtype(robot.nq, robot.nv)
+        pl.set_rows([dt.fields[f][1] for f in k.ROW_FIELDS], template.tobytes(), float(log.deadline_s[0]),
+                    int(log.stamp_ns[0]))
+        order = sorted(log.inputs)
+        nt = len(order)
+        recv, seq = np.empty(nt), np.empty(nt, np.int64)
+        session, mode, engaged = np.empty(nt, np.int32), np.empty(nt, np.uint8), np.empty(nt, np.uint8)
+        p, q = np.empty((nt, 3)), np.empty((nt, 4))
+        ids: dict = {}
+        for j, tick in enumerate(order):
+            tg = log.inputs[tick]
+            recv[j], seq[j] = tg.receive_time_s, tg.seq
+            sid = ids.get(tg.session)
+            if sid is None:
+                sid = ids[tg.session] = pl.add_session(tg.session.encode()[:SESSION_BYTES])
+            session[j] = sid
+            mode[j] = MODES.get(tg.mode, len(MODES))
+            engaged[j] = 1 if tg.engaged else 0
+            p[j], q[j] = tg.position_m, tg.quat_xyzw
+        pos = {tick: j for j, tick in enumerate(order)}
+        index = np.fromiter((pos.get(int(t), -1) for t in log.tick), np.int64, count=len(log.tick))
+        rows = np.empty(len(log.tick), dt)
+        pl.run(recv, seq, session, mode, engaged, p, q, index, np.ascontiguousarray(log.deadline_s, float),
+               np.ascontiguousarray(log.deadline_index, np.int64), np.ascontiguousarray(log.tick, np.int64),
+               -1 if log.inhibit_tick is None else int(log.inhibit_tick), rows)
+        return rows
+
+    return run
+
+
+def _write_rows(rec, rows: np.ndarray) -> dict:
+    """The replayed rows through the recorder (its writer process and sinks), in blocks of the ring's size."""
+    rec.start()
+    try:
+        cap = rec.capacity
+        for i in range(len(rows)):
+            while rec.accepted - rec.written >= cap:  # back-pressure: never drop a replayed row
+                if not rec.alive:
+                    break
+                time.sleep(0.0005)
+            rec.put(rows[i])
+    finally:
+        report = rec.stop()
+    return report
+
+
 def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=None) -> dict:
     """Re-run the log's ticks through shaping, controller and simulated arm in simulated time and compare
     with the recording (see the module docstring for the report). ``log``: a Log or a path."""
@@ -812,17 +886,34 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
                                  "replay_recorded_method": log.method}
             filler = RowFiller(nq, nv, cfg.ik.method, float(log.deadline_s[0]), int(log.stamp_ns[0]))
     ticks = log.tick
-    deadlines = [float(t) for t in log.deadline_s]
     dls = log.deadline_index
     inhibit_after = log.inhibit_tick
     nan = math.nan
     t_wall = time.perf_counter()
     rec_report = None
-    try:
+    compiled = _compiled_pipeline(ctl, sim, cfg, log, robot)
+    if compiled is not None:  # every tick in one call into C++, then the rows written in bulk
+        rows = compiled(log)
+        q_out[:] = rows["q"]
+        qc_out[:] = rows["q_cmd"]
+        v_out[:] = rows["v_cmd"]
+        ep[:] = rows["err_pos_m"]
+        er[:] = rows["err_rot_rad"]
+        status[:] = rows["status"]
+        mode[:] = rows["ctl_mode"]
+        iters[:] = rows["iterations"]
+        has_goal[:] = ~np.isnan(rows["goal_p"][:, 0])
         if rec is not None:
+            rec_report = _write_rows(rec, rows)
+        n_loop = 0
+    else:
+        n_loop = n
+    deadlines = [float(t) for t in log.deadline_s] if n_loop else []
+    try:
+        if rec is not None and n_loop:
             rec.start()
             cap = rec.capacity
-        for i in range(n):
+        for i in range(n_loop):
             target = src.poll()
             q = pipe.q
             t = deadlines[i]
@@ -846,7 +937,7 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
             if inhibit_after is not None and int(ticks[i]) == inhibit_after and not st.inhibit:
                 st.inhibit = True
     finally:
-        if rec is not None:
+        if rec is not None and n_loop:
             rec_report = rec.stop()
     wall = time.perf_counter() - t_wall
 

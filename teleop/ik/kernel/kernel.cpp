@@ -30,11 +30,14 @@
 #include <pinocchio/parsers/urdf.hpp>
 #include <pinocchio/spatial/explog.hpp>
 
+#include "shaping.hpp"
+
 #include <Eigen/Cholesky>
 #include <Eigen/Eigenvalues>
 #include <Eigen/LU>
 
 #include <algorithm>
+#include <cstring>
 #include <cmath>
 #include <limits>
 #include <stdexcept>
@@ -43,6 +46,7 @@
 
 namespace nb = nanobind;
 namespace pin = pinocchio;
+namespace shaping = teleop::shaping;
 
 using VecX = Eigen::VectorXd;
 using MatX = Eigen::MatrixXd;
@@ -1046,6 +1050,206 @@ static int method_id(const std::string &name) {
   throw nb::value_error(("unknown IK method '" + name + "'").c_str());
 }
 
+// ------------------------------------------------------------------ the simulated arm
+// teleop.sim.SimulatedArm.step, operation for operation (its constants are read off the Python object, so
+// the two give the same bits; tests/test_kernel_pipeline.py holds them together).
+struct SimArm {
+  Robot *robot = nullptr;  // the controller's model: integrate / difference only
+  double dt = 0.001, beta = 1.0;
+  VecX v_max, neg_v_max, dv, lower, upper, inv_c, adt, lim_lower, lim_upper;
+  std::vector<int> lim_q, lim_v;
+  VecX q, q_cmd_prev, v, qc, e, v_cmd, d, room, v_des, lo, hi, q_new;
+
+  void size() {
+    const int nq = robot->nq, nv = robot->nv;
+    const size_t m = lim_v.size();
+    q.resize(nq); q_cmd_prev.resize(nq); qc.resize(nq); q_new.resize(nq);
+    v.resize(nv); e.resize(nv); v_cmd.resize(nv); v_des.resize(nv); lo.resize(nv); hi.resize(nv);
+    d.resize(nv + 2 * m); room.resize(nv + 2 * m);
+    neg_v_max = -v_max;
+  }
+
+  void brake() {  // SimulatedArm._brake: room = the stopping speeds of the distances d
+    for (Eigen::Index i = 0; i < d.size(); ++i) {
+      double D = std::max(d(i), 0.0);
+      D *= inv_c(i);
+      double n = std::sqrt(8.0 * D + 1.0);
+      n -= 1.0;
+      n *= 0.5;
+      n = std::floor(n);
+      double f = n * (n + 1.0);
+      f *= -0.5;
+      f += D;
+      f /= n + 1.0;
+      f = std::min(std::max(f, 0.0), 1.0);
+      n += f;
+      n *= adt(i);
+      room(i) = n;
+    }
+  }
+
+  // one dt toward q_command (nq, finite); q is the new measured configuration
+  void step(const Eigen::Ref<const VecX> &q_command) {
+    const int nv = robot->nv;
+    const size_t m = lim_v.size();
+    for (Eigen::Index i = 0; i < qc.size(); ++i) qc(i) = std::min(std::max(q_command(i), lower(i)), upper(i));
+    robot->difference(q, qc, e);
+    robot->difference(q_cmd_prev, qc, v_cmd);
+    v_cmd *= 1.0 / dt;
+    for (int i = 0; i < nv; ++i) v_cmd(i) = std::min(std::max(v_cmd(i), neg_v_max(i)), v_max(i));
+    q_cmd_prev = qc;
+    for (int i = 0; i < nv; ++i) d(i) = std::abs(e(i));
+    for (size_t k = 0; k < m; ++k) {
+      const double qi = q(lim_q[k]);
+      d(nv + k) = lim_upper(k) - qi;
+      d(nv + m + k) = qi - lim_lower(k);
+    }
+    brake();
+    const double bd = beta / dt;
+    for (int i = 0; i < nv; ++i) {
+      double vd = e(i) * bd;
+      if (e(i) > 0) vd = std::min(vd, v_cmd(i) + room(i));
+      else if (e(i) < 0) vd = std::max(vd, v_cmd(i) - room(i));
+      v_des(i) = vd;
+      lo(i) = std::max(v(i) - dv(i), neg_v_max(i));
+      hi(i) = std::min(v(i) + dv(i), v_max(i));
+    }
+    for (size_t k = 0; k < m; ++k) {
+      const int iv = lim_v[k];
+      hi(iv) = std::min(hi(iv), room(nv + k));
+      lo(iv) = std::max(lo(iv), -room(nv + m + k));
+    }
+    for (int i = 0; i < nv; ++i) v(i) = std::max(lo(i), std::min(v_des(i), hi(i)));
+    robot->integrate_scaled(q, v, dt, q_new);
+    for (Eigen::Index i = 0; i < q_new.size(); ++i) q(i) = std::min(std::max(q_new(i), lower(i)), upper(i));
+  }
+};
+
+// ------------------------------------------------------------------ one log row (teleop.record.schema)
+// Byte offsets of the row's fields (from the numpy dtype, in ROW_FIELDS order) and the row being written:
+// like teleop.record.rows.RowFiller, one row buffer that each tick updates, so fields a tick does not write
+// (the last target's, the reference before the first target, the goal) keep their last values.
+static const char *ROW_FIELDS[] = {"tick", "deadline_index", "deadline_s", "stamp_ns", "lateness_s", "compute_s",
+                                   "has_target", "target_mode", "engaged", "ref_kind", "status", "ctl_mode",
+                                   "method", "iterations", "session", "seq", "recv_s", "target_p", "target_quat",
+                                   "ref_p", "ref_quat", "goal_p", "goal_quat", "q", "q_cmd", "v_cmd", "ee_p",
+                                   "ee_quat", "err", "err_pos_m", "err_rot_rad"};
+enum RowField { F_TICK, F_DLI, F_DL, F_STAMP, F_LATE, F_COMPUTE, F_HAS_TARGET, F_TMODE, F_ENGAGED, F_REF_KIND,
+                F_STATUS, F_CTL_MODE, F_METHOD, F_ITER, F_SESSION, F_SEQ, F_RECV, F_TP, F_TQ, F_RP, F_RQ, F_GP,
+                F_GQ, F_Q, F_QCMD, F_VCMD, F_EEP, F_EEQ, F_ERR, F_ERRP, F_ERRR, N_ROW_FIELDS };
+static const int SESSION_BYTES = 64;
+
+struct RowWriter {
+  std::vector<size_t> off;
+  std::vector<uint8_t> row;  // the running row (starts as teleop.record.schema.empty_row)
+  std::vector<std::string> sessions;  // session id -> its bytes (at most SESSION_BYTES)
+  double t0_mono = 0.0;
+  int64_t t0_ns = 0;
+
+  template <class T> void put(int f, T value) { std::memcpy(row.data() + off[f], &value, sizeof(T)); }
+  void put_n(int f, const double *x, size_t n) { std::memcpy(row.data() + off[f], x, n * sizeof(double)); }
+
+  void fill(int64_t tick, int64_t deadline_index, double deadline_s, double lateness_s, double compute_s,
+            const shaping::Target *tg, const shaping::Reference &ref, const CtlState &st, const VecX &q,
+            const VecX &q_cmd, int status) {
+    put<int64_t>(F_TICK, tick);
+    put<int64_t>(F_DLI, deadline_index);
+    put<double>(F_DL, deadline_s);
+    put<int64_t>(F_STAMP, t0_ns + (int64_t)std::nearbyint((deadline_s - t0_mono) * 1e9));
+    put<double>(F_LATE, lateness_s);
+    put<double>(F_COMPUTE, compute_s);
+    if (tg) {
+      put<uint8_t>(F_HAS_TARGET, 1);
+      uint8_t *sb = row.data() + off[F_SESSION];
+      std::memset(sb, 0, SESSION_BYTES);
+      if (tg->session >= 0 && (size_t)tg->session < sessions.size()) {
+        const std::string &b = sessions[tg->session];
+        std::memcpy(sb, b.data(), std::min<size_t>(b.size(), SESSION_BYTES));
+      }
+      put<int64_t>(F_SEQ, tg->seq);
+      put<double>(F_RECV, tg->recv_s);
+      put<uint8_t>(F_TMODE, tg->mode == 1 ? 1 : 0);
+      put<uint8_t>(F_ENGAGED, tg->engaged ? 1 : 0);
+      put_n(F_TP, tg->p, 3);
+      put_n(F_TQ, tg->q, 4);
+    } else {
+      put<uint8_t>(F_HAS_TARGET, 0);
+    }
+    put<uint8_t>(F_REF_KIND, (uint8_t)((ref.kind + 1) % 4));  // schema.REF_KINDS: none, interpolated, ...
+    if (ref.kind != shaping::NONE) {
+      put_n(F_RP, ref.p, 3);
+      put_n(F_RQ, ref.q, 4);
+    }
+    double pose[7];
+    Eigen::Map<Vec3> pp(pose);
+    Eigen::Map<Eigen::Vector4d> pq(pose + 3);
+    if (st.has_goal) {
+      pp = st.goal.translation();
+      pq = Eigen::Quaterniond(st.goal.rotation()).coeffs();
+      put_n(F_GP, pose, 3);
+      put_n(F_GQ, pose + 3, 4);
+    }
+    pp = st.T_ee.translation();
+    pq = Eigen::Quaterniond(st.T_ee.rotation()).coeffs();
+    put_n(F_EEP, pose, 3);
+    put_n(F_EEQ, pose + 3, 4);
+    put_n(F_Q, q.data(), q.size());
+    put_n(F_QCMD, q_cmd.data(), q_cmd.size());
+    put_n(F_VCMD, st.v.data(), st.v.size());
+    put_n(F_ERR, st.err.data(), 6);
+    put<double>(F_ERRP, st.err_pos_m);
+    put<double>(F_ERRR, st.err_rot_rad);
+    put<uint16_t>(F_ITER, (uint16_t)st.iterations);
+    put<uint8_t>(F_STATUS, (uint8_t)status);
+    put<uint8_t>(F_CTL_MODE, (uint8_t)st.mode);
+  }
+};
+
+// ------------------------------------------------------------------ the whole chain
+// teleop.control.pipeline.Pipeline on the kernel: shaping -> Controller.tick -> simulated arm, one call a
+// tick, or every tick of a replay in one call (run).
+struct Pipeline {
+  Controller *ctl;
+  shaping::Shaper shaper;
+  SimArm sim;
+  CtlState st;
+  RowWriter rows;
+  VecX q_start, q_cmd;
+  int last_status = 0;
+
+  Pipeline(Controller &c, const shaping::Params &sp) : ctl(&c), shaper(sp) {
+    sim.robot = &c.robot;
+    st = c.initial_state();
+    q_start.resize(c.robot.nq); q_cmd.resize(c.robot.nq);
+  }
+
+  // one tick at time t (s); the arm has moved afterwards
+  int step(const shaping::Target *tg, double t) {
+    if (tg) {
+      const bool has_old = shaper.has_newest();
+      if (st.mode == HALT ||
+          (tg->mode == 1 && has_old && (tg->session != shaper.newest().session || tg->mode != shaper.newest().mode)))
+        shaper.reset();
+    }
+    const shaping::Reference &r = shaper.shape(tg, t);
+    q_start = sim.q;
+    int code;
+    if (r.kind == shaping::NONE) {
+      static const double quat[4] = {0, 0, 0, 1};
+      code = ctl->tick(st, q_start, K_NONE, INF, false, Vec3::Zero(), quat, false, false, false, q_cmd);
+    } else {
+      const bool rel = r.mode == 1;
+      const bool new_session = rel && r.session != st.session;
+      if (rel) st.session = r.session;
+      code = ctl->tick(st, q_start, r.kind, r.age_s, r.new_target, Eigen::Map<const Vec3>(r.p), r.q, rel, r.engaged,
+                       new_session, q_cmd);
+    }
+    sim.step(q_cmd);
+    last_status = code;
+    return code;
+  }
+};
+
 void bind_shaping(nb::module_ &m);  // shaping_bind.cpp: the reference shaping (shaping.hpp)
 
 NB_MODULE(_kernel, m) {
@@ -1265,6 +1469,104 @@ NB_MODULE(_kernel, m) {
       .def_ro("session", &TickRef::session)
       .def_prop_ro("position_m", [](const TickRef &r) { return nb::make_tuple(r.p[0], r.p[1], r.p[2]); })
       .def_prop_ro("quat_xyzw", [](const TickRef &r) { return nb::make_tuple(r.q[0], r.q[1], r.q[2], r.q[3]); });
+
+  m.attr("ROW_FIELDS") = std::vector<std::string>(ROW_FIELDS, ROW_FIELDS + N_ROW_FIELDS);
+  nb::class_<Pipeline>(m, "Pipeline")
+      .def("__init__", [](Pipeline *pl, Controller &c, const shaping::Params &sp) { new (pl) Pipeline(c, sp); },
+           nb::arg("controller"), nb::arg("shaping"), nb::keep_alive<1, 2>())
+      .def("set_sim", [](Pipeline &pl, double dt, double beta, In1 v_max, In1 dv, In1 lower, In1 upper, In1 inv_c,
+                         In1 adt, In1 lim_lower, In1 lim_upper, const std::vector<int> &lim_q,
+                         const std::vector<int> &lim_v, In1 q, In1 v, In1 q_cmd_prev) {
+        // teleop.sim.SimulatedArm's constants and state, read off the Python object
+        SimArm &a = pl.sim;
+        const int nq = a.robot->nq, nv = a.robot->nv;
+        const Eigen::Index m = (Eigen::Index)lim_v.size();
+        if ((Eigen::Index)lim_q.size() != m) throw nb::value_error("set_sim: lim_q and lim_v differ in length");
+        a.dt = dt; a.beta = beta;
+        a.v_max = cvec(v_max, nv, "v_max"); a.dv = cvec(dv, nv, "dv");
+        a.lower = cvec(lower, nq, "lower"); a.upper = cvec(upper, nq, "upper");
+        a.inv_c = cvec(inv_c, nv + 2 * m, "inv_c"); a.adt = cvec(adt, nv + 2 * m, "adt");
+        a.lim_lower = cvec(lim_lower, m, "lim_lower"); a.lim_upper = cvec(lim_upper, m, "lim_upper");
+        a.lim_q = lim_q; a.lim_v = lim_v;
+        a.size();
+        a.q = cvec(q, nq, "q"); a.v = cvec(v, nv, "v"); a.q_cmd_prev = cvec(q_cmd_prev, nq, "q_cmd_prev");
+      })
+      .def("set_rows", [](Pipeline &pl, const std::vector<size_t> &offsets, nb::bytes empty_row, double t0_mono,
+                          int64_t t0_ns) {
+        if (offsets.size() != N_ROW_FIELDS) throw nb::value_error("set_rows: one offset per ROW_FIELDS entry");
+        pl.rows.off = offsets;
+        pl.rows.row.assign((const uint8_t *)empty_row.c_str(), (const uint8_t *)empty_row.c_str() + empty_row.size());
+        pl.rows.t0_mono = t0_mono; pl.rows.t0_ns = t0_ns;
+      })
+      .def("add_session", [](Pipeline &pl, nb::bytes b) {
+        pl.rows.sessions.emplace_back(b.c_str(), b.size());
+        return (int)pl.rows.sessions.size() - 1;
+      }, "register a session's bytes for the rows; returns its id")
+      .def_prop_ro("q", [](Pipeline &pl) { return VecX(pl.sim.q); })
+      .def_prop_ro("v", [](Pipeline &pl) { return VecX(pl.sim.v); })
+      .def_prop_ro("state", [](Pipeline &pl) -> CtlState & { return pl.st; }, nb::rv_policy::reference_internal)
+      // Every tick of a replay in one call: target_index[i] (-1: none) into the target columns, the deadlines
+      // (s) and deadline indexes; rows (a 1-d structured array of len(deadlines), the row dtype) receives
+      // each tick's row (lateness and compute time nan). inhibit_tick >= 0: after that tick's row, targets
+      // are inhibited (as the live run after a log failure). Returns the rows written.
+      .def("run", [](Pipeline &pl, nb::handle recv_, nb::handle seq_, nb::handle session_, nb::handle mode_,
+                     nb::handle engaged_, nb::handle p_, nb::handle q_, nb::handle index_, nb::handle deadline_,
+                     nb::handle dli_, nb::handle ticks_, int64_t inhibit_tick, nb::handle rows_) {
+        auto arr = [](nb::handle h, int type, const char *what) {
+          if (!PyArray_Check(h.ptr())) throw nb::type_error((std::string(what) + ": expected a numpy array").c_str());
+          PyArrayObject *a = (PyArrayObject *)h.ptr();
+          if (PyArray_TYPE(a) != type || !PyArray_IS_C_CONTIGUOUS(a))
+            throw nb::type_error((std::string(what) + ": wrong dtype or not C-contiguous").c_str());
+          return a;
+        };
+        PyArrayObject *recv = arr(recv_, NPY_DOUBLE, "recv_s"), *seq = arr(seq_, NPY_INT64, "seq"),
+                      *ses = arr(session_, NPY_INT32, "session"), *mode = arr(mode_, NPY_UINT8, "mode"),
+                      *eng = arr(engaged_, NPY_UINT8, "engaged"), *pp = arr(p_, NPY_DOUBLE, "p"),
+                      *qq = arr(q_, NPY_DOUBLE, "q"), *idx = arr(index_, NPY_INT64, "target_index"),
+                      *dl = arr(deadline_, NPY_DOUBLE, "deadline_s"), *dli = arr(dli_, NPY_INT64, "deadline_index"),
+                      *tk = arr(ticks_, NPY_INT64, "ticks");
+        const npy_intp nt = PyArray_SIZE(recv), n = PyArray_SIZE(dl);
+        if (PyArray_SIZE(seq) != nt || PyArray_SIZE(ses) != nt || PyArray_SIZE(mode) != nt || PyArray_SIZE(eng) != nt ||
+            PyArray_SIZE(pp) != 3 * nt || PyArray_SIZE(qq) != 4 * nt)
+          throw nb::value_error("run: the target columns differ in length");
+        if (PyArray_SIZE(idx) != n || PyArray_SIZE(dli) != n || PyArray_SIZE(tk) != n)
+          throw nb::value_error("run: target_index, deadline_index and ticks must have one entry per deadline");
+        if (!PyArray_Check(rows_.ptr())) throw nb::type_error("rows: expected a numpy structured array");
+        PyArrayObject *rows = (PyArrayObject *)rows_.ptr();
+        const size_t item = pl.rows.row.size();
+        if (!item) throw nb::value_error("run: set_rows first");
+        if (!PyArray_IS_C_CONTIGUOUS(rows) || PyArray_NDIM(rows) != 1 || PyArray_SIZE(rows) != n ||
+            (size_t)PyArray_ITEMSIZE(rows) != item || !PyArray_ISWRITEABLE(rows))
+          throw nb::value_error("rows: a writable 1-d array of len(deadlines) rows of the row dtype");
+        std::vector<shaping::Target> tg((size_t)nt);
+        const double *rv = (const double *)PyArray_DATA(recv), *pv = (const double *)PyArray_DATA(pp),
+                     *qv = (const double *)PyArray_DATA(qq);
+        const int64_t *sv = (const int64_t *)PyArray_DATA(seq);
+        const int32_t *ssv = (const int32_t *)PyArray_DATA(ses);
+        const uint8_t *mv = (const uint8_t *)PyArray_DATA(mode), *ev = (const uint8_t *)PyArray_DATA(eng);
+        for (npy_intp j = 0; j < nt; ++j) {
+          shaping::Target &t = tg[j];
+          t.recv_s = rv[j]; t.seq = sv[j]; t.session = ssv[j]; t.frame = 0; t.mode = mv[j]; t.engaged = ev[j] != 0;
+          std::copy(pv + 3 * j, pv + 3 * j + 3, t.p); std::copy(qv + 4 * j, qv + 4 * j + 4, t.q);
+        }
+        const int64_t *iv = (const int64_t *)PyArray_DATA(idx), *dliv = (const int64_t *)PyArray_DATA(dli),
+                      *tkv = (const int64_t *)PyArray_DATA(tk);
+        const double *dlv = (const double *)PyArray_DATA(dl);
+        for (npy_intp j = 0; j < n; ++j)
+          if (iv[j] >= nt) throw nb::value_error("run: a target index is out of range");
+        uint8_t *out = (uint8_t *)PyArray_DATA(rows);
+        {
+          nb::gil_scoped_release unlocked;  // C++ only from here: nothing touches Python objects
+          for (npy_intp i = 0; i < n; ++i) {
+            const shaping::Target *t = iv[i] >= 0 ? &tg[iv[i]] : nullptr;
+            const int code = pl.step(t, dlv[i]);
+            pl.rows.fill(i, dliv[i], dlv[i], NaN, NaN, t, pl.shaper.reference(), pl.st, pl.q_start, pl.q_cmd, code);
+            std::memcpy(out + i * item, pl.rows.row.data(), item);
+            if (inhibit_tick >= 0 && tkv[i] == inhibit_tick && !pl.st.inhibit) pl.st.inhibit = true;
+          }
+        }
+        return (int64_t)n;
+      });
 
   nb::class_<SolveParams>(m, "SolveParams")
       .def(nb::init<>())
