@@ -50,7 +50,10 @@ replay.json (the report). The report (a dict, JSON-able apart from ``per_tick``'
     per_tick           numpy arrays: tick, err_pos_m / err_rot_rad {recorded, replayed}, status,
                        iterations {recorded, replayed}, joint_distance, abs_dq_cmd (max over joints),
                        q and q_cmd (replayed, nq)
-    warnings, speed {wall_s, ticks_per_s, x_realtime}, out (the run folder), strict_failed
+    warnings, speed {wall_s (the replay loop, and writing with out_dir), ticks_per_s, x_realtime, read_s
+                       (load_log's time), x_realtime_with_reading, path ("compiled": every tick in one C++
+                       call, teleop.ik.kernel's Pipeline; "python": tick by tick)}, out (the run folder),
+                       strict_failed
 ``strict=True`` raises ReplayMismatch (carrying the report, after writing out_dir) on any difference:
 joints or fields not bit-identical, a fingerprint mismatch, or a changed config.
 """
@@ -167,6 +170,7 @@ class Log:
     bad_chunks: int = 0
     config_dropped: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
+    read_s: float = math.nan         # the time load_log took (s)
 
     @property
     def ticks(self) -> int:
@@ -496,6 +500,7 @@ def load_log(path) -> Log:
     from teleop.record import cdr
     from teleop.robot import Robot
 
+    t_read = time.perf_counter()
     path = Path(path)
     folder = path if path.is_dir() else path.parent
     if path.is_dir():
@@ -611,6 +616,7 @@ def load_log(path) -> Log:
         inputs=inputs, input_ticks=inp["recv_tick"].astype(np.int64), q_exact=q_exact,
         inhibit_tick=None if inhibit is None else int(inhibit), chunks=rd.chunks, bad_chunks=rd.bad_chunks,
         config_dropped=dropped, warnings=warnings)
+    log.read_s = time.perf_counter() - t_read
     return log
 
 
@@ -790,19 +796,8 @@ def _compiled_pipeline(ctl, sim, cfg, log, robot):
 
 
 def _write_rows(rec, rows: np.ndarray) -> dict:
-    """The replayed rows through the recorder (its writer process and sinks), in blocks of the ring's size."""
-    rec.start()
-    try:
-        cap = rec.capacity
-        for i in range(len(rows)):
-            while rec.accepted - rec.written >= cap:  # back-pressure: never drop a replayed row
-                if not rec.alive:
-                    break
-                time.sleep(0.0005)
-            rec.put(rows[i])
-    finally:
-        report = rec.stop()
-    return report
+    """The replayed rows through the recorder's sinks, in bulk, in this process (Recorder.write_all)."""
+    return rec.write_all(rows)
 
 
 def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=None) -> dict:
@@ -1002,7 +997,9 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
         "comparison": comparison,
         "warnings": warnings,
         "speed": {"wall_s": wall, "ticks_per_s": n / wall if wall > 0 else None,
-                  "x_realtime": duration / wall if wall > 0 else None},
+                  "x_realtime": duration / wall if wall > 0 else None,
+                  "read_s": log.read_s, "path": "compiled" if compiled is not None else "python",
+                  "x_realtime_with_reading": duration / (wall + log.read_s) if wall + log.read_s > 0 else None},
         "out": None if out_dir is None else str(out_dir),
     }
     if rec_report is not None:
@@ -1092,7 +1089,10 @@ def format_report(r: dict) -> str:
                      f"p99 {jd['p99']:.3g} (rad/m)")
     sp = r["speed"]
     lines.append(f"speed: {r['ticks']} ticks in {sp['wall_s']:.3g} s ({_g(sp['ticks_per_s'], 1, '{:.0f}')} ticks/s, "
-                 f"{_g(sp['x_realtime'], 1, '{:.2f}')}x real time)")
+                 f"{_g(sp['x_realtime'], 1, '{:.2f}')}x real time"
+                 + (", writing included" if r.get("out") else "") + f", {sp.get('path', 'python')} chain); "
+                 f"with reading the log ({_g(sp.get('read_s'), 1, '{:.3g}')} s): "
+                 f"{_g(sp.get('x_realtime_with_reading'), 1, '{:.2f}')}x real time")
     if r.get("out"):
         lines.append(f"run folder: {r['out']}")
     for w in r["warnings"]:

@@ -313,6 +313,66 @@ class Recorder:
         self._release()
         return report
 
+    def write_all(self, rows: np.ndarray, chunk_rows: int = 4096) -> dict:
+        """Offline: every row of a finished batch (a 1-d array of self.dtype, e.g. a replay's) through the same
+        sinks, in this process, without the ring or the writer process; the sinks get the same open / write / flush / close
+        calls as from the writer. Returns the same report as stop() (and writes recorder.json). Not with
+        start(): a Recorder is used either live (put) or offline (write_all)."""
+        if self._proc is not None:
+            raise RuntimeError("Recorder.write_all(): the writer process is running (a live recorder)")
+        rows = np.asarray(rows)
+        if rows.ndim != 1 or rows.dtype != self.dtype:
+            raise TypeError(f"write_all() takes a 1-d array of the recorder's dtype, got {rows.shape} {rows.dtype}")
+        w = _Writer.__new__(_Writer)  # its sink bookkeeping, without a segment
+        w.run_dir, w.sinks = self.run_dir, []
+        hdr = np.zeros(HEADER_LEN, np.int64)
+        w.hdr = hdr
+        w.cfg = {"sinks": self.sinks, "meta": self.meta}
+        with contextlib.suppress(OSError):
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        for j, (spec, kwargs) in enumerate(self.sinks):
+            s = {"sink": spec, "obj": None, "rows": 0, "lost": 0, "unflushed": 0, "error": None, "errno": None,
+                 "index": j}
+            w.sinks.append(s)
+            try:
+                module, _, cls = spec.partition(":")
+                factory = importlib.import_module(module)
+                for part in cls.split("."):
+                    factory = getattr(factory, part)
+                s["obj"] = factory(run_dir=self.run_dir, meta=self.meta, **kwargs)
+            except Exception as exc:
+                w.fail(s, exc, "open")
+        hdr[HEAD] = len(rows)
+
+        def feed(s: dict) -> None:
+            for i in range(0, len(rows), chunk_rows):
+                part = rows[i:i + chunk_rows]
+                if s["obj"] is None:
+                    s["lost"] += len(part)
+                    continue
+                try:
+                    s["obj"].write(part)
+                except Exception as exc:
+                    s["lost"] += len(part)
+                    w.fail(s, exc, "write")
+                    continue
+                s["rows"] += len(part)
+                s["unflushed"] += len(part)
+
+        for s in w.sinks:  # one after the other: threads gained ~5 % (the encoders hold the GIL)
+            feed(s)
+        w.tail = len(rows)
+        hdr[TAIL] = w.tail
+        w.flush_all(close=True)
+        w.shm = _NoSegment()
+        w.finish("stop")
+        report = {"exit": "stop", "accepted": len(rows), "written": len(rows), "drops": 0,
+                  "sink_errors": int(hdr[SINK_ERRORS]),
+                  "sinks": [{k: s[k] for k in ("sink", "rows", "lost", "error", "errno")} for s in w.sinks],
+                  "exitcode": None}
+        self.report = report
+        return report
+
     def _release(self) -> None:
         self._cap = 0
         self._hdr = self._hdr.copy()  # counters stay readable
@@ -368,6 +428,12 @@ def _writer_main(config_json: str) -> None:
         raise  # multiprocessing prints the traceback; the exit code is 1
     finally:
         w.release()
+
+
+class _NoSegment:
+    """write_all's stand-in for the shared segment: _Writer.finish stores its report there."""
+
+    buf = bytearray(REPORT_OFF + REPORT_BYTES)
 
 
 class _Writer:
