@@ -746,53 +746,73 @@ def _compiled_pipeline(ctl, sim, cfg, log, robot):
 
     if ctl.kernel is None or os.environ.get("TELEOP_REPLAY_PYTHON") == "1":
         return None
-    from teleop.control.shaping_kernel import MODES, params_of
-    from teleop.ik.methods import METHODS
-    from teleop.record.schema import SESSION_BYTES, empty_row, row_dtype
+    from teleop.control.shaping_kernel import params_of
 
     k = ctl.kernel._kernel
     if not hasattr(k, "Pipeline"):
         return None
     try:
-        sp = params_of(cfg.shaping.to_shaping_config())
+        params_of(cfg.shaping.to_shaping_config())  # raises for an option the compiled shaping lacks
     except TeleopError:
         return None
 
     def run(log) -> np.ndarray:
-        pl = k.Pipeline(ctl.kernel.k, sp)
-        pl.set_sim(sim.dt, sim.beta, sim._v_max, sim._dv, sim._lower, sim._upper, sim._inv_c, sim._adt,
-                   np.ascontiguousarray(sim._lim_lower, float), np.ascontiguousarray(sim._lim_upper, float),
-                   [int(i) for i in sim._lim_q], [int(i) for i in sim._lim_v], sim.q, sim._v, sim._q_cmd_prev)
-        template = empty_row(robot.nq, robot.nv)
-        template["method"] = list(METHODS).index(cfg.ik.method)
-        dt = row_dtype(robot.nq, robot.nv)
-        pl.set_rows([dt.fields[f][1] for f in k.ROW_FIELDS], template.tobytes(), float(log.deadline_s[0]),
-                    int(log.stamp_ns[0]))
-        order = sorted(log.inputs)
-        nt = len(order)
-        recv, seq = np.empty(nt), np.empty(nt, np.int64)
-        session, mode, engaged = np.empty(nt, np.int32), np.empty(nt, np.uint8), np.empty(nt, np.uint8)
-        p, q = np.empty((nt, 3)), np.empty((nt, 4))
-        ids: dict = {}
-        for j, tick in enumerate(order):
-            tg = log.inputs[tick]
-            recv[j], seq[j] = tg.receive_time_s, tg.seq
-            sid = ids.get(tg.session)
-            if sid is None:
-                sid = ids[tg.session] = pl.add_session(tg.session.encode()[:SESSION_BYTES])
-            session[j] = sid
-            mode[j] = MODES.get(tg.mode, len(MODES))
-            engaged[j] = 1 if tg.engaged else 0
-            p[j], q[j] = tg.position_m, tg.quat_xyzw
-        pos = {tick: j for j, tick in enumerate(order)}
-        index = np.fromiter((pos.get(int(t), -1) for t in log.tick), np.int64, count=len(log.tick))
+        pl, offsets, template, dt = kernel_pipeline(ctl, sim, cfg, robot)
+        pl.set_rows(offsets, template, float(log.deadline_s[0]), int(log.stamp_ns[0]))
         rows = np.empty(len(log.tick), dt)
-        pl.run(recv, seq, session, mode, engaged, p, q, index, np.ascontiguousarray(log.deadline_s, float),
-               np.ascontiguousarray(log.deadline_index, np.int64), np.ascontiguousarray(log.tick, np.int64),
-               -1 if log.inhibit_tick is None else int(log.inhibit_tick), rows)
+        pl.run(*run_args(pl, log), rows)
         return rows
 
     return run
+
+
+def kernel_pipeline(ctl, sim, cfg, robot):
+    """(a kernel Pipeline for ctl's compiled controller, set up from the Python SimulatedArm `sim` (its
+    constants and state) and cfg's shaping; the row dtype's field offsets in ROW_FIELDS order; the row
+    template (schema.empty_row with the method) as bytes; the row dtype). set_rows is the caller's."""
+    from teleop.control.shaping_kernel import params_of
+    from teleop.ik.methods import METHODS
+    from teleop.record.schema import empty_row, row_dtype
+
+    k = ctl.kernel._kernel
+    pl = k.Pipeline(ctl.kernel.k, params_of(cfg.shaping.to_shaping_config()))
+    pl.set_sim(sim.dt, sim.beta, sim._v_max, sim._dv, sim._lower, sim._upper, sim._inv_c, sim._adt,
+               np.ascontiguousarray(sim._lim_lower, float), np.ascontiguousarray(sim._lim_upper, float),
+               [int(i) for i in sim._lim_q], [int(i) for i in sim._lim_v], sim.q, sim._v, sim._q_cmd_prev)
+    template = empty_row(robot.nq, robot.nv)
+    template["method"] = list(METHODS).index(cfg.ik.method)
+    dt = row_dtype(robot.nq, robot.nv)
+    return pl, [dt.fields[f][1] for f in k.ROW_FIELDS], template.tobytes(), dt
+
+
+def run_args(pl, log) -> list:
+    """Pipeline.run's arguments for a log (without the rows): its targets as columns (sessions registered with
+    pl, modes as teleop.control.shaping_kernel.MODES), each tick's target index (-1: none), the deadlines,
+    deadline indexes, ticks and the inhibit tick (-1: none)."""
+    from teleop.control.shaping_kernel import MODES
+    from teleop.record.schema import SESSION_BYTES
+
+    order = sorted(log.inputs)
+    nt = len(order)
+    recv, seq = np.empty(nt), np.empty(nt, np.int64)
+    session, mode, engaged = np.empty(nt, np.int32), np.empty(nt, np.uint8), np.empty(nt, np.uint8)
+    p, q = np.empty((nt, 3)), np.empty((nt, 4))
+    ids: dict = {}
+    for j, tick in enumerate(order):
+        tg = log.inputs[tick]
+        recv[j], seq[j] = tg.receive_time_s, tg.seq
+        sid = ids.get(tg.session)
+        if sid is None:
+            sid = ids[tg.session] = pl.add_session(tg.session.encode()[:SESSION_BYTES])
+        session[j] = sid
+        mode[j] = MODES.get(tg.mode, len(MODES))
+        engaged[j] = 1 if tg.engaged else 0
+        p[j], q[j] = tg.position_m, tg.quat_xyzw
+    pos = {tick: j for j, tick in enumerate(order)}
+    index = np.fromiter((pos.get(int(t), -1) for t in log.tick), np.int64, count=len(log.tick))
+    return [recv, seq, session, mode, engaged, p, q, index, np.ascontiguousarray(log.deadline_s, float),
+            np.ascontiguousarray(log.deadline_index, np.int64), np.ascontiguousarray(log.tick, np.int64),
+            -1 if log.inhibit_tick is None else int(log.inhibit_tick)]
 
 
 def _write_rows(rec, rows: np.ndarray) -> dict:

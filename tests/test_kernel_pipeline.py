@@ -22,9 +22,8 @@ sinks fed with Recorder.write_all), so the recording is on the Python path the c
    a sim slower and narrower than the controller expects (limits scaled down, ranges shrunk, with and
    without a lag): the arm saturates, brakes and stops at its limits, compiled against Python.
 3. Errors: Pipeline.run / set_rows / set_sim refuse bad arrays with TypeError / ValueError, and a refused
-   call leaves the pipeline as it was. Two known defects are strict xfails (they pass once fixed):
-   Pipeline.q / .v cannot be read (no nanobind Eigen caster), and set_rows takes offsets that do not fit
-   its template (run() then writes out of bounds).
+   call leaves the pipeline as it was; set_rows refuses offsets that do not fit its template, run() a
+   target index below -1; Pipeline.q / .v read the arm's final state.
 Counts and values only, never timing.
 """
 
@@ -430,45 +429,7 @@ def test_the_cases_reach_what_they_are_there_for(logs):
 
 
 # ================================================================================= 2. the simulated arm
-def kernel_pipeline(ctl, sim, cfg, robot):
-    """A kernel Pipeline set up as teleop.replay._compiled_pipeline sets it up (sim constants read off the
-    Python SimulatedArm, the row template from teleop.record.schema)."""
-    from teleop.control.shaping_kernel import params_of
-    from teleop.ik.methods import METHODS
-    from teleop.record.schema import empty_row, row_dtype
-    k = K._kernel
-    pl = k.Pipeline(ctl.kernel.k, params_of(cfg.shaping.to_shaping_config()))
-    pl.set_sim(sim.dt, sim.beta, sim._v_max, sim._dv, sim._lower, sim._upper, sim._inv_c, sim._adt,
-               np.ascontiguousarray(sim._lim_lower, float), np.ascontiguousarray(sim._lim_upper, float),
-               [int(i) for i in sim._lim_q], [int(i) for i in sim._lim_v], sim.q, sim._v, sim._q_cmd_prev)
-    template = empty_row(robot.nq, robot.nv)
-    template["method"] = list(METHODS).index(cfg.ik.method)
-    dt = row_dtype(robot.nq, robot.nv)
-    offsets = [dt.fields[f][1] for f in k.ROW_FIELDS]
-    return pl, offsets, template.tobytes(), dt
-
-
-def run_args(pl, log) -> list:
-    """Pipeline.run's arguments for a log, as teleop.replay._compiled_pipeline makes them (without rows)."""
-    from teleop.control.shaping_kernel import MODES
-    order = sorted(log.inputs)
-    nt = len(order)
-    recv, seq = np.empty(nt), np.empty(nt, np.int64)
-    session, mode, engaged = np.empty(nt, np.int32), np.empty(nt, np.uint8), np.empty(nt, np.uint8)
-    p, q = np.empty((nt, 3)), np.empty((nt, 4))
-    ids: dict = {}
-    for j, tick in enumerate(order):
-        tg = log.inputs[tick]
-        recv[j], seq[j] = tg.receive_time_s, tg.seq
-        if tg.session not in ids:
-            ids[tg.session] = pl.add_session(tg.session.encode())
-        session[j], mode[j], engaged[j] = ids[tg.session], MODES[tg.mode], tg.engaged
-        p[j], q[j] = tg.position_m, tg.quat_xyzw
-    pos = {tick: j for j, tick in enumerate(order)}
-    index = np.array([pos.get(int(t), -1) for t in log.tick], np.int64)
-    return [recv, seq, session, mode, engaged, p, q, index, np.ascontiguousarray(log.deadline_s, float),
-            np.ascontiguousarray(log.deadline_index, np.int64), np.ascontiguousarray(log.tick, np.int64),
-            -1 if log.inhibit_tick is None else int(log.inhibit_tick)]
+from teleop.replay import kernel_pipeline, run_args  # noqa: E402  (the replay's own set-up)
 
 
 def _first_differing_tick(a: np.ndarray, b: np.ndarray):
@@ -631,7 +592,7 @@ def pl_params(rig):
 def test_run_refuses_an_out_of_range_target_index(rig):
     pl, args, rows = rig["pl"], rig["args"], rig["rows"]
     nt = len(args[RECV])
-    for bad in (nt, nt + 1000, 2 ** 62):
+    for bad in (nt, nt + 1000, 2 ** 62, -2, -5):
         idx = args[INDEX].copy()
         idx[len(idx) // 2] = bad
         with pytest.raises(ValueError, match="out of range"):
@@ -672,9 +633,6 @@ def test_a_refused_call_leaves_the_pipeline_as_it_was(rig):
     assert _first_differing_tick(rows["q_cmd"], log.q_cmd) is None
 
 
-@pytest.mark.xfail(strict=True, raises=TypeError,
-                   reason="Pipeline.q / Pipeline.v return an Eigen VecX, and kernel.cpp includes no nanobind Eigen "
-                          "caster (nanobind/eigen/dense.h): 'Unable to convert function return value to a Python type'")
 def test_pipeline_exposes_the_sim_state_after_a_run(rig):
     """After a run, Pipeline.q / .v are the arm's final q and v: those of the Python SimulatedArm stepped with
     the run's commands."""
@@ -688,11 +646,7 @@ def test_pipeline_exposes_the_sim_state_after_a_run(rig):
     assert _same_bits(np.asarray(pl.q), arm.q) and _same_bits(np.asarray(pl.v), arm.v)
 
 
-@pytest.mark.xfail(strict=True, reason="set_rows does not check its offsets against the template's size: a template "
-                   "shorter than the fields, or offsets past its end, are taken, and run() then writes past the "
-                   "row buffer (heap overflow; offsets 10 MB out segfault)")
 def test_set_rows_refuses_offsets_outside_the_template(rig):
-    """Called only here, never followed by a run (which would write out of bounds)."""
     pl, offsets, template = rig["pl"], rig["offsets"], rig["template"]
     with pytest.raises(ValueError):
         pl.set_rows(offsets, template[:64], 0.0, 0)

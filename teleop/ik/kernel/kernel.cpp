@@ -1494,6 +1494,15 @@ NB_MODULE(_kernel, m) {
       .def("set_rows", [](Pipeline &pl, const std::vector<size_t> &offsets, nb::bytes empty_row, double t0_mono,
                           int64_t t0_ns) {
         if (offsets.size() != N_ROW_FIELDS) throw nb::value_error("set_rows: one offset per ROW_FIELDS entry");
+        {  // every field inside the row: the writer trusts these offsets
+          const size_t nq = pl.ctl->robot.nq, nv = pl.ctl->robot.nv;
+          const size_t sizes[N_ROW_FIELDS] = {8, 8, 8, 8, 8, 8, 1, 1, 1, 1, 1, 1, 1, 2, SESSION_BYTES, 8, 8, 24, 32,
+                                              24, 32, 24, 32, 8 * nq, 8 * nq, 8 * nv, 24, 32, 48, 8, 8};
+          for (size_t f = 0; f < N_ROW_FIELDS; ++f)
+            if (offsets[f] + sizes[f] > empty_row.size())
+              throw nb::value_error((std::string("set_rows: field ") + ROW_FIELDS[f] + " lies outside the " +
+                                     std::to_string(empty_row.size()) + "-byte row").c_str());
+        }
         pl.rows.off = offsets;
         pl.rows.row.assign((const uint8_t *)empty_row.c_str(), (const uint8_t *)empty_row.c_str() + empty_row.size());
         pl.rows.t0_mono = t0_mono; pl.rows.t0_ns = t0_ns;
@@ -1502,8 +1511,16 @@ NB_MODULE(_kernel, m) {
         pl.rows.sessions.emplace_back(b.c_str(), b.size());
         return (int)pl.rows.sessions.size() - 1;
       }, "register a session's bytes for the rows; returns its id")
-      .def_prop_ro("q", [](Pipeline &pl) { return VecX(pl.sim.q); })
-      .def_prop_ro("v", [](Pipeline &pl) { return VecX(pl.sim.v); })
+      .def_prop_ro("q", [](Pipeline &pl) {  // the arm's measured q (a copy)
+        PyObject *o = np_new(pl.sim.q.size());
+        std::copy(pl.sim.q.data(), pl.sim.q.data() + pl.sim.q.size(), (double *)PyArray_DATA((PyArrayObject *)o));
+        return nb::steal(o);
+      })
+      .def_prop_ro("v", [](Pipeline &pl) {  // its velocity over the last step (a copy)
+        PyObject *o = np_new(pl.sim.v.size());
+        std::copy(pl.sim.v.data(), pl.sim.v.data() + pl.sim.v.size(), (double *)PyArray_DATA((PyArrayObject *)o));
+        return nb::steal(o);
+      })
       .def_prop_ro("state", [](Pipeline &pl) -> CtlState & { return pl.st; }, nb::rv_policy::reference_internal)
       // Every tick of a replay in one call: target_index[i] (-1: none) into the target columns, the deadlines
       // (s) and deadline indexes; rows (a 1-d structured array of len(deadlines), the row dtype) receives
@@ -1553,7 +1570,7 @@ NB_MODULE(_kernel, m) {
                       *tkv = (const int64_t *)PyArray_DATA(tk);
         const double *dlv = (const double *)PyArray_DATA(dl);
         for (npy_intp j = 0; j < n; ++j)
-          if (iv[j] >= nt) throw nb::value_error("run: a target index is out of range");
+          if (iv[j] >= nt || iv[j] < -1) throw nb::value_error("run: a target index is out of range (-1: none)");
         uint8_t *out = (uint8_t *)PyArray_DATA(rows);
         {
           nb::gil_scoped_release unlocked;  // C++ only from here: nothing touches Python objects
