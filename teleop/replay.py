@@ -757,35 +757,18 @@ def _compiled_pipeline(ctl, sim, cfg, log, robot):
         return None
 
     def run(log) -> np.ndarray:
-        pl, offsets, template, dt = kernel_pipeline(ctl, sim, cfg, robot)
+        from teleop.control.pipeline import kernel_pipeline
+
+        pl, offsets, template, dt = kernel_pipeline(ctl, sim, cfg.shaping.to_shaping_config())
         pl.set_rows(offsets, template, float(log.deadline_s[0]), int(log.stamp_ns[0]))
         rows = np.empty(len(log.tick), dt)
-        pl.run(*run_args(pl, log), rows)
+        pl.run(*_run_args(pl, log), rows)
         return rows
 
     return run
 
 
-def kernel_pipeline(ctl, sim, cfg, robot):
-    """(a kernel Pipeline for ctl's compiled controller, set up from the Python SimulatedArm `sim` (its
-    constants and state) and cfg's shaping; the row dtype's field offsets in ROW_FIELDS order; the row
-    template (schema.empty_row with the method) as bytes; the row dtype). set_rows is the caller's."""
-    from teleop.control.shaping_kernel import params_of
-    from teleop.ik.methods import METHODS
-    from teleop.record.schema import empty_row, row_dtype
-
-    k = ctl.kernel._kernel
-    pl = k.Pipeline(ctl.kernel.k, params_of(cfg.shaping.to_shaping_config()))
-    pl.set_sim(sim.dt, sim.beta, sim._v_max, sim._dv, sim._lower, sim._upper, sim._inv_c, sim._adt,
-               np.ascontiguousarray(sim._lim_lower, float), np.ascontiguousarray(sim._lim_upper, float),
-               [int(i) for i in sim._lim_q], [int(i) for i in sim._lim_v], sim.q, sim._v, sim._q_cmd_prev)
-    template = empty_row(robot.nq, robot.nv)
-    template["method"] = list(METHODS).index(cfg.ik.method)
-    dt = row_dtype(robot.nq, robot.nv)
-    return pl, [dt.fields[f][1] for f in k.ROW_FIELDS], template.tobytes(), dt
-
-
-def run_args(pl, log) -> list:
+def _run_args(pl, log) -> list:
     """Pipeline.run's arguments for a log (without the rows): its targets as columns (sessions registered with
     pl, modes as teleop.control.shaping_kernel.MODES), each tick's target index (-1: none), the deadlines,
     deadline indexes, ticks and the inhibit tick (-1: none)."""

@@ -24,7 +24,7 @@ import numpy as np
 from teleop.config import Config, dump
 from teleop.control.controller import HALT, HOLD, Controller, ControllerParams, Status
 from teleop.control.loop import FixedRateLoop
-from teleop.control.pipeline import Pipeline
+from teleop.control.pipeline import CompiledPipeline, make_pipeline
 from teleop.pose import pq_from_se3
 from teleop.robot import Robot
 from teleop.sim import SimulatedArm
@@ -186,11 +186,14 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     status_counts = np.zeros(len(Status), np.int64)
     events = {"hold": 0, "halt": 0, "resume": 0}
     stop = {"flag": False, "signal": None}
-    pipe = Pipeline(r.controller, r.sim, cfg.shaping.to_shaping_config())
+    # on the kernel, the whole chain (shaping, tick, simulated arm, the log row) is one C++ call a tick; the
+    # Python Pipeline otherwise (the same bits either way: tests/test_kernel_pipeline.py)
+    pipe = make_pipeline(r.controller, r.sim, cfg.shaping.to_shaping_config())
     src = r.source
     last = {"mode": HALT, "n": 0, "fault_tick": None}
     rec = make_recorder(r, out_dir, live_viewer, serve) if out_dir is not None else None
-    filler = RowFiller(r.robot.nq, r.robot.nv, cfg.ik.method, 0.0, 0)
+    filler = pipe.rows() if isinstance(pipe, CompiledPipeline) else RowFiller(r.robot.nq, r.robot.nv,
+                                                                              cfg.ik.method, 0.0, 0)
     put = rec.put if rec is not None else None
     loop = FixedRateLoop(rate, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
                          cpu=None if cfg.loop.cpu < 0 else cfg.loop.cpu, on_first_tick=on_first_tick)
@@ -244,6 +247,7 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
         if r.net is not None:  # after the writer: its state publisher goes out through this session
             r.net.close()
     summary = _summary(r, stats, err_p, err_r, delays, status_counts, events, stop["signal"], rate)
+    summary["pipeline"] = "compiled" if isinstance(pipe, CompiledPipeline) else "python"
     summary["faults"] = int(pipe.state.faults)
     summary["fault"] = pipe.state.fault
     summary["fault_tick"] = last["fault_tick"]

@@ -3,6 +3,8 @@ target -> reference shaping -> Controller.tick -> simulated arm. No clock: t is 
 
 from __future__ import annotations
 
+import numpy as np
+
 from teleop.control.controller import HALT, Controller
 from teleop.control.shaping import DEFAULT_CONFIG, ShapingConfig, ShapingState, shape
 from teleop.sim import SimulatedArm
@@ -35,3 +37,112 @@ class Pipeline:
         self.state, q_cmd, status = self.controller.tick(self.state, self.q, ref, t)
         self.q = self.arm.step(q_cmd)
         return ref, q_cmd, status
+
+
+def kernel_pipeline(controller: Controller, arm: SimulatedArm, shaping: ShapingConfig = DEFAULT_CONFIG):
+    """(a kernel Pipeline for the controller's compiled tick, set up from the Python SimulatedArm `arm` (its
+    constants and state: the compiled arm starts where it is) and the shaping config; the row dtype's field
+    offsets in ROW_FIELDS order; the row template (schema.empty_row with the method) as bytes; the row dtype).
+    set_rows is the caller's. Raises teleop.errors.InputError for a shaping option the compiled shaping lacks."""
+    from teleop.control.shaping_kernel import params_of
+    from teleop.ik.methods import METHODS
+    from teleop.record.schema import empty_row, row_dtype
+
+    robot, k = controller.robot, controller.kernel._kernel
+    pl = k.Pipeline(controller.kernel.k, params_of(shaping))
+    pl.set_sim(arm.dt, arm.beta, arm._v_max, arm._dv, arm._lower, arm._upper, arm._inv_c, arm._adt,
+               np.ascontiguousarray(arm._lim_lower, float), np.ascontiguousarray(arm._lim_upper, float),
+               [int(i) for i in arm._lim_q], [int(i) for i in arm._lim_v], arm.q, arm._v, arm._q_cmd_prev)
+    template = empty_row(robot.nq, robot.nv)
+    template["method"] = list(METHODS).index(controller.p.method)
+    dt = row_dtype(robot.nq, robot.nv)
+    return pl, [dt.fields[f][1] for f in k.ROW_FIELDS], template.tobytes(), dt
+
+
+class _Applied:
+    """What the live loop reads of a compiled tick's reference: new_target and receive_time_s."""
+
+    __slots__ = ("new_target", "receive_time_s")
+
+    def __init__(self, new_target: bool, receive_time_s: float):
+        self.new_target, self.receive_time_s = new_target, receive_time_s
+
+
+class CompiledPipeline:
+    """Pipeline on the C++ kernel (teleop.ik.kernel's Pipeline): the compiled shaping, the kernel's tick and the
+    simulated arm in one call a tick, the same bits as Pipeline with the same controller
+    (tests/test_kernel_pipeline.py). ``step(target, t) -> (applied, q_command, status)`` where `applied` carries
+    only the reference's new_target and receive_time_s; ``state`` is the controller's KernelState (live: its
+    inhibit can be set); ``rows(nq, nv, method)`` a RowFiller stand-in writing the log row in C++. The arm object
+    handed in gives the initial state and constants; it is not stepped (``q`` is the compiled arm's)."""
+
+    def __init__(self, controller: Controller, arm: SimulatedArm, shaping: ShapingConfig = DEFAULT_CONFIG):
+        from teleop.control.controller import KernelState, Status
+        from teleop.control.shaping_kernel import MODES
+
+        self.controller, self.arm = controller, arm
+        self._pl, self._offsets, self._template, self._dtype = kernel_pipeline(controller, arm, shaping)
+        self._pl.set_rows(self._offsets, self._template, 0.0, 0)
+        self.state = KernelState(self._pl.state)
+        self._statuses = tuple(Status)
+        self._modes = MODES
+        self._sessions: dict = {}
+        self._tick, self._tick_target = self._pl.tick, self._pl.tick_target
+
+    @property
+    def q(self) -> np.ndarray:
+        return self._pl.q
+
+    def step(self, target, t: float):
+        if target is None:
+            q_cmd, code, new, recv = self._tick(t)
+        else:
+            sid = self._sessions.get(target.session)
+            if sid is None:
+                from teleop.record.schema import SESSION_BYTES
+                sid = self._sessions[target.session] = self._pl.add_session(target.session.encode()[:SESSION_BYTES])
+            q_cmd, code, new, recv = self._tick_target(
+                t, float(target.receive_time_s), int(target.seq), sid, self._modes.get(target.mode, len(self._modes)),
+                bool(target.engaged), np.ascontiguousarray(target.position_m, float),
+                np.ascontiguousarray(target.quat_xyzw, float))
+        return _Applied(new, recv), q_cmd, self._statuses[code]
+
+    def rows(self) -> "_CompiledRows":
+        return _CompiledRows(self)
+
+
+class _CompiledRows:
+    """RowFiller's interface over the compiled pipeline: fill() writes the last tick's row in C++."""
+
+    def __init__(self, pipe: CompiledPipeline):
+        from teleop.record.schema import empty_row
+
+        self._pl = pipe._pl
+        self.row = empty_row(pipe.controller.robot.nq, pipe.controller.robot.nv)
+        self._t0 = (0.0, 0)
+
+    t0_mono = property(lambda self: self._t0[0], lambda self, v: self._set_t0(v, self._t0[1]))
+    t0_ns = property(lambda self: self._t0[1], lambda self, v: self._set_t0(self._t0[0], v))
+
+    def _set_t0(self, mono: float, ns: int) -> None:
+        self._t0 = (float(mono), int(ns))
+        self._pl.set_t0(*self._t0)
+
+    def fill(self, tick, deadline_index, deadline_s, lateness_s, compute_s, target, ref, st, q, q_cmd, status):
+        self._pl.fill_row(self.row, tick, deadline_index, deadline_s, lateness_s, compute_s)
+        return self.row
+
+
+def make_pipeline(controller: Controller, arm: SimulatedArm, shaping: ShapingConfig = DEFAULT_CONFIG):
+    """CompiledPipeline where the controller runs on the kernel and the compiled shaping has every option
+    set (TELEOP_PIPELINE_PYTHON=1: never), else Pipeline. Both give the same bits."""
+    import os
+
+    from teleop.errors import TeleopError
+
+    if controller.kernel is not None and os.environ.get("TELEOP_PIPELINE_PYTHON") != "1":
+        try:
+            return CompiledPipeline(controller, arm, shaping)
+        except (TeleopError, AttributeError):
+            pass
+    return Pipeline(controller, arm, shaping)

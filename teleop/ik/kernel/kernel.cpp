@@ -1248,6 +1248,24 @@ struct Pipeline {
     last_status = code;
     return code;
   }
+
+  // the live loop's tick: (q_cmd (a new array), status code, the reference's new_target, its receive time)
+  shaping::Target live_target;
+  bool live_has_target = false;
+  nb::object live_step(const shaping::Target *tg, double t) {
+    live_has_target = tg != nullptr;
+    if (tg) live_target = *tg;
+    const int code = step(live_has_target ? &live_target : nullptr, t);
+    PyObject *out = np_new(q_cmd.size());
+    std::copy(q_cmd.data(), q_cmd.data() + q_cmd.size(), (double *)PyArray_DATA((PyArrayObject *)out));
+    const shaping::Reference &r = shaper.reference();
+    PyObject *tup = PyTuple_New(4);
+    PyTuple_SET_ITEM(tup, 0, out);
+    PyTuple_SET_ITEM(tup, 1, PyLong_FromLong(code));
+    PyTuple_SET_ITEM(tup, 2, PyBool_FromLong(r.new_target));
+    PyTuple_SET_ITEM(tup, 3, PyFloat_FromDouble(r.recv_s));
+    return nb::steal(tup);
+  }
 };
 
 void bind_shaping(nb::module_ &m);  // shaping_bind.cpp: the reference shaping (shaping.hpp)
@@ -1522,6 +1540,34 @@ NB_MODULE(_kernel, m) {
         return nb::steal(o);
       })
       .def_prop_ro("state", [](Pipeline &pl) -> CtlState & { return pl.st; }, nb::rv_policy::reference_internal)
+      // The live loop, a tick at a time (positional arguments: nanobind's fast call). tick(t): no target;
+      // tick_target(t, recv_s, seq, session id, mode, engaged, p (3), q (4)): one. Each returns
+      // (q_cmd, status code, the reference's new_target, its receive time (s)).
+      .def("tick", [](Pipeline &pl, double t) { return pl.live_step(nullptr, t); })
+      .def("tick_target", [](Pipeline &pl, double t, double recv_s, int64_t seq, int session, int mode, bool engaged,
+                             nb::handle p_, nb::handle q_) {
+        shaping::Target tg;
+        tg.recv_s = recv_s; tg.seq = seq; tg.session = session; tg.frame = 0; tg.mode = (uint8_t)mode;
+        tg.engaged = engaged;
+        const double *p = np_vec(p_.ptr(), 3, "position_m", false), *q = np_vec(q_.ptr(), 4, "quat_xyzw", false);
+        std::copy(p, p + 3, tg.p); std::copy(q, q + 4, tg.q);
+        return pl.live_step(&tg, t);
+      })
+      // the last tick's log row into `row` (a 0-d array of the row dtype), as RowFiller.fill
+      .def("fill_row", [](Pipeline &pl, nb::handle row_, int64_t tick, int64_t deadline_index, double deadline_s,
+                          double lateness_s, double compute_s) {
+        if (!PyArray_Check(row_.ptr())) throw nb::type_error("row: expected a numpy structured array");
+        PyArrayObject *row = (PyArrayObject *)row_.ptr();
+        const size_t item = pl.rows.row.size();
+        if (!item) throw nb::value_error("fill_row: set_rows first");
+        if (PyArray_NDIM(row) != 0 || (size_t)PyArray_ITEMSIZE(row) != item || !PyArray_ISWRITEABLE(row))
+          throw nb::value_error("row: a writable 0-d array of the row dtype");
+        pl.rows.fill(tick, deadline_index, deadline_s, lateness_s, compute_s,
+                     pl.live_has_target ? &pl.live_target : nullptr, pl.shaper.reference(), pl.st, pl.q_start,
+                     pl.q_cmd, pl.last_status);
+        std::memcpy(PyArray_DATA(row), pl.rows.row.data(), item);
+      })
+      .def("set_t0", [](Pipeline &pl, double t0_mono, int64_t t0_ns) { pl.rows.t0_mono = t0_mono; pl.rows.t0_ns = t0_ns; })
       // Every tick of a replay in one call: target_index[i] (-1: none) into the target columns, the deadlines
       // (s) and deadline indexes; rows (a 1-d structured array of len(deadlines), the row dtype) receives
       // each tick's row (lateness and compute time nan). inhibit_tick >= 0: after that tick's row, targets
