@@ -182,6 +182,17 @@ class Log:
         return bool(len(t) == 0 or (t[0] == 0 and np.all(np.diff(t) == 1)))
 
 
+def _gather(buf: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
+    """(n, width) uint8: buf[o : o + width] for each offset o; the kernel's memcpy loop when it is built, else
+    numpy's fancy indexing (the same bytes)."""
+    from teleop.ik import kernel as kernel_mod
+
+    k = kernel_mod._kernel if kernel_mod.available() else None
+    if k is not None and hasattr(k, "gather"):
+        return k.gather(buf, np.ascontiguousarray(offsets, np.int64), width)
+    return buf[offsets[:, None] + np.arange(width)]
+
+
 class _Reader:
     """Schemas, channels, metadata and per-channel message payloads of an MCAP file."""
 
@@ -268,12 +279,12 @@ class _Reader:
             offs = np.sort(offs)
             if offs[-1] + MSG_HEADER > len(arr):
                 raise ReplayError(f"{self.path}: a message index points outside its chunk")
-            lens = arr[offs[:, None] + 1 + np.arange(8)].copy().view("<u8")[:, 0].astype(np.int64) - (MSG_HEADER - 9)
+            lens = _gather(arr, offs + 1, 8).view("<u8")[:, 0].astype(np.int64) - (MSG_HEADER - 9)
             for L in np.unique(lens):
                 sel = offs[lens == L]
                 if sel[-1] + MSG_HEADER + L > len(arr):
                     raise ReplayError(f"{self.path}: a message runs past the end of its chunk")
-                payload = arr[sel[:, None] + MSG_HEADER + np.arange(L)]
+                payload = _gather(arr, sel + MSG_HEADER, int(L))
                 self.blocks.setdefault(cid, []).append((base + sel, payload))
 
     def read(self) -> "_Reader":

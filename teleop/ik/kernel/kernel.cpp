@@ -1488,6 +1488,28 @@ NB_MODULE(_kernel, m) {
       .def_prop_ro("position_m", [](const TickRef &r) { return nb::make_tuple(r.p[0], r.p[1], r.p[2]); })
       .def_prop_ro("quat_xyzw", [](const TickRef &r) { return nb::make_tuple(r.q[0], r.q[1], r.q[2], r.q[3]); });
 
+  // gather(buf, offsets, width) -> (n, width) uint8: buf[offsets[i] : offsets[i] + width] side by side (a log
+  // reader's fixed-size payloads out of a decompressed chunk; teleop.replay falls back to numpy without it)
+  m.def("gather", [](nb::handle buf_, nb::handle off_, int64_t width) {
+    if (!PyArray_Check(buf_.ptr()) || !PyArray_Check(off_.ptr())) throw nb::type_error("gather: numpy arrays");
+    PyArrayObject *buf = (PyArrayObject *)buf_.ptr(), *off = (PyArrayObject *)off_.ptr();
+    if (PyArray_TYPE(buf) != NPY_UINT8 || PyArray_NDIM(buf) != 1 || !PyArray_IS_C_CONTIGUOUS(buf))
+      throw nb::type_error("gather: buf must be a 1-d contiguous uint8 array");
+    if (PyArray_TYPE(off) != NPY_INT64 || PyArray_NDIM(off) != 1 || !PyArray_IS_C_CONTIGUOUS(off))
+      throw nb::type_error("gather: offsets must be a 1-d contiguous int64 array");
+    if (width < 0) throw nb::value_error("gather: width < 0");
+    const npy_intp n = PyArray_DIM(off, 0), size = PyArray_DIM(buf, 0);
+    const int64_t *o = (const int64_t *)PyArray_DATA(off);
+    for (npy_intp i = 0; i < n; ++i)
+      if (o[i] < 0 || o[i] + width > size) throw nb::value_error("gather: an offset runs outside the buffer");
+    npy_intp dims[2] = {n, (npy_intp)width};
+    PyObject *out = PyArray_SimpleNew(2, dims, NPY_UINT8);
+    if (!out) throw nb::python_error();
+    const uint8_t *b = (const uint8_t *)PyArray_DATA(buf);
+    uint8_t *d = (uint8_t *)PyArray_DATA((PyArrayObject *)out);
+    for (npy_intp i = 0; i < n; ++i) std::memcpy(d + i * width, b + o[i], (size_t)width);
+    return nb::steal(out);
+  });
   m.attr("ROW_FIELDS") = std::vector<std::string>(ROW_FIELDS, ROW_FIELDS + N_ROW_FIELDS);
   nb::class_<Pipeline>(m, "Pipeline")
       .def("__init__", [](Pipeline *pl, Controller &c, const shaping::Params &sp) { new (pl) Pipeline(c, sp); },
