@@ -397,3 +397,48 @@ def test_sigint_to_the_process_group_finalizes(tmp_path, mode):
     check_file(tmp_path / "rows.bin", make_rows(n))
     assert segments(info["pid"]) == [] and not Path("/dev/shm", info["shm"]).exists()
     check_no_tracker_complaint(err)
+
+
+# ------------------------------------------------------------------------------- offline: write_all
+@pytest.mark.parametrize("parallel", [True, False])
+def test_write_all_gives_every_sink_every_row(tmp_path, parallel):
+    """A finished batch through three sinks at once (forked children for all but the last when parallel):
+    every file bit for bit, the same report as a live recorder's, recorder.json written."""
+    n = 20_000
+    rows = make_rows(n)
+    sinks = [(RAW, {"filename": f"s{j}.bin"}) for j in range(3)]
+    rep = Recorder(DT, tmp_path, sinks, meta={"run": "w"}).write_all(rows, chunk_rows=3000, parallel=parallel)
+    assert (rep["exit"], rep["accepted"], rep["written"], rep["drops"], rep["sink_errors"]) == ("stop", n, n, 0, 0)
+    assert rep["sinks"] == [{"sink": RAW, "rows": n, "lost": 0, "error": None, "errno": None}] * 3
+    for j in range(3):
+        check_file(tmp_path / f"s{j}.bin", rows)
+        assert read_raw(tmp_path / f"s{j}.bin")[0] == {"run": "w"}
+    assert json.loads((tmp_path / "recorder.json").read_text())["written"] == n
+    assert segments(os.getpid()) == []
+
+
+@pytest.mark.parametrize("parallel", [True, False])
+def test_write_all_reports_a_failing_sink_from_its_child(tmp_path, parallel, capfd):
+    """The first sink (a child when parallel) runs out of space: its error and lost rows come back into the
+    report; the other sink is whole."""
+    limit = 64 * 1024
+    rows = make_rows(2500)
+    sinks = [(RAW, {"filename": "small.bin", "max_bytes": limit}), (RAW, {"filename": "full.bin"})]
+    rep = Recorder(DT, tmp_path, sinks).write_all(rows, chunk_rows=50, parallel=parallel)
+    small, full = rep["sinks"]
+    assert small["errno"] == errno.ENOSPC and "write: OSError" in small["error"]
+    assert small["rows"] >= 50 and small["rows"] + small["lost"] == 2500
+    assert (full["rows"], full["lost"], full["error"]) == (2500, 0, None)
+    assert (rep["written"], rep["sink_errors"]) == (2500, 1)
+    check_file(tmp_path / "small.bin", rows[:small["rows"]])
+    check_file(tmp_path / "full.bin", rows)
+    assert "teleop recorder: sink teleop.record.raw_sink:RawSink failed" in capfd.readouterr().err
+
+
+def test_write_all_refuses_rows_of_another_dtype_and_a_live_recorder(tmp_path):
+    rec = Recorder(DT, tmp_path, [(RAW, {})])
+    with pytest.raises(TypeError):
+        rec.write_all(np.zeros(3, row_dtype(2, 2)))
+    with rec:
+        with pytest.raises(RuntimeError):
+            rec.write_all(make_rows(3))

@@ -313,10 +313,13 @@ class Recorder:
         self._release()
         return report
 
-    def write_all(self, rows: np.ndarray, chunk_rows: int = 4096) -> dict:
+    def write_all(self, rows: np.ndarray, chunk_rows: int = 4096, parallel: bool = True) -> dict:
         """Offline: every row of a finished batch (a 1-d array of self.dtype, e.g. a replay's) through the same
-        sinks, in this process, without the ring or the writer process; the sinks get the same open / write / flush / close
-        calls as from the writer. Returns the same report as stop() (and writes recorder.json). Not with
+        sinks, without the ring or the writer process; each sink gets the same open / write / flush / close
+        calls as from the writer. With `parallel` and several sinks, each sink but the last runs in a forked
+        child (the rows shared copy-on-write, its report sent back through a pipe) while this process runs
+        the last: the encoders hold the GIL, so threads would not overlap them. Returns the same report as
+        stop() (and writes recorder.json); a child that dies has its sink's rows counted lost. Not with
         start(): a Recorder is used either live (put) or offline (write_all)."""
         if self._proc is not None:
             raise RuntimeError("Recorder.write_all(): the writer process is running (a live recorder)")
@@ -330,22 +333,35 @@ class Recorder:
         w.cfg = {"sinks": self.sinks, "meta": self.meta}
         with contextlib.suppress(OSError):
             self.run_dir.mkdir(parents=True, exist_ok=True)
+        n = len(rows)
+        hdr[HEAD] = n
+        factories = []
         for j, (spec, kwargs) in enumerate(self.sinks):
             s = {"sink": spec, "obj": None, "rows": 0, "lost": 0, "unflushed": 0, "error": None, "errno": None,
                  "index": j}
             w.sinks.append(s)
-            try:
+            try:  # imported here, before any fork
                 module, _, cls = spec.partition(":")
                 factory = importlib.import_module(module)
                 for part in cls.split("."):
                     factory = getattr(factory, part)
+            except Exception as exc:
+                factory = None
+                w.fail(s, exc, "open")
+            factories.append((factory, kwargs))
+
+        def one(s: dict) -> None:  # open, every row, flush and close: as the writer does for one sink
+            factory, kwargs = factories[s["index"]]
+            if factory is None:
+                s["lost"] = n
+                return
+            try:
                 s["obj"] = factory(run_dir=self.run_dir, meta=self.meta, **kwargs)
             except Exception as exc:
+                s["lost"] = n
                 w.fail(s, exc, "open")
-        hdr[HEAD] = len(rows)
-
-        def feed(s: dict) -> None:
-            for i in range(0, len(rows), chunk_rows):
+                return
+            for i in range(0, n, chunk_rows):
                 part = rows[i:i + chunk_rows]
                 if s["obj"] is None:
                     s["lost"] += len(part)
@@ -358,15 +374,51 @@ class Recorder:
                     continue
                 s["rows"] += len(part)
                 s["unflushed"] += len(part)
+            w.flush_all(close=True, only=s)
 
-        for s in w.sinks:  # one after the other: threads gained ~5 % (the encoders hold the GIL)
-            feed(s)
-        w.tail = len(rows)
+        keys = ("rows", "lost", "unflushed", "error", "errno")
+        children = []
+        if parallel and len(w.sinks) > 1 and hasattr(os, "fork"):
+            for s in w.sinks[:-1]:
+                r, wr = os.pipe()
+                pid = os.fork()
+                if pid == 0:  # the child: this sink only, its counts back through the pipe
+                    code = 0
+                    try:
+                        os.close(r)
+                        one(s)
+                        os.write(wr, json.dumps({k: s[k] for k in keys}).encode())
+                    except BaseException:  # never return into the parent's code
+                        code = 1
+                    finally:
+                        os._exit(code)
+                os.close(wr)
+                children.append((s, pid, r))
+            one(w.sinks[-1])
+        else:
+            for s in w.sinks:
+                one(s)
+        for s, pid, r in children:
+            with os.fdopen(r, "rb") as f:
+                data = f.read()
+            os.waitpid(pid, 0)
+            if data:
+                s.update(json.loads(data))
+                if s["error"]:  # the child's w.fail counted it there
+                    hdr[SINK_ERRORS] += 1
+                    base = SINK0 + SINK_FIELDS * s["index"]
+                    hdr[base:base + SINK_FIELDS] = (s["rows"], s["lost"], 1, s["errno"] or -1)
+                    if not hdr[ERROR]:
+                        hdr[ERROR] = s["errno"] or -1
+            else:
+                s["lost"], s["rows"] = n - s["rows"], 0
+                s["error"], s["errno"] = "write: the sink's process died", -1
+                hdr[SINK_ERRORS] += 1
+        w.tail = n
         hdr[TAIL] = w.tail
-        w.flush_all(close=True)
         w.shm = _NoSegment()
         w.finish("stop")
-        report = {"exit": "stop", "accepted": len(rows), "written": len(rows), "drops": 0,
+        report = {"exit": "stop", "accepted": n, "written": n, "drops": 0,
                   "sink_errors": int(hdr[SINK_ERRORS]),
                   "sinks": [{k: s[k] for k in ("sink", "rows", "lost", "error", "errno")} for s in w.sinks],
                   "exitcode": None}
@@ -521,8 +573,8 @@ class _Writer:
                 s["unflushed"] += k
                 self.hdr[SINK0 + SINK_FIELDS * s["index"]] = s["rows"]
 
-    def flush_all(self, close: bool = False) -> None:
-        for s in self.sinks:
+    def flush_all(self, close: bool = False, only: dict | None = None) -> None:
+        for s in self.sinks if only is None else (only,):
             if s["obj"] is None or not (close or s["unflushed"]):
                 continue
             try:
