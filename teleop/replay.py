@@ -51,7 +51,8 @@ replay.json (the report). The report (a dict, JSON-able apart from ``per_tick``'
                        iterations {recorded, replayed}, joint_distance, abs_dq_cmd (max over joints),
                        q and q_cmd (replayed, nq)
     warnings, speed {wall_s (the replay loop, and writing with out_dir), ticks_per_s, x_realtime, read_s
-                       (load_log's time), x_realtime_with_reading, path ("compiled": every tick in one C++
+                       (load_log's time), x_realtime_with_reading, import_s (importing the sinks' modules,
+                       before the timed region), path ("compiled": every tick in one C++
                        call, teleop.ik.kernel's Pipeline; "python": tick by tick)}, out (the run folder),
                        strict_failed
 ``strict=True`` raises ReplayMismatch (carrying the report, after writing out_dir) on any difference:
@@ -898,6 +899,14 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
     dls = log.deadline_index
     inhibit_after = log.inhibit_tick
     nan = math.nan
+    import_s = 0.0
+    if rec is not None:  # the sinks' modules (the Rerun SDK: ~0.5 s) are start-up, not replay: imported before
+        import importlib  # the timed region, their time reported as import_s
+
+        t_imp = time.perf_counter()
+        for spec, _ in rec.sinks:
+            importlib.import_module(spec.partition(":")[0])
+        import_s = time.perf_counter() - t_imp
     t_wall = time.perf_counter()
     rec_report = None
     compiled = _compiled_pipeline(ctl, sim, cfg, log, robot)
@@ -1012,7 +1021,7 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
         "warnings": warnings,
         "speed": {"wall_s": wall, "ticks_per_s": n / wall if wall > 0 else None,
                   "x_realtime": duration / wall if wall > 0 else None,
-                  "read_s": log.read_s, "path": "compiled" if compiled is not None else "python",
+                  "read_s": log.read_s, "import_s": import_s, "path": "compiled" if compiled is not None else "python",
                   "x_realtime_with_reading": duration / (wall + log.read_s) if wall + log.read_s > 0 else None},
         "out": None if out_dir is None else str(out_dir),
     }
