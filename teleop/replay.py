@@ -750,7 +750,7 @@ def _difference_reasons(r: dict) -> list[str]:
 
 
 def _compiled_pipeline(ctl, sim, cfg, log, robot):
-    """A function log -> rows running every tick of the replay in C++ (teleop.ik.kernel's Pipeline: the
+    """A function log -> (rows, produce) running the replay's ticks in C++ (teleop.ik.kernel's Pipeline: the
     compiled shaping, the kernel's tick and the simulated arm, operation for operation the Python chain's), or
     None where that chain is not available (the numpy path, a shaping option the compiled shaping lacks, or
     TELEOP_REPLAY_PYTHON=1): the Python loop then replays tick by tick."""
@@ -768,16 +768,24 @@ def _compiled_pipeline(ctl, sim, cfg, log, robot):
     except TeleopError:
         return None
 
-    def run(log) -> np.ndarray:
+    def prepare(log, shared: bool = False):
+        """(rows, produce): produce(begin, end) fills rows[begin:end], blocks in order (the pipeline's state
+        carries over); rows in shared memory when `shared` (for Recorder.write_all's children)."""
         from teleop.control.pipeline import kernel_pipeline
+        from teleop.record.recorder import Recorder
 
         pl, offsets, template, dt = kernel_pipeline(ctl, sim, cfg.shaping.to_shaping_config())
         pl.set_rows(offsets, template, float(log.deadline_s[0]), int(log.stamp_ns[0]))
-        rows = np.empty(len(log.tick), dt)
-        pl.run(*_run_args(pl, log), rows)
-        return rows
+        n = len(log.tick)
+        rows = Recorder.shared_rows(dt, n) if shared else np.empty(n, dt)
+        args = _run_args(pl, log)
 
-    return run
+        def produce(begin: int, end: int) -> None:
+            pl.run_range(*args, rows, begin, end)
+
+        return rows, produce
+
+    return prepare
 
 
 def _run_args(pl, log) -> list:
@@ -808,11 +816,6 @@ def _run_args(pl, log) -> list:
     return [recv, seq, session, mode, engaged, p, q, index, np.ascontiguousarray(log.deadline_s, float),
             np.ascontiguousarray(log.deadline_index, np.int64), np.ascontiguousarray(log.tick, np.int64),
             -1 if log.inhibit_tick is None else int(log.inhibit_tick)]
-
-
-def _write_rows(rec, rows: np.ndarray) -> dict:
-    """The replayed rows through the recorder's sinks, in bulk, in this process (Recorder.write_all)."""
-    return rec.write_all(rows)
 
 
 def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=None) -> dict:
@@ -910,8 +913,12 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
     t_wall = time.perf_counter()
     rec_report = None
     compiled = _compiled_pipeline(ctl, sim, cfg, log, robot)
-    if compiled is not None:  # every tick in one call into C++, then the rows written in bulk
-        rows = compiled(log)
+    if compiled is not None:  # every tick in C++ (in blocks while the sinks write them, with out_dir)
+        rows, produce = compiled(log, shared=rec is not None)
+        if rec is not None:
+            rec_report = rec.write_all(rows, produce=produce)
+        else:
+            produce(0, len(rows))
         q_out[:] = rows["q"]
         qc_out[:] = rows["q_cmd"]
         v_out[:] = rows["v_cmd"]
@@ -921,8 +928,6 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
         mode[:] = rows["ctl_mode"]
         iters[:] = rows["iterations"]
         has_goal[:] = ~np.isnan(rows["goal_p"][:, 0])
-        if rec is not None:
-            rec_report = _write_rows(rec, rows)
         n_loop = 0
     else:
         n_loop = n

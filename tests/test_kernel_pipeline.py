@@ -293,9 +293,26 @@ def _parts(log):
 
 def compiled_rows(log, ctl, sim, cfg, robot) -> np.ndarray:
     from teleop.replay import _compiled_pipeline
-    run = _compiled_pipeline(ctl, sim, cfg, log, robot)
-    assert run is not None
-    return run(log)
+    prepare = _compiled_pipeline(ctl, sim, cfg, log, robot)
+    assert prepare is not None
+    rows, produce = prepare(log)
+    produce(0, len(rows))
+    return rows
+
+
+def test_blocks_give_the_rows_of_one_run(logs):
+    """The replay in blocks (run_range, the pipeline's state carried over), in shared memory, as replay --out
+    runs it while the sinks write: the rows of one call, byte for byte."""
+    from teleop.replay import _compiled_pipeline
+    log = logs("clutch")
+    cfg, robot, ctl, sim = _parts(log)
+    whole = compiled_rows(log, ctl, sim, cfg, robot)
+    cfg, robot, ctl, sim = _parts(log)
+    rows, produce = _compiled_pipeline(ctl, sim, cfg, log, robot)(log, shared=True)
+    n = len(rows)
+    for begin in range(0, n, 777):
+        produce(begin, min(n, begin + 777))
+    assert rows.tobytes() == whole.tobytes()
 
 
 def python_rows(log, ctl, sim, cfg, robot) -> np.ndarray:

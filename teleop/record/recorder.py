@@ -313,14 +313,29 @@ class Recorder:
         self._release()
         return report
 
-    def write_all(self, rows: np.ndarray, chunk_rows: int = 4096, parallel: bool = True) -> dict:
-        """Offline: every row of a finished batch (a 1-d array of self.dtype, e.g. a replay's) through the same
-        sinks, without the ring or the writer process; each sink gets the same open / write / flush / close
-        calls as from the writer. With `parallel` and several sinks, each sink but the last runs in a forked
-        child (the rows shared copy-on-write, its report sent back through a pipe) while this process runs
-        the last: the encoders hold the GIL, so threads would not overlap them. Returns the same report as
-        stop() (and writes recorder.json); a child that dies has its sink's rows counted lost. Not with
-        start(): a Recorder is used either live (put) or offline (write_all)."""
+    @staticmethod
+    def shared_rows(dtype: np.dtype, n: int) -> np.ndarray:
+        """n zeroed rows in anonymous shared memory: what write_all's forked children see as it is filled."""
+        import mmap
+
+        dtype = np.dtype(dtype)
+        buf = mmap.mmap(-1, max(1, n * dtype.itemsize))
+        return np.frombuffer(buf, dtype, count=n)
+
+    def write_all(self, rows: np.ndarray, chunk_rows: int = 4096, parallel: bool = True, produce=None,
+                  block_rows: int = 8192) -> dict:
+        """Offline: every row of a batch (a 1-d array of self.dtype, e.g. a replay's) through the same sinks,
+        without the ring or the writer process; each sink gets the same open / write / flush / close calls as
+        from the writer. With `parallel` and several sinks, each sink but the last runs in a forked child (its
+        counts sent back through a pipe) while this process runs the last: the encoders hold the GIL, so
+        threads would not overlap them. `produce(begin, end)`: rows[begin:end] are filled by it, block by block
+        (`block_rows`), in a thread of their own, while the sinks write the blocks already filled (rows must
+        then live in shared memory, `shared_rows`, for the children to see them; an exception in produce is
+        raised here once the sinks are closed). Returns the same report as stop() (and writes recorder.json);
+        a child that dies has its sink's rows counted lost. Not with start(): a Recorder is used either live
+        (put) or offline (write_all)."""
+        import threading
+
         if self._proc is not None:
             raise RuntimeError("Recorder.write_all(): the writer process is running (a live recorder)")
         rows = np.asarray(rows)
@@ -350,55 +365,118 @@ class Recorder:
                 w.fail(s, exc, "open")
             factories.append((factory, kwargs))
 
-        def one(s: dict) -> None:  # open, every row, flush and close: as the writer does for one sink
+        def one(s: dict, ends) -> None:  # open, the rows up to each end in turn, flush and close
             factory, kwargs = factories[s["index"]]
-            if factory is None:
-                s["lost"] = n
-                return
-            try:
-                s["obj"] = factory(run_dir=self.run_dir, meta=self.meta, **kwargs)
-            except Exception as exc:
-                s["lost"] = n
-                w.fail(s, exc, "open")
-                return
-            for i in range(0, n, chunk_rows):
-                part = rows[i:i + chunk_rows]
-                if s["obj"] is None:
-                    s["lost"] += len(part)
-                    continue
+            if factory is not None:
                 try:
-                    s["obj"].write(part)
+                    s["obj"] = factory(run_dir=self.run_dir, meta=self.meta, **kwargs)
                 except Exception as exc:
-                    s["lost"] += len(part)
-                    w.fail(s, exc, "write")
-                    continue
-                s["rows"] += len(part)
-                s["unflushed"] += len(part)
+                    w.fail(s, exc, "open")
+            done = 0
+            for end in ends:
+                for i in range(done, end, chunk_rows):
+                    part = rows[i:min(i + chunk_rows, end)]
+                    if s["obj"] is None:
+                        s["lost"] += len(part)
+                        continue
+                    try:
+                        s["obj"].write(part)
+                    except Exception as exc:
+                        s["lost"] += len(part)
+                        w.fail(s, exc, "write")
+                        continue
+                    s["rows"] += len(part)
+                    s["unflushed"] += len(part)
+                done = max(done, end)
             w.flush_all(close=True, only=s)
 
+        def pipe_ends(fd: int):  # a child's blocks: 8-byte ends until EOF
+            with os.fdopen(fd, "rb") as f:
+                while len(b := f.read(8)) == 8:
+                    yield int.from_bytes(b, "little")
+
         keys = ("rows", "lost", "unflushed", "error", "errno")
-        children = []
-        if parallel and len(w.sinks) > 1 and hasattr(os, "fork"):
-            for s in w.sinks[:-1]:
-                r, wr = os.pipe()
-                pid = os.fork()
-                if pid == 0:  # the child: this sink only, its counts back through the pipe
-                    code = 0
-                    try:
-                        os.close(r)
-                        one(s)
-                        os.write(wr, json.dumps({k: s[k] for k in keys}).encode())
-                    except BaseException:  # never return into the parent's code
-                        code = 1
-                    finally:
-                        os._exit(code)
-                os.close(wr)
-                children.append((s, pid, r))
-            one(w.sinks[-1])
+        children = []  # (sink, pid, report fd, block fd)
+        forking = parallel and len(w.sinks) > 1 and hasattr(os, "fork")
+        for s in (w.sinks[:-1] if forking else ()):
+            r, wr = os.pipe()
+            br, bw = os.pipe()
+            pid = os.fork()
+            if pid == 0:  # the child: this sink only, its counts back through the pipe
+                code = 0
+                try:
+                    os.close(r)
+                    os.close(bw)
+                    for _, _, _, other in children:
+                        os.close(other)
+                    one(s, pipe_ends(br) if produce is not None else [n])
+                    os.write(wr, json.dumps({k: s[k] for k in keys}).encode())
+                except BaseException:  # never return into the parent's code
+                    code = 1
+                finally:
+                    os._exit(code)
+            os.close(wr)
+            os.close(br)
+            children.append((s, pid, r, bw))
+        local = w.sinks[-1:] if forking else w.sinks
+
+        failure = []
+        if produce is None:
+            for _, _, _, bw in children:
+                os.close(bw)
+            for s in local:
+                one(s, [n])
         else:
-            for s in w.sinks:
-                one(s)
-        for s, pid, r in children:
+            cond = threading.Condition()
+            state = {"ready": 0, "done": False}
+
+            def producer() -> None:
+                try:
+                    for begin in range(0, n, block_rows):
+                        end = min(n, begin + block_rows)
+                        produce(begin, end)
+                        for _, _, _, bw in children:
+                            with contextlib.suppress(OSError):
+                                os.write(bw, end.to_bytes(8, "little"))
+                        with cond:
+                            state["ready"] = end
+                            cond.notify_all()
+                except BaseException as exc:  # raised in the caller's thread below
+                    failure.append(exc)
+                finally:
+                    for _, _, _, bw in children:
+                        with contextlib.suppress(OSError):
+                            os.close(bw)
+                    with cond:
+                        state["done"] = True
+                        cond.notify_all()
+
+            def local_ends():
+                seen = 0
+                while True:
+                    with cond:
+                        while state["ready"] == seen and not state["done"]:
+                            cond.wait()
+                        ready, done = state["ready"], state["done"]
+                    if ready > seen:
+                        seen = ready
+                        yield ready
+                    elif done:
+                        return
+
+            thread = threading.Thread(target=producer, name="teleop-write-all-producer")
+            thread.start()
+            try:
+                if len(local) == 1:
+                    one(local[0], local_ends())
+                else:  # no fork: the sinks one after the other, once every row is there
+                    for _ in local_ends():
+                        pass
+                    for s in local:
+                        one(s, [state["ready"]])
+            finally:
+                thread.join()
+        for s, pid, r, _ in children:
             with os.fdopen(r, "rb") as f:
                 data = f.read()
             os.waitpid(pid, 0)
@@ -414,6 +492,8 @@ class Recorder:
                 s["lost"], s["rows"] = n - s["rows"], 0
                 s["error"], s["errno"] = "write: the sink's process died", -1
                 hdr[SINK_ERRORS] += 1
+        if failure:
+            raise failure[0]
         w.tail = n
         hdr[TAIL] = w.tail
         w.shm = _NoSegment()

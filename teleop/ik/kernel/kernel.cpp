@@ -1268,6 +1268,69 @@ struct Pipeline {
   }
 };
 
+// Pipeline.run / run_range (bound below)
+static int64_t pipeline_run(Pipeline &pl, nb::handle recv_, nb::handle seq_, nb::handle session_, nb::handle mode_,
+                     nb::handle engaged_, nb::handle p_, nb::handle q_, nb::handle index_, nb::handle deadline_,
+                     nb::handle dli_, nb::handle ticks_, int64_t inhibit_tick, nb::handle rows_, int64_t begin,
+                     int64_t end) {
+        auto arr = [](nb::handle h, int type, const char *what) {
+          if (!PyArray_Check(h.ptr())) throw nb::type_error((std::string(what) + ": expected a numpy array").c_str());
+          PyArrayObject *a = (PyArrayObject *)h.ptr();
+          if (PyArray_TYPE(a) != type || !PyArray_IS_C_CONTIGUOUS(a))
+            throw nb::type_error((std::string(what) + ": wrong dtype or not C-contiguous").c_str());
+          return a;
+        };
+        PyArrayObject *recv = arr(recv_, NPY_DOUBLE, "recv_s"), *seq = arr(seq_, NPY_INT64, "seq"),
+                      *ses = arr(session_, NPY_INT32, "session"), *mode = arr(mode_, NPY_UINT8, "mode"),
+                      *eng = arr(engaged_, NPY_UINT8, "engaged"), *pp = arr(p_, NPY_DOUBLE, "p"),
+                      *qq = arr(q_, NPY_DOUBLE, "q"), *idx = arr(index_, NPY_INT64, "target_index"),
+                      *dl = arr(deadline_, NPY_DOUBLE, "deadline_s"), *dli = arr(dli_, NPY_INT64, "deadline_index"),
+                      *tk = arr(ticks_, NPY_INT64, "ticks");
+        const npy_intp nt = PyArray_SIZE(recv), n = PyArray_SIZE(dl);
+        if (PyArray_SIZE(seq) != nt || PyArray_SIZE(ses) != nt || PyArray_SIZE(mode) != nt || PyArray_SIZE(eng) != nt ||
+            PyArray_SIZE(pp) != 3 * nt || PyArray_SIZE(qq) != 4 * nt)
+          throw nb::value_error("run: the target columns differ in length");
+        if (PyArray_SIZE(idx) != n || PyArray_SIZE(dli) != n || PyArray_SIZE(tk) != n)
+          throw nb::value_error("run: target_index, deadline_index and ticks must have one entry per deadline");
+        if (!PyArray_Check(rows_.ptr())) throw nb::type_error("rows: expected a numpy structured array");
+        PyArrayObject *rows = (PyArrayObject *)rows_.ptr();
+        const size_t item = pl.rows.row.size();
+        if (!item) throw nb::value_error("run: set_rows first");
+        if (!PyArray_IS_C_CONTIGUOUS(rows) || PyArray_NDIM(rows) != 1 || PyArray_SIZE(rows) != n ||
+            (size_t)PyArray_ITEMSIZE(rows) != item || !PyArray_ISWRITEABLE(rows))
+          throw nb::value_error("rows: a writable 1-d array of len(deadlines) rows of the row dtype");
+        std::vector<shaping::Target> tg((size_t)nt);
+        const double *rv = (const double *)PyArray_DATA(recv), *pv = (const double *)PyArray_DATA(pp),
+                     *qv = (const double *)PyArray_DATA(qq);
+        const int64_t *sv = (const int64_t *)PyArray_DATA(seq);
+        const int32_t *ssv = (const int32_t *)PyArray_DATA(ses);
+        const uint8_t *mv = (const uint8_t *)PyArray_DATA(mode), *ev = (const uint8_t *)PyArray_DATA(eng);
+        for (npy_intp j = 0; j < nt; ++j) {
+          shaping::Target &t = tg[j];
+          t.recv_s = rv[j]; t.seq = sv[j]; t.session = ssv[j]; t.frame = 0; t.mode = mv[j]; t.engaged = ev[j] != 0;
+          std::copy(pv + 3 * j, pv + 3 * j + 3, t.p); std::copy(qv + 4 * j, qv + 4 * j + 4, t.q);
+        }
+        const int64_t *iv = (const int64_t *)PyArray_DATA(idx), *dliv = (const int64_t *)PyArray_DATA(dli),
+                      *tkv = (const int64_t *)PyArray_DATA(tk);
+        const double *dlv = (const double *)PyArray_DATA(dl);
+        for (npy_intp j = 0; j < n; ++j)
+          if (iv[j] >= nt || iv[j] < -1) throw nb::value_error("run: a target index is out of range (-1: none)");
+        if (end < 0) end = n;
+        if (begin < 0 || begin > end || end > n) throw nb::value_error("run: begin / end outside the ticks");
+        uint8_t *out = (uint8_t *)PyArray_DATA(rows);
+        {
+          nb::gil_scoped_release unlocked;  // C++ only from here: nothing touches Python objects
+          for (npy_intp i = begin; i < end; ++i) {
+            const shaping::Target *t = iv[i] >= 0 ? &tg[iv[i]] : nullptr;
+            const int code = pl.step(t, dlv[i]);
+            pl.rows.fill(i, dliv[i], dlv[i], NaN, NaN, t, pl.shaper.reference(), pl.st, pl.q_start, pl.q_cmd, code);
+            std::memcpy(out + i * item, pl.rows.row.data(), item);
+            if (inhibit_tick >= 0 && tkv[i] == inhibit_tick && !pl.st.inhibit) pl.st.inhibit = true;
+          }
+        }
+        return (int64_t)(end - begin);
+}
+
 void bind_shaping(nb::module_ &m);  // shaping_bind.cpp: the reference shaping (shaping.hpp)
 
 NB_MODULE(_kernel, m) {
@@ -1597,61 +1660,12 @@ NB_MODULE(_kernel, m) {
       .def("run", [](Pipeline &pl, nb::handle recv_, nb::handle seq_, nb::handle session_, nb::handle mode_,
                      nb::handle engaged_, nb::handle p_, nb::handle q_, nb::handle index_, nb::handle deadline_,
                      nb::handle dli_, nb::handle ticks_, int64_t inhibit_tick, nb::handle rows_) {
-        auto arr = [](nb::handle h, int type, const char *what) {
-          if (!PyArray_Check(h.ptr())) throw nb::type_error((std::string(what) + ": expected a numpy array").c_str());
-          PyArrayObject *a = (PyArrayObject *)h.ptr();
-          if (PyArray_TYPE(a) != type || !PyArray_IS_C_CONTIGUOUS(a))
-            throw nb::type_error((std::string(what) + ": wrong dtype or not C-contiguous").c_str());
-          return a;
-        };
-        PyArrayObject *recv = arr(recv_, NPY_DOUBLE, "recv_s"), *seq = arr(seq_, NPY_INT64, "seq"),
-                      *ses = arr(session_, NPY_INT32, "session"), *mode = arr(mode_, NPY_UINT8, "mode"),
-                      *eng = arr(engaged_, NPY_UINT8, "engaged"), *pp = arr(p_, NPY_DOUBLE, "p"),
-                      *qq = arr(q_, NPY_DOUBLE, "q"), *idx = arr(index_, NPY_INT64, "target_index"),
-                      *dl = arr(deadline_, NPY_DOUBLE, "deadline_s"), *dli = arr(dli_, NPY_INT64, "deadline_index"),
-                      *tk = arr(ticks_, NPY_INT64, "ticks");
-        const npy_intp nt = PyArray_SIZE(recv), n = PyArray_SIZE(dl);
-        if (PyArray_SIZE(seq) != nt || PyArray_SIZE(ses) != nt || PyArray_SIZE(mode) != nt || PyArray_SIZE(eng) != nt ||
-            PyArray_SIZE(pp) != 3 * nt || PyArray_SIZE(qq) != 4 * nt)
-          throw nb::value_error("run: the target columns differ in length");
-        if (PyArray_SIZE(idx) != n || PyArray_SIZE(dli) != n || PyArray_SIZE(tk) != n)
-          throw nb::value_error("run: target_index, deadline_index and ticks must have one entry per deadline");
-        if (!PyArray_Check(rows_.ptr())) throw nb::type_error("rows: expected a numpy structured array");
-        PyArrayObject *rows = (PyArrayObject *)rows_.ptr();
-        const size_t item = pl.rows.row.size();
-        if (!item) throw nb::value_error("run: set_rows first");
-        if (!PyArray_IS_C_CONTIGUOUS(rows) || PyArray_NDIM(rows) != 1 || PyArray_SIZE(rows) != n ||
-            (size_t)PyArray_ITEMSIZE(rows) != item || !PyArray_ISWRITEABLE(rows))
-          throw nb::value_error("rows: a writable 1-d array of len(deadlines) rows of the row dtype");
-        std::vector<shaping::Target> tg((size_t)nt);
-        const double *rv = (const double *)PyArray_DATA(recv), *pv = (const double *)PyArray_DATA(pp),
-                     *qv = (const double *)PyArray_DATA(qq);
-        const int64_t *sv = (const int64_t *)PyArray_DATA(seq);
-        const int32_t *ssv = (const int32_t *)PyArray_DATA(ses);
-        const uint8_t *mv = (const uint8_t *)PyArray_DATA(mode), *ev = (const uint8_t *)PyArray_DATA(eng);
-        for (npy_intp j = 0; j < nt; ++j) {
-          shaping::Target &t = tg[j];
-          t.recv_s = rv[j]; t.seq = sv[j]; t.session = ssv[j]; t.frame = 0; t.mode = mv[j]; t.engaged = ev[j] != 0;
-          std::copy(pv + 3 * j, pv + 3 * j + 3, t.p); std::copy(qv + 4 * j, qv + 4 * j + 4, t.q);
-        }
-        const int64_t *iv = (const int64_t *)PyArray_DATA(idx), *dliv = (const int64_t *)PyArray_DATA(dli),
-                      *tkv = (const int64_t *)PyArray_DATA(tk);
-        const double *dlv = (const double *)PyArray_DATA(dl);
-        for (npy_intp j = 0; j < n; ++j)
-          if (iv[j] >= nt || iv[j] < -1) throw nb::value_error("run: a target index is out of range (-1: none)");
-        uint8_t *out = (uint8_t *)PyArray_DATA(rows);
-        {
-          nb::gil_scoped_release unlocked;  // C++ only from here: nothing touches Python objects
-          for (npy_intp i = 0; i < n; ++i) {
-            const shaping::Target *t = iv[i] >= 0 ? &tg[iv[i]] : nullptr;
-            const int code = pl.step(t, dlv[i]);
-            pl.rows.fill(i, dliv[i], dlv[i], NaN, NaN, t, pl.shaper.reference(), pl.st, pl.q_start, pl.q_cmd, code);
-            std::memcpy(out + i * item, pl.rows.row.data(), item);
-            if (inhibit_tick >= 0 && tkv[i] == inhibit_tick && !pl.st.inhibit) pl.st.inhibit = true;
-          }
-        }
-        return (int64_t)n;
-      });
+        return pipeline_run(pl, recv_, seq_, session_, mode_, engaged_, p_, q_, index_, deadline_, dli_, ticks_,
+                            inhibit_tick, rows_, 0, -1);
+      })
+      // run_range(... the same ..., rows, begin, end): ticks begin..end-1 only, continuing the pipeline's state
+      // (blocks of a replay, run one after the other, give the rows of one run)
+      .def("run_range", &pipeline_run);
 
   nb::class_<SolveParams>(m, "SolveParams")
       .def(nb::init<>())
