@@ -442,3 +442,43 @@ def test_write_all_refuses_rows_of_another_dtype_and_a_live_recorder(tmp_path):
     with rec:
         with pytest.raises(RuntimeError):
             rec.write_all(make_rows(3))
+
+
+@pytest.mark.parametrize("parallel", [True, False])
+def test_write_all_writes_blocks_as_they_are_produced(tmp_path, parallel):
+    """produce(begin, end) fills shared rows block by block in a thread while the sinks (one in a forked child
+    when parallel) write what is done: every file bit for bit, every block produced once, in order."""
+    n = 10_000
+    src = make_rows(n)
+    rows = Recorder.shared_rows(DT, n)
+    calls = []
+
+    def produce(begin, end):
+        calls.append((begin, end))
+        rows[begin:end] = src[begin:end]
+
+    sinks = [(RAW, {"filename": "a.bin"}), (RAW, {"filename": "b.bin"})]
+    rep = Recorder(DT, tmp_path, sinks).write_all(rows, chunk_rows=700, parallel=parallel, produce=produce,
+                                                  block_rows=1500)
+    assert calls == [(b, min(n, b + 1500)) for b in range(0, n, 1500)]
+    assert (rep["written"], rep["sink_errors"]) == (n, 0)
+    assert [s["rows"] for s in rep["sinks"]] == [n, n]
+    check_file(tmp_path / "a.bin", src)
+    check_file(tmp_path / "b.bin", src)
+
+
+def test_write_all_raises_what_produce_raised_after_closing_the_sinks(tmp_path):
+    n = 5000
+    src = make_rows(n)
+    rows = Recorder.shared_rows(DT, n)
+
+    def produce(begin, end):
+        if begin >= 2000:
+            raise RuntimeError("the replay failed")
+        rows[begin:end] = src[begin:end]
+
+    sinks = [(RAW, {"filename": "a.bin"}), (RAW, {"filename": "b.bin"})]
+    with pytest.raises(RuntimeError, match="the replay failed"):
+        Recorder(DT, tmp_path, sinks).write_all(rows, produce=produce, block_rows=1000)
+    check_file(tmp_path / "a.bin", src[:2000])  # what was produced is written and the files are closed
+    check_file(tmp_path / "b.bin", src[:2000])
