@@ -370,8 +370,10 @@ class _Reader:
                                   "(not teleop's layout for this robot)")
         keys = np.concatenate([k for k, _ in blocks])
         data = np.concatenate([b for _, b in blocks])
-        data = data[np.argsort(keys, kind="stable")]
-        return codec.decode(np.ascontiguousarray(data).tobytes()).copy()
+        order = np.argsort(keys, kind="stable")
+        if np.any(order != np.arange(len(order))):  # file order already, from one writer: no copy then
+            data = data[order]
+        return codec.decode(np.ascontiguousarray(data))  # a view of an array of our own (writable)
 
 
 def _flatten(cfg: dict) -> dict:
