@@ -548,9 +548,7 @@ def test_bench_zenoh_smoke():
 
     d = bench_zenoh(duration_s=1.0, variants=("transport", "zenoh"), progress=False)
     t, z = d["variants"]["transport"], d["variants"]["zenoh"]
-    # the publisher's congestion control is "drop" (a congested link loses targets, it never blocks the
-    # operator): on a loaded machine a few can go (1993 of 2000 seen once in CI); the bench reports the count
-    assert t["sent"] == 2000 and 0.9 * t["sent"] <= t["received"] <= t["sent"]
+    assert t["received"] == t["sent"] == 2000
     src = z["source"]
     assert 0 < src["read"] <= z["targets_sent"] and src["rejected"] == dict.fromkeys(REJECT_REASONS, 0)
     assert z["targets_returned"] == src["returned"] and z["targets_measured"] > 0
