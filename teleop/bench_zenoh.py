@@ -2,7 +2,9 @@
 
 Variants, one after the other (each a sender in its own process, as in real use):
 - ``transport``: zenoh alone. 2000 target payloads, one every 2 ms, from a sender process to a session in
-  this process over tcp/127.0.0.1 (scouting off), received by a blocking FIFO handler: send -> receive.
+  this process over tcp/127.0.0.1 (scouting off), received by a blocking FIFO handler: send -> receive. Its
+  publisher blocks on congestion instead of dropping (every payload is counted; under load the operator's
+  dropping publisher lost up to 5 % here), so its latency is that of delivered-all-the-same transport.
 - ``udp``: the live loop (``teleop.runner.run``, the `teleop run` defaults, no run folder) fed over UDP by a
   sender process: the baseline.
 - ``zenoh``: the same loop fed over zenoh (ZenohSource) by a sender process (ZenohSender).
@@ -73,19 +75,23 @@ class _Probe:
         return getattr(self._src, name)
 
 
-def _sender_cmd(url: str, rate_hz: float, duration_s: float, connect: str | None = None) -> list[str]:
-    cmd = [sys.executable, "-m", "teleop.bench_zenoh", "send", url, str(rate_hz), str(duration_s)]
+def _sender_cmd(url: str, rate_hz: float, duration_s: float, connect: str | None = None,
+                reliable: bool = False) -> list[str]:
+    cmd = [sys.executable, "-m", "teleop.bench_zenoh", "send", url, str(rate_hz), str(duration_s),
+           "reliable" if reliable else "drop"]
     return cmd + ([connect] if connect else [])
 
 
-def _send_main(url: str, rate_hz: float, duration_s: float, connect: str | None) -> None:
-    """The sender process: after SENDER_LEAD_S, relative targets on a small circle, t = monotonic at the send."""
+def _send_main(url: str, rate_hz: float, duration_s: float, connect: str | None, reliable: bool = False) -> None:
+    """The sender process: after SENDER_LEAD_S, relative targets on a small circle, t = monotonic at the send.
+    reliable: zenoh puts block while the link is congested instead of dropping (the transport variant, which
+    counts every delivery; the live variants keep the operator's drop)."""
     from teleop.sender import make_sender
     from teleop.zenoh_net import Endpoints
 
     ep = Endpoints.client_side((connect,)) if connect else None
     t_launch = time.monotonic()
-    with make_sender(url, endpoints=ep) as tx:
+    with make_sender(url, endpoints=ep, drop=not reliable) as tx:
         while time.monotonic() < t_launch + SENDER_LEAD_S:
             time.sleep(0.01)
         n = int(duration_s * rate_hz)
@@ -123,9 +129,16 @@ def _transport(say) -> dict:
         rx = threading.Thread(target=receive, daemon=True)
         rx.start()
         n_s = TRANSPORT_MESSAGES * TRANSPORT_PERIOD_S
-        proc = subprocess.Popen(_sender_cmd(f"zenoh:{KEY}", 1.0 / TRANSPORT_PERIOD_S, n_s, f"tcp/127.0.0.1:{port}"))
+        proc = subprocess.Popen(_sender_cmd(f"zenoh:{KEY}", 1.0 / TRANSPORT_PERIOD_S, n_s, f"tcp/127.0.0.1:{port}",
+                                            reliable=True))
         proc.wait(timeout=SENDER_LEAD_S + n_s + 60)
-        rx.join(timeout=2.0)  # the last samples may still be in flight
+        # the samples still queued or in flight: wait while the receiver makes progress (a loaded machine
+        # can leave it seconds behind), and undeclare only once it is done or has stalled for 3 s
+        seen, stalled = -1, time.monotonic()
+        while rx.is_alive() and time.monotonic() - stalled < 3.0:
+            rx.join(timeout=0.1)
+            if len(lat) != seen:
+                seen, stalled = len(lat), time.monotonic()
         sub.undeclare()
         rx.join(timeout=2.0)
     finally:
@@ -282,7 +295,8 @@ def format_zenoh_table(d: dict) -> str:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) >= 5 and sys.argv[1] == "send":
-        _send_main(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5] if len(sys.argv) > 5 else None)
+    if len(sys.argv) >= 6 and sys.argv[1] == "send" and sys.argv[5] in ("reliable", "drop"):
+        _send_main(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[6] if len(sys.argv) > 6 else None,
+                   reliable=sys.argv[5] == "reliable")
     else:
-        sys.exit("usage: python -m teleop.bench_zenoh send URL RATE_HZ DURATION_S [CONNECT]")
+        sys.exit("usage: python -m teleop.bench_zenoh send URL RATE_HZ DURATION_S reliable|drop [CONNECT]")

@@ -80,10 +80,13 @@ class ZenohSender(_TargetSender):
     endpoints: teleop.zenoh_net.Endpoints (default: connect to tcp/127.0.0.1:7447, listen on nothing).
     wait_s: the constructor waits up to this long for a subscriber on the key (the run), so the first
       targets are not published to nobody; `matched` says whether one was there. Fire-and-forget after that.
+    drop: False blocks a put while the link is congested instead of dropping it (`teleop bench zenoh`'s
+      transport variant, which counts deliveries; an operator's stream keeps the default).
     send() raises OSError when zenoh refuses the put (as a socket error would).
     """
 
-    def __init__(self, url: str, session: str | None = None, endpoints=None, wait_s: float = 5.0):
+    def __init__(self, url: str, session: str | None = None, endpoints=None, wait_s: float = 5.0,
+                 drop: bool = True):
         import zenoh
 
         from teleop.zenoh_net import Endpoints, check_key, open_session, parse_zenoh_url
@@ -96,7 +99,8 @@ class ZenohSender(_TargetSender):
         try:
             self._pub = self._z.declare_publisher(self.key, encoding=zenoh.Encoding.APPLICATION_JSON, express=True,
                                                   priority=zenoh.Priority.REAL_TIME,
-                                                  congestion_control=zenoh.CongestionControl.DROP)
+                                                  congestion_control=zenoh.CongestionControl.DROP if drop
+                                                  else zenoh.CongestionControl.BLOCK)
         except BaseException:
             self._z.close()
             raise
@@ -125,10 +129,10 @@ class ZenohSender(_TargetSender):
             self._z.close()
 
 
-def make_sender(url: str, session: str | None = None, endpoints=None):
-    """UdpSender for udp://HOST:PORT, ZenohSender for zenoh:KEY (endpoints: zenoh only)."""
+def make_sender(url: str, session: str | None = None, endpoints=None, drop: bool = True):
+    """UdpSender for udp://HOST:PORT, ZenohSender for zenoh:KEY (endpoints, drop: zenoh only)."""
     if url.startswith("zenoh:"):
-        return ZenohSender(url, session=session, endpoints=endpoints)
+        return ZenohSender(url, session=session, endpoints=endpoints, drop=drop)
     return UdpSender(url, session=session)
 
 
