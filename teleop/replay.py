@@ -188,9 +188,8 @@ def _gather(buf: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
     numpy's fancy indexing (the same bytes)."""
     from teleop.ik import kernel as kernel_mod
 
-    k = kernel_mod._kernel if kernel_mod.available() else None
-    if k is not None and hasattr(k, "gather"):
-        return k.gather(buf, np.ascontiguousarray(offsets, np.int64), width)
+    if kernel_mod.available():
+        return kernel_mod._kernel.gather(buf, np.ascontiguousarray(offsets, np.int64), width)
     return buf[offsets[:, None] + np.arange(width)]
 
 
@@ -762,9 +761,6 @@ def _compiled_pipeline(ctl, sim, cfg, log, robot):
         return None
     from teleop.control.shaping_kernel import params_of
 
-    k = ctl.kernel._kernel
-    if not hasattr(k, "Pipeline"):
-        return None
     try:
         params_of(cfg.shaping.to_shaping_config())  # raises for an option the compiled shaping lacks
     except TeleopError:
@@ -906,11 +902,11 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
     nan = math.nan
     import_s = 0.0
     if rec is not None:  # the sinks' modules (the Rerun SDK: ~0.5 s) are start-up, not replay: imported before
-        import importlib  # the timed region, their time reported as import_s
+        from teleop.record.recorder import sink_factory  # the timed region, their time reported as import_s
 
         t_imp = time.perf_counter()
         for spec, _ in rec.sinks:
-            importlib.import_module(spec.partition(":")[0])
+            sink_factory(spec)
         import_s = time.perf_counter() - t_imp
     t_wall = time.perf_counter()
     rec_report = None

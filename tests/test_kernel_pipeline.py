@@ -76,24 +76,14 @@ class ClutchSource:
         self.seq: dict = {}
         self.counts = {"relative": 0, "absolute": 0, "released": 0}
 
+    # (until t, then: session, mode, engaged, position offset; None: silence)
+    PHASES = ((0.5, ("left", "relative", True, 0.0)), (0.7, ("left", "relative", False, 0.0)),
+              (1.2, ("left", "relative", True, 0.0)), (1.26, None), (1.8, ("right", "relative", True, 3.0)),
+              (2.2, ("right", "absolute", True, 0.0)), (2.6, ("right", "relative", True, 3.0)), (3.3, None),
+              (math.inf, ("left", "relative", True, 0.0)))
+
     def _phase(self, t):
-        if t < 0.5:
-            return "left", "relative", True, 0.0
-        if t < 0.7:
-            return "left", "relative", False, 0.0
-        if t < 1.2:
-            return "left", "relative", True, 0.0
-        if t < 1.26:
-            return None
-        if t < 1.8:
-            return "right", "relative", True, 3.0
-        if t < 2.2:
-            return "right", "absolute", True, 0.0
-        if t < 2.6:
-            return "right", "relative", True, 3.0
-        if t < 3.3:
-            return None
-        return "left", "relative", True, 0.0
+        return next(ph for until, ph in self.PHASES if t < until)
 
     def poll(self):
         from teleop.sources.base import Target

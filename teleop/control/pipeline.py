@@ -60,19 +60,17 @@ def kernel_pipeline(controller: Controller, arm: SimulatedArm, shaping: ShapingC
 
 
 class _Applied:
-    """What the live loop reads of a compiled tick's reference: new_target and receive_time_s."""
+    """What the live loop reads of a compiled tick's reference: new_target and receive_time_s (one object,
+    updated every tick)."""
 
     __slots__ = ("new_target", "receive_time_s")
-
-    def __init__(self, new_target: bool, receive_time_s: float):
-        self.new_target, self.receive_time_s = new_target, receive_time_s
 
 
 class CompiledPipeline:
     """Pipeline on the C++ kernel (teleop.ik.kernel's Pipeline): the compiled shaping, the kernel's tick and the
     simulated arm in one call a tick, the same bits as Pipeline with the same controller
     (tests/test_kernel_pipeline.py). ``step(target, t) -> (applied, q_command, status)`` where `applied` carries
-    only the reference's new_target and receive_time_s; ``state`` is the controller's KernelState (live: its
+    only the reference's new_target and receive_time_s (the same object every tick, overwritten); ``state`` is the controller's KernelState (live: its
     inhibit can be set); ``rows(nq, nv, method)`` a RowFiller stand-in writing the log row in C++. The arm object
     handed in gives the initial state and constants; it is not stepped (``q`` is the compiled arm's)."""
 
@@ -81,13 +79,14 @@ class CompiledPipeline:
         from teleop.control.shaping_kernel import MODES
 
         self.controller, self.arm = controller, arm
-        self._pl, self._offsets, self._template, self._dtype = kernel_pipeline(controller, arm, shaping)
-        self._pl.set_rows(self._offsets, self._template, 0.0, 0)
+        self._pl, offsets, template, _ = kernel_pipeline(controller, arm, shaping)
+        self._pl.set_rows(offsets, template, 0.0, 0)
         self.state = KernelState(self._pl.state)
         self._statuses = tuple(Status)
         self._modes = MODES
         self._sessions: dict = {}
         self._tick, self._tick_target = self._pl.tick, self._pl.tick_target
+        self._applied = _Applied()
 
     @property
     def q(self) -> np.ndarray:
@@ -105,7 +104,9 @@ class CompiledPipeline:
                 t, float(target.receive_time_s), int(target.seq), sid, self._modes.get(target.mode, len(self._modes)),
                 bool(target.engaged), np.ascontiguousarray(target.position_m, float),
                 np.ascontiguousarray(target.quat_xyzw, float))
-        return _Applied(new, recv), q_cmd, self._statuses[code]
+        a = self._applied
+        a.new_target, a.receive_time_s = new, recv
+        return a, q_cmd, self._statuses[code]
 
     def rows(self) -> "_CompiledRows":
         return _CompiledRows(self)

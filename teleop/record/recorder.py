@@ -352,14 +352,10 @@ class Recorder:
         hdr[HEAD] = n
         factories = []
         for j, (spec, kwargs) in enumerate(self.sinks):
-            s = {"sink": spec, "obj": None, "rows": 0, "lost": 0, "unflushed": 0, "error": None, "errno": None,
-                 "index": j}
+            s = _sink_entry(spec, j)
             w.sinks.append(s)
             try:  # imported here, before any fork
-                module, _, cls = spec.partition(":")
-                factory = importlib.import_module(module)
-                for part in cls.split("."):
-                    factory = getattr(factory, part)
+                factory = sink_factory(spec)
             except Exception as exc:
                 factory = None
                 w.fail(s, exc, "open")
@@ -562,6 +558,21 @@ def _writer_main(config_json: str) -> None:
         w.release()
 
 
+def _sink_entry(spec: str, index: int) -> dict:
+    """A sink's bookkeeping in the writer (and in Recorder.write_all)."""
+    return {"sink": spec, "obj": None, "rows": 0, "lost": 0, "unflushed": 0, "error": None, "errno": None,
+            "index": index}
+
+
+def sink_factory(spec: str):
+    """The class (or callable) named by a sink spec "module:Class" (or "module:Outer.Inner")."""
+    module, _, cls = spec.partition(":")
+    factory = importlib.import_module(module)
+    for part in cls.split("."):
+        factory = getattr(factory, part)
+    return factory
+
+
 class _NoSegment:
     """write_all's stand-in for the shared segment: _Writer.finish stores its report there."""
 
@@ -597,15 +608,10 @@ class _Writer:
         with contextlib.suppress(OSError):
             self.run_dir.mkdir(parents=True, exist_ok=True)  # else the sinks fail and say why
         for j, (spec, kwargs) in enumerate(self.cfg["sinks"]):
-            s = {"sink": spec, "obj": None, "rows": 0, "lost": 0, "unflushed": 0, "error": None,
-                 "errno": None, "index": j}
+            s = _sink_entry(spec, j)
             self.sinks.append(s)
             try:
-                module, _, cls = spec.partition(":")
-                factory = importlib.import_module(module)
-                for part in cls.split("."):
-                    factory = getattr(factory, part)
-                s["obj"] = factory(run_dir=self.run_dir, meta=self.cfg["meta"], **kwargs)
+                s["obj"] = sink_factory(spec)(run_dir=self.run_dir, meta=self.cfg["meta"], **kwargs)
             except Exception as exc:
                 self.fail(s, exc, "open")
         self.hdr[STATUS] = RUNNING
