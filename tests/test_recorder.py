@@ -400,9 +400,9 @@ def test_sigint_to_the_process_group_finalizes(tmp_path, mode):
 
 
 # ------------------------------------------------------------------------------- offline: write_all
-@pytest.mark.parametrize("parallel", [True, False])
+@pytest.mark.parametrize("parallel", ["thread", "fork", False])
 def test_write_all_gives_every_sink_every_row(tmp_path, parallel):
-    """A finished batch through three sinks at once (forked children for all but the last when parallel):
+    """A finished batch through three sinks at once (threads, or forked children for all but the last):
     every file bit for bit, the same report as a live recorder's, recorder.json written."""
     n = 20_000
     rows = make_rows(n)
@@ -417,9 +417,9 @@ def test_write_all_gives_every_sink_every_row(tmp_path, parallel):
     assert segments(os.getpid()) == []
 
 
-@pytest.mark.parametrize("parallel", [True, False])
+@pytest.mark.parametrize("parallel", ["thread", "fork", False])
 def test_write_all_reports_a_failing_sink_from_its_child(tmp_path, parallel, capfd):
-    """The first sink (a child when parallel) runs out of space: its error and lost rows come back into the
+    """The first sink (a thread, or a child) runs out of space: its error and lost rows come back into the
     report; the other sink is whole."""
     limit = 64 * 1024
     rows = make_rows(2500)
@@ -444,10 +444,10 @@ def test_write_all_refuses_rows_of_another_dtype_and_a_live_recorder(tmp_path):
             rec.write_all(make_rows(3))
 
 
-@pytest.mark.parametrize("parallel", [True, False])
+@pytest.mark.parametrize("parallel", ["thread", "fork", False])
 def test_write_all_writes_blocks_as_they_are_produced(tmp_path, parallel):
-    """produce(begin, end) fills shared rows block by block in a thread while the sinks (one in a forked child
-    when parallel) write what is done: every file bit for bit, every block produced once, in order."""
+    """produce(begin, end) fills shared rows block by block in a thread while the sinks (in threads, or one in a
+    forked child) write what is done: every file bit for bit, every block produced once, in order."""
     n = 10_000
     src = make_rows(n)
     rows = Recorder.shared_rows(DT, n)

@@ -10,7 +10,11 @@ Chunks are built in bulk (no per-message Python): each channel's CDR is packed f
 per tick, and a mask compacts the frames into the chunk, so the chunk's records are in tick order
 (= log-time order) with the channels of a tick together. One Chunk per flush (or per `chunk_rows`
 rows), zstd-compressed, followed by its Message Index records, written with one write call; the
-summary (schemas, channels, statistics, chunk and metadata indexes) is written by close(). An
+summary (schemas, channels, statistics, chunk and metadata indexes) is written by close(). With the C++
+kernel built, the frames are assembled by its FrameEncoder (encoder="auto"/"compiled"; ~10x faster than
+numpy, which stays the reference, encoder="numpy" or TELEOP_MCAP_NUMPY=1): the sink compiles each channel's
+CDR layout into a byte template and copy operations from the row's fields, and both write the same bytes
+(tests/test_mcap_frames.py); a chunk with a session that is not valid UTF-8 goes through numpy. An
 unfinalized file (a crash) is a valid MCAP prefix that ends after the last flushed chunk: a streaming
 reader (mcap.stream_reader.StreamReader, `rerun mcap convert --recover`) recovers every message up to
 the last flush.
@@ -267,6 +271,18 @@ def _canon(q: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ mcap records
+def _merge_copies(ops: list[list[int]]) -> list[list[int]]:
+    """Adjacent COPY operations (kind 0) whose source and destination both continue: one operation."""
+    out: list[list[int]] = []
+    for o in ops:
+        p = out[-1] if out else None
+        if p is not None and o[0] == 0 and p[0] == 0 and p[1] + p[3] == o[1] and p[2] + p[3] == o[2]:
+            p[3] += o[3]
+        else:
+            out.append(list(o))
+    return out
+
+
 def _rec(op: int, body: bytes) -> bytes:
     return struct.pack("<BQ", op, len(body)) + body
 
@@ -330,7 +346,8 @@ class McapSink:
     accepts_stats = True  # the Recorder passes its counters (drops) to close(stats)
 
     def __init__(self, run_dir, meta: dict, filename: str = "run.mcap", tf_every: int = 10,
-                 compression: str | None = "zstd", chunk_rows: int = 4096, fsync: bool = False):
+                 compression: str | None = "zstd", chunk_rows: int = 4096, fsync: bool = False,
+                 encoder: str = "auto"):
         missing = [k for k in REQUIRED_META if k not in meta]
         if missing:
             raise ValueError(f"McapSink: meta lacks {', '.join(missing)}")
@@ -385,6 +402,8 @@ class McapSink:
             "/tf_static": cdr.TFMessageCodec(self.links.static_edges),
         }
         self._frame_setup()
+        self._frames = self._frame_encoder(encoder)
+        self.encoder = "numpy" if self._frames is None else "compiled"
 
         # state
         self.path = Path(run_dir) / filename
@@ -454,6 +473,110 @@ class McapSink:
             if topic in PER_TICK_TOPICS:
                 mask[o:o + MSG_HEADER + w] = True
         self._mask_template = mask
+
+    def _frame_encoder(self, which: str):
+        """The compiled frame assembler (teleop.ik.kernel's FrameEncoder) running this sink's frame as a program:
+        per slot a payload template (the codec's constant bytes) and copy operations from the row's fields
+        (or, for /tf, from its transforms computed in numpy); None for the numpy encoder ("numpy", or "auto"
+        without the kernel or with TELEOP_MCAP_NUMPY=1). Both write the same bytes (tests/test_mcap_frames.py)."""
+        if which not in ("auto", "numpy", "compiled"):
+            raise ValueError(f"McapSink: encoder must be 'auto', 'numpy' or 'compiled', not {which!r}")
+        if which == "numpy" or (which == "auto" and os.environ.get("TELEOP_MCAP_NUMPY") == "1"):
+            return None
+        from teleop.ik import kernel as kernel_mod
+
+        if not kernel_mod.available() or not hasattr(kernel_mod._kernel, "FrameEncoder"):
+            if which == "compiled":
+                raise ValueError("McapSink: encoder='compiled' needs the C++ kernel (teleop.ik.kernel)")
+            return None
+        K = kernel_mod._kernel
+        ops = {name: i for i, name in enumerate(K.FRAME_OPS)}
+        rf = self.dtype.fields
+        fe = K.FrameEncoder(self.dtype.itemsize, rf["stamp_ns"][1], rf["tick"][1], rf["has_target"][1],
+                            rf["session"][1], rf["session"][0].itemsize, self.tf_every)
+        pos_iq, cont = self._pos_iq, set(int(k) for k in self._pos_cont)
+        m = len(self.links.edges)
+
+        def program(codec: cdr.Codec, topic: str, nb: int | None = None) -> list[list[int]]:
+            """The codec's fields as operations; every field must be accounted for."""
+            out: list[list[int]] = []
+            done: set[str] = set()
+
+            def row(field: str, name: str, byte0: int = 0, nbytes: int | None = None) -> None:
+                """COPY of the row field's bytes [byte0, byte0 + nbytes) to the codec field `name`."""
+                fdt, off = codec.dtype.fields[name][:2]
+                rdt, roff = rf[field][:2]
+                nbytes = fdt.itemsize if nbytes is None else nbytes
+                if fdt.base != rdt.base or nbytes != fdt.itemsize or byte0 + nbytes > rdt.itemsize:
+                    raise ValueError(f"McapSink: {topic}.{name} ({fdt}) cannot be copied from the row's {field} ({rdt})")
+                out.append([ops["copy"], roff + byte0, off, nbytes])
+                done.add(name)
+
+            def op(kind: str, src: int, name: str, n: int = 0, also: tuple = ()) -> None:
+                out.append([ops[kind], src, codec.dtype.fields[name][1], n])
+                done.update((name,) + also)
+
+            names = codec.dtype.names
+            for name in names:
+                if name.endswith("sec") and not name.endswith("nanosec"):  # a stamp: sec, nanosec follow
+                    pre = name[:-3]
+                    if codec.dtype.fields[pre + "nanosec"][1] != codec.dtype.fields[name][1] + 4:
+                        raise ValueError(f"McapSink: {topic}: {pre}nanosec does not follow {name}")
+                    op("stamp", rf["stamp_ns"][1], name, also=(pre + "nanosec",))
+            if topic == "/teleop/tick":
+                for name in names:
+                    if name in done:
+                        continue
+                    if name == "has_target":
+                        op("nonzero", rf["has_target"][1], name)
+                    else:
+                        row({"goal_q": "goal_quat"}.get(name, name), name)
+            elif topic in ("/joint_states", "/joint_command"):
+                src = "q" if topic == "/joint_states" else "q_cmd"
+                if "position" in names:
+                    p_off = codec.dtype.fields["position"][1]
+                    for k, iq in enumerate(pos_iq):
+                        if k in cont:  # the angle, from the extra row (numpy's arctan2 is not libm's)
+                            e = 8 * (len(cont) * (src == "q_cmd") + sorted(cont).index(k))
+                            out.append([ops["extra"], e, p_off + 8 * k, 8])
+                        else:
+                            out.append([ops["copy"], rf[src][1] + 8 * int(iq), p_off + 8 * k, 8])
+                    done.add("position")
+                if "velocity" in names:
+                    row("v_cmd", "velocity")
+            elif topic in ("/ee_pose", "/reference_pose", "/target_pose"):
+                pre = {"/ee_pose": "ee", "/reference_pose": "ref", "/target_pose": "target"}[topic]
+                row(pre + "_p", "p")
+                row(pre + "_quat", "q")
+            elif topic == "/ik/error":
+                row("err", "linear", 0, 24)
+                row("err", "angular", 24, 24)
+            elif topic == "/tf":
+                for i in range(m):
+                    op("side", 56 * i, f"{i}_t", 24)
+                    op("side", 56 * i + 24, f"{i}_q", 32)
+            elif topic == "/teleop/input":
+                if nb:
+                    op("session", 0, "session", nb)
+                for name, field in (("seq", "seq"), ("recv_s", "recv_s"), ("recv_tick", "tick"),
+                                    ("mode", "target_mode"), ("p", "target_p"), ("q", "target_quat")):
+                    row(field, name)
+                op("nonzero", rf["engaged"][1], "engaged")
+            missing = set(names) - done
+            if missing:
+                raise ValueError(f"McapSink: {topic}: no source for {sorted(missing)}")
+            return _merge_copies(out)
+
+        when = {"/target_pose": 1, "/teleop/input": 1, "/tf": 2}
+        for topic, _, _ in self._slots:
+            c = self.codecs[topic]
+            if isinstance(c, cdr.InputCodec):
+                variants = [(c._codec(nb).template.tobytes(), program(c._codec(nb), topic, nb))
+                            for nb in range(c.max_session_bytes + 1)]
+            else:
+                variants = [(c.template.tobytes(), program(c, topic))]
+            fe.add_slot(when.get(topic, 0), self._channel_ids[topic], isinstance(c, cdr.InputCodec), variants)
+        return fe
 
     def _teleop_metadata(self) -> dict[str, str]:
         from teleop.control.controller import Status
@@ -529,20 +652,23 @@ class McapSink:
         if self.failed is not None:
             self.rows_lost += len(rows)
             return
-        self._pending.append(rows.copy())
-        self._n_pending += len(rows)
-        if self._n_pending >= self.chunk_rows:
-            allrows = np.concatenate(self._pending) if len(self._pending) > 1 else self._pending[0]
-            self._pending, self._n_pending = [], 0
-            n_full = len(allrows) // self.chunk_rows * self.chunk_rows
-            for i in range(0, n_full, self.chunk_rows):
-                try:
-                    self._emit(allrows[i:i + self.chunk_rows])
-                except OSError:
-                    self.rows_lost += len(allrows) - (i + self.chunk_rows)  # the rows after the failed chunk
-                    raise
-            if n_full < len(allrows):
-                self._pending, self._n_pending = [allrows[n_full:]], len(allrows) - n_full
+        if self._n_pending + len(rows) < self.chunk_rows:
+            self._pending.append(rows.copy())
+            self._n_pending += len(rows)
+            return
+        # whole chunks now, straight from the caller's rows when nothing is queued (encoded before this
+        # returns: nothing keeps them); what is left over is copied
+        allrows = np.concatenate(self._pending + [rows]) if self._pending else rows
+        self._pending, self._n_pending = [], 0
+        n_full = len(allrows) // self.chunk_rows * self.chunk_rows
+        for i in range(0, n_full, self.chunk_rows):
+            try:
+                self._emit(allrows[i:i + self.chunk_rows])
+            except OSError:
+                self.rows_lost += len(allrows) - (i + self.chunk_rows)  # the rows after the failed chunk
+                raise
+        if n_full < len(allrows):
+            self._pending, self._n_pending = [allrows[n_full:].copy()], len(allrows) - n_full
 
     def flush(self) -> None:
         """Write the rows queued so far as one chunk and flush it to the OS (fsync too if asked)."""
@@ -601,8 +727,71 @@ class McapSink:
             pos[:, self._pos_cont] = np.arctan2(q[:, iq + 1], q[:, iq])
         return pos
 
-    def _encode(self, rows: np.ndarray, base: int = 0) -> tuple[bytes, dict[str, tuple[np.ndarray, np.ndarray]], int]:
-        """rows -> (uncompressed chunk records, {topic: (log times, offsets + base)}, message count)."""
+    def _once_records(self, stamps: np.ndarray, base: int) -> tuple[bytes, dict[str, tuple[np.ndarray, np.ndarray]]]:
+        """The once-only messages (/robot_description, /tf_static) just before the first tick's frame, at its
+        log time: (their records, {topic: (log time, offset + base)}); nothing after the first call."""
+        pre = b""
+        index: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        if self._once_done:
+            return pre, index
+        t0 = int(stamps[0])
+        recs = [("/robot_description", cdr.pack_string(self.meta["urdf_text"]))]
+        st = self.codecs["/tf_static"].pack(stamps[:1], self.links.static_t[None], self.links.static_q[None])
+        recs.append(("/tf_static", st[0].tobytes()))
+        self._once_done = True
+        for topic, payload in recs:
+            index[topic] = (np.array([t0], np.uint64), np.array([len(pre) + base], np.uint64))
+            pre += _message_rec(self._channel_ids[topic], self._seq[topic], t0, payload)
+            self._seq[topic] += 1
+        return pre, index
+
+    def _encode_compiled(self, rows: np.ndarray):
+        """As _encode_numpy for a whole chunk (from offset 0), by the compiled frame assembler; None when a
+        session is not valid UTF-8 (the numpy encoder sanitizes it). The records are a view of a buffer."""
+        fe = self._frames
+        rows = np.ascontiguousarray(rows)
+        rb = rows.view(np.uint8).reshape(-1)
+        if not fe.sessions_valid(rb):
+            return None
+        n = len(rows)
+        stamps = rows["stamp_ns"]
+        sel_tf = np.flatnonzero(rows["tick"] % self.tf_every == 0)
+        m = len(self.links.edges)
+        if len(sel_tf) and m:
+            t, qr = self.links.compute(rows["q"][sel_tf])
+            side = np.ascontiguousarray(np.concatenate([t, qr], axis=2).reshape(len(sel_tf), 7 * m))
+        else:
+            side = np.zeros((len(sel_tf), 7 * m))
+        if len(self._pos_cont):  # the continuous joints' angles, q's then q_cmd's, as _joint_positions has them
+            extra = np.ascontiguousarray(np.concatenate(
+                [self._joint_positions(rows["q"])[:, self._pos_cont],
+                 self._joint_positions(rows["q_cmd"])[:, self._pos_cont]], axis=1))
+        else:
+            extra = np.zeros((0, 0))
+        pre, index = self._once_records(stamps, 0)
+        out = np.empty(len(pre) + n * fe.frame_max, np.uint8)
+        out[:len(pre)] = np.frombuffer(pre, np.uint8)
+        starts = np.empty((n, len(self._slots)), np.int64)
+        seq = np.array([self._seq[topic] for topic, _, _ in self._slots], np.uint64)
+        end = fe.encode(rb, side, extra, seq, out, len(pre), starts, 0)
+        log = stamps.astype("<u8")
+        nmsg = len(index)
+        for s, (topic, _, _) in enumerate(self._slots):
+            self._seq[topic] = int(seq[s])
+            col = starts[:, s]
+            if topic in PER_TICK_TOPICS:
+                index[topic] = (log, col.astype(np.uint64))
+                nmsg += n
+            else:
+                sel = np.flatnonzero(col >= 0)
+                if len(sel):
+                    index[topic] = (log[sel], col[sel].astype(np.uint64))
+                    nmsg += len(sel)
+        return memoryview(out)[:end], index, nmsg
+
+    def _encode_numpy(self, rows: np.ndarray, base: int = 0) -> tuple[bytes, dict[str, tuple[np.ndarray, np.ndarray]], int]:
+        """rows -> (uncompressed chunk records, {topic: (log times, offsets + base)}, message count): the numpy
+        encoder, every channel packed for the whole batch (the reference for the compiled one)."""
         n = len(rows)
         stamps = rows["stamp_ns"]
         ticks = rows["tick"]
@@ -662,23 +851,10 @@ class McapSink:
                 reclen[sel, s] = MSG_HEADER + widths
         body = F[M]
 
-        pre = b""
-        index: dict[str, tuple[list, list]] = {}
-        if not self._once_done:
-            # the once-only messages, just before the first tick's frame (same log time)
-            t0 = int(stamps[0])
-            recs = [("/robot_description", cdr.pack_string(self.meta["urdf_text"]))]
-            st = C["/tf_static"].pack(stamps[:1], self.links.static_t[None], self.links.static_q[None])
-            recs.append(("/tf_static", st[0].tobytes()))
-            self._once_done = True
-            for topic, payload in recs:
-                index[topic] = ([t0], [len(pre)])
-                pre += _message_rec(self._channel_ids[topic], self._seq[topic], t0, payload)
-                self._seq[topic] += 1
+        pre, out = self._once_records(stamps, base)
         flat = reclen.reshape(-1)
         starts = (np.cumsum(flat) - flat).reshape(n, nslots) + (len(pre) + base)
-        out = {t: (np.array(v[0], np.uint64), np.array(v[1], np.uint64) + base) for t, v in index.items()}
-        nmsg = len(index)
+        nmsg = len(out)
         for s, (topic, o, w) in enumerate(self._slots):
             if topic in dense:
                 out[topic] = (log, starts[:, s].astype(np.uint64))
@@ -690,15 +866,17 @@ class McapSink:
                     nmsg += len(sel)
         return pre + body.tobytes(), out, nmsg
 
-    def _emit(self, rows: np.ndarray) -> None:
-        """Encode rows into one chunk (+ message indexes) and write it."""
-        ticks = rows["tick"]
-        if np.any(np.diff(ticks) <= 0) or (self.last_tick is not None and ticks[0] <= self.last_tick):
-            raise ValueError("McapSink.write: rows must be in strictly increasing tick order")
-        # encode in pieces that stay in the CPU cache (the frames are ~2 KB a tick), then join
+    def _records(self, rows: np.ndarray) -> tuple:
+        """A chunk's uncompressed records (a bytes-like object), {topic: (log times, offsets)} and the message
+        count: from the compiled encoder where there is one (and the chunk's sessions are valid UTF-8), else
+        from the numpy one in pieces that stay in the CPU cache (the frames are ~1-2 KB a tick), joined."""
+        if self._frames is not None:
+            got = self._encode_compiled(rows)
+            if got is not None:
+                return got
         parts, pieces, nmsg, base = [], [], 0, 0
         for i in range(0, len(rows), ENCODE_ROWS):
-            rec, idx, k = self._encode(rows[i:i + ENCODE_ROWS], base)
+            rec, idx, k = self._encode_numpy(rows[i:i + ENCODE_ROWS], base)
             parts.append(rec)
             pieces.append(idx)
             nmsg += k
@@ -709,6 +887,14 @@ class McapSink:
             got = [p[topic] for p in pieces if topic in p]
             if got:
                 index[topic] = (np.concatenate([g[0] for g in got]), np.concatenate([g[1] for g in got]))
+        return records, index, nmsg
+
+    def _emit(self, rows: np.ndarray) -> None:
+        """Encode rows into one chunk (+ message indexes) and write it."""
+        ticks = rows["tick"]
+        if np.any(np.diff(ticks) <= 0) or (self.last_tick is not None and ticks[0] <= self.last_tick):
+            raise ValueError("McapSink.write: rows must be in strictly increasing tick order")
+        records, index, nmsg = self._records(rows)
         t_start, t_end = int(rows["stamp_ns"].min()), int(rows["stamp_ns"].max())
         usize = len(records)
         crc = zlib.crc32(records)

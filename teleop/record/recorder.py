@@ -73,6 +73,7 @@ import os
 import secrets
 import signal
 import sys
+import threading
 import time
 from multiprocessing import resource_tracker, shared_memory
 from pathlib import Path
@@ -92,6 +93,7 @@ HEADER_LEN = 512
 REPORT_OFF, REPORT_BYTES = HEADER_LEN * 8, 1 << 16
 STATUSES = ("starting", "running", "draining", "done", "crashed")
 STARTING, RUNNING, DRAINING, DONE, CRASHED = range(5)
+_FAIL_LOCK = threading.Lock()  # _Writer.fail: write_all's sink threads share the header's counters
 
 
 # ---------------------------------------------------------------------------------------- shared helpers
@@ -322,20 +324,21 @@ class Recorder:
         buf = mmap.mmap(-1, max(1, n * dtype.itemsize))
         return np.frombuffer(buf, dtype, count=n)
 
-    def write_all(self, rows: np.ndarray, chunk_rows: int = 4096, parallel: bool = True, produce=None,
+    def write_all(self, rows: np.ndarray, chunk_rows: int = 4096, parallel: str | bool = "thread", produce=None,
                   block_rows: int = 8192) -> dict:
         """Offline: every row of a batch (a 1-d array of self.dtype, e.g. a replay's) through the same sinks,
         without the ring or the writer process; each sink gets the same open / write / flush / close calls as
-        from the writer. With `parallel` and several sinks, each sink but the last runs in a forked child (its
-        counts sent back through a pipe) while this process runs the last: the encoders hold the GIL, so
-        threads would not overlap them. `produce(begin, end)`: rows[begin:end] are filled by it, block by block
-        (`block_rows`), in a thread of their own, while the sinks write the blocks already filled (rows must
-        then live in shared memory, `shared_rows`, for the children to see them; an exception in produce is
-        raised here once the sinks are closed). Returns the same report as stop() (and writes recorder.json);
-        a child that dies has its sink's rows counted lost. Not with start(): a Recorder is used either live
-        (put) or offline (write_all)."""
-        import threading
-
+        from the writer. `parallel` (with several sinks): "thread" (or True) runs each sink in a thread of its
+        own: the MCAP sink's compiled encoder, zstd, file writes and the Rerun SDK's encoding release the GIL,
+        and threads cost no copy-on-write page faults (a fork of this process costs ~0.1 s of CPU in both
+        processes); "fork" runs each sink but the last in a forked child (its counts sent back through a pipe;
+        for encoders that hold the GIL, e.g. the numpy MCAP encoder); False: one after the other.
+        `produce(begin, end)`: rows[begin:end] are filled by it, block by block (`block_rows`), in a thread of
+        their own, while the sinks write the blocks already filled (with "fork", rows must live in shared
+        memory, `shared_rows`, for the children to see them; an exception in produce is raised here once the
+        sinks are closed). Returns the same report as stop() (and writes recorder.json); a child that dies has
+        its sink's rows counted lost. Not with start(): a Recorder is used either live (put) or offline
+        (write_all)."""
         if self._proc is not None:
             raise RuntimeError("Recorder.write_all(): the writer process is running (a live recorder)")
         rows = np.asarray(rows)
@@ -393,7 +396,10 @@ class Recorder:
 
         keys = ("rows", "lost", "unflushed", "error", "errno")
         children = []  # (sink, pid, report fd, block fd)
-        forking = parallel and len(w.sinks) > 1 and hasattr(os, "fork")
+        if parallel not in ("thread", "fork", True, False):
+            raise ValueError(f"write_all: parallel must be 'thread', 'fork' or False, not {parallel!r}")
+        threads = parallel in ("thread", True) and len(w.sinks) > 1
+        forking = parallel == "fork" and len(w.sinks) > 1 and hasattr(os, "fork")
         for s in (w.sinks[:-1] if forking else ()):
             r, wr = os.pipe()
             br, bw = os.pipe()
@@ -420,8 +426,15 @@ class Recorder:
         if produce is None:
             for _, _, _, bw in children:
                 os.close(bw)
-            for s in local:
-                one(s, [n])
+            if threads:
+                ts = [threading.Thread(target=one, args=(s, [n]), name=f"teleop-write-all-{s['index']}") for s in local]
+                for t in ts:
+                    t.start()
+                for t in ts:
+                    t.join()
+            else:
+                for s in local:
+                    one(s, [n])
         else:
             cond = threading.Condition()
             state = {"ready": 0, "done": False}
@@ -463,7 +476,14 @@ class Recorder:
             thread = threading.Thread(target=producer, name="teleop-write-all-producer")
             thread.start()
             try:
-                if len(local) == 1:
+                if threads:
+                    ts = [threading.Thread(target=one, args=(s, local_ends()), name=f"teleop-write-all-{s['index']}")
+                          for s in local]
+                    for t in ts:
+                        t.start()
+                    for t in ts:
+                        t.join()
+                elif len(local) == 1:
                     one(local[0], local_ends())
                 else:  # no fork: the sinks one after the other, once every row is there
                     for _ in local_ends():
@@ -679,7 +699,12 @@ class _Writer:
                 self.fail(s, exc, "close" if close else "flush")
 
     def fail(self, s: dict, exc: Exception, where: str) -> None:
-        """A sink raised: report it, close it best effort, give it no more rows."""
+        """A sink raised: report it, close it best effort, give it no more rows (under a lock: write_all's
+        sink threads share the header's counters)."""
+        with _FAIL_LOCK:
+            self._fail(s, exc, where)
+
+    def _fail(self, s: dict, exc: Exception, where: str) -> None:
         obj, s["obj"] = s["obj"], None
         if obj is not None:
             with contextlib.suppress(Exception):

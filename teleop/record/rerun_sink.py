@@ -480,6 +480,9 @@ class RerunSink:
         names = rows.dtype.names or ()
         if "q" not in names or rows.dtype["q"].shape != (self.nq,):
             raise ValueError(f"rows must have the tick-row dtype for nq={self.nq} (teleop.record.schema)")
+        if not self._pending and len(rows) >= self.batch_rows:  # nothing queued: sent now (_write_rows copies)
+            self._write_now(rows)
+            return
         self._pending.append(rows.copy())
         self._pending_n += len(rows)
         if self._pending_n >= self.batch_rows:

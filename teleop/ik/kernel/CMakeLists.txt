@@ -46,7 +46,7 @@ get_filename_component(CMEEL_LIB "${PINOCCHIO_PARSERS}" DIRECTORY)
 message(STATUS "teleop kernel: pinocchio ${PINOCCHIO_INCLUDE}, eigen ${EIGEN_INCLUDE}, libs ${CMEEL_LIB}")
 
 # NOMINSIZE: nanobind_add_module would compile with -Os otherwise (2-3 x slower).
-nanobind_add_module(_kernel NOMINSIZE kernel.cpp shaping_bind.cpp)
+nanobind_add_module(_kernel NOMINSIZE kernel.cpp shaping_bind.cpp frames.cpp)
 target_include_directories(_kernel SYSTEM PRIVATE ${NUMPY_INCLUDE} ${PINOCCHIO_INCLUDE} ${EIGEN_INCLUDE} ${URDFDOM_HEADERS_INCLUDE}
                            ${PINOCCHIO_INCLUDE}/urdfdom)
 target_compile_definitions(_kernel PRIVATE BOOST_MPL_LIMIT_LIST_SIZE=30 BOOST_MPL_LIMIT_VECTOR_SIZE=30

@@ -1332,10 +1332,12 @@ static int64_t pipeline_run(Pipeline &pl, nb::handle recv_, nb::handle seq_, nb:
 }
 
 void bind_shaping(nb::module_ &m);  // shaping_bind.cpp: the reference shaping (shaping.hpp)
+void bind_frames(nb::module_ &m);   // frames.cpp: the MCAP sink's chunk records
 
 NB_MODULE(_kernel, m) {
   if (_import_array() < 0) throw nb::python_error();
   bind_shaping(m);
+  bind_frames(m);
   m.doc() = "teleop's compiled tick and IK (C++ on Pinocchio); teleop/ik and teleop/control hold the numpy reference";
   m.attr("METHODS") = std::vector<std::string>(METHOD_NAMES, METHOD_NAMES + N_METHODS);
   m.def("method_id", &method_id);
