@@ -391,6 +391,32 @@ def test_transform_decimation_keeps_every_series_sample(tmp_path):
     assert rec.rows("/series/error/position_m") == n
 
 
+def test_sent_columns_never_alias_the_callers_rows(tmp_path):
+    """As from the ring: one-row and full batches from a buffer the caller overwrites right after each write
+    (batch_rows=1: sent at once, nothing queued). Every value in the file is the row's, not the garbage."""
+    robot = Robot.from_urdf(ARM7, "ee")
+    n = 40
+    rows = make_rows(robot, n)
+    sink = RerunSink(tmp_path, meta_for(robot), batch_rows=1, transform_every=1)
+    buf = np.empty(8, rows.dtype)
+    k = 0
+    for size in [1] * 30 + [8, 2]:
+        part = buf[:size]
+        part[:] = rows[k:k + size]
+        sink.write(part)
+        part[:] = rows[::-1][:size]   # overwritten at once
+        part["q"] = np.nan
+        part["tick"] = -1
+        k += size
+    sink.close()
+    assert k == n
+    rec = Recording(tmp_path / "run.rrd")
+    assert np.array_equal(rec.column("/series/joints/q", "Scalars:scalars"), rows["q"])
+    assert np.array_equal(rec.column("/series/error/position_m", "tick"), rows["tick"])
+    assert np.array_equal(rec.column("/series/error/position_m", "Scalars:scalars", width=1), rows["err_pos_m"])
+    assert rec.rows("/tf") == n * 7 and np.array_equal(np.unique(rec.column("/tf", "tick")), rows["tick"])
+
+
 def test_messy_urdf_continuous_and_frozen_joints(tmp_path):
     """nq != nv (a continuous joint as cos/sin), a `world` root, a joint named like a link, and joints
     the Robot freezes (mimic finger, side branch): logged once at the first tick at their locked value."""

@@ -403,6 +403,7 @@ class McapSink:
         }
         self._frame_setup()
         self._frames = self._frame_encoder(encoder)
+        self._frame_buf: np.ndarray | None = None  # the compiled encoder's output, one chunk's (see _emit)
         self.encoder = "numpy" if self._frames is None else "compiled"
 
         # state
@@ -769,7 +770,10 @@ class McapSink:
         else:
             extra = np.zeros((0, 0))
         pre, index = self._once_records(stamps, 0)
-        out = np.empty(len(pre) + n * fe.frame_max, np.uint8)
+        need = len(pre) + n * fe.frame_max
+        if self._frame_buf is None or len(self._frame_buf) < need:  # reused: its pages are faulted in once
+            self._frame_buf = np.empty(need, np.uint8)
+        out = self._frame_buf
         out[:len(pre)] = np.frombuffer(pre, np.uint8)
         starts = np.empty((n, len(self._slots)), np.int64)
         seq = np.array([self._seq[topic] for topic, _, _ in self._slots], np.uint64)

@@ -530,9 +530,10 @@ class RerunSink:
         names = rows.dtype.names or ()
         if "q" not in names or rows.dtype["q"].shape != (self.nq,):
             raise ValueError(f"rows must have the tick-row dtype for nq={self.nq} (teleop.record.schema)")
-        rows = rows.copy()  # nothing sent may alias the caller's buffer (Arrow can wrap numpy memory)
-        tick = np.ascontiguousarray(rows["tick"], np.int64)
-        stamp = np.ascontiguousarray(rows["stamp_ns"], np.int64).view("datetime64[ns]")
+        # nothing sent may alias the caller's buffer (Arrow can wrap numpy memory): every column is a copy of
+        # its own (np.array copies; ascontiguousarray would not for a single row), the rows are not copied whole
+        tick = np.array(rows["tick"], np.int64)
+        stamp = np.array(rows["stamp_ns"], np.int64).view("datetime64[ns]")
 
         def index(at=None):
             """Both timelines at the rows `at` (a mask or row positions, repeats allowed; None: all)."""
@@ -541,11 +542,11 @@ class RerunSink:
 
         every = index()
         for path, (field, scale, _) in SERIES.items():
-            values = np.ascontiguousarray(rows[field], np.float64)
+            values = np.array(rows[field], np.float64)
             self._send(path, every, rr.Scalars.columns(scalars=values * scale if scale != 1.0 else values))
-        q = np.ascontiguousarray(rows["q"], np.float64)
+        q = np.array(rows["q"], np.float64)
         for path, field in JOINT_SERIES.items():
-            values = q if field == "q" else np.ascontiguousarray(rows[field], np.float64)
+            values = q if field == "q" else np.array(rows[field], np.float64)
             self._send(path, every, rr.Scalars.columns(scalars=values))
         self._write_status_events(rows["status"], index)
 
