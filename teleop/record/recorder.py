@@ -338,7 +338,20 @@ class Recorder:
         memory, `shared_rows`, for the children to see them; an exception in produce is raised here once the
         sinks are closed). Returns the same report as stop() (and writes recorder.json); a child that dies has
         its sink's rows counted lost. Not with start(): a Recorder is used either live (put) or offline
-        (write_all)."""
+        (write_all). The garbage collector is off meanwhile (restored after): the sinks allocate many small
+        objects, and each collection would walk every object of the process (~70 000 after importing Pinocchio,
+        numpy and the Rerun SDK; 40 ms over a 60 s replay), holding the GIL the other threads want."""
+        import gc
+
+        enabled = gc.isenabled()
+        gc.disable()
+        try:
+            return self._write_all(rows, chunk_rows, parallel, produce, block_rows)
+        finally:
+            if enabled:
+                gc.enable()
+
+    def _write_all(self, rows: np.ndarray, chunk_rows: int, parallel, produce, block_rows: int) -> dict:
         if self._proc is not None:
             raise RuntimeError("Recorder.write_all(): the writer process is running (a live recorder)")
         rows = np.asarray(rows)
