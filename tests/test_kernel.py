@@ -300,6 +300,45 @@ def test_tick_in_lockstep_through_a_singular_stretch(arm7, method):
         assert 0 < sb.cond_bounded < 4000
 
 
+@pytest.mark.parametrize("method", ["dls", "right-pinv", "transpose"])
+def test_cond_bound_is_certified_and_tight(arm7, method):
+    """One tick from each of 300 random configurations toward a target near the end effector: where the
+    kernel keeps its bound on cond(J) (cond_bounded counts it) the bound lies between cond and 6^(1/4) cond
+    (cond^2 <= (|G^2|_F |G^-2|_F)^(1/2) <= sqrt(6) cond^2, docs/METHODS.md; dls's damping term adds under 1 %
+    there), cond from the numpy tick's eigenvalues; elsewhere the kernel's cond is the exact one, and every
+    tick whose cond is below the threshold (30) over that factor is one where the bound was kept."""
+    import pinocchio as pin
+    from teleop.control.controller import Controller, ControllerParams
+    from teleop.control.shaping import Reference
+
+    rng = np.random.default_rng(11)
+    ca = Controller(arm7, ControllerParams(dt=0.001, method=method, kernel="off"))
+    cb = Controller(arm7, ControllerParams(dt=0.001, method=method, kernel="on"))
+    bounded = checked = 0
+    for _ in range(300):
+        q = arm7.random_q(rng)
+        T = arm7.fk(q)
+        ref = Reference(kind="interpolated", t_s=0.0, position_m=T.translation + rng.normal(0, 0.01, 3),
+                        quat_xyzw=pin.Quaternion(T.rotation).coeffs().copy(), u=0.5, age_s=0.0, new_target=True,
+                        session="s", seq=0, receive_time_s=0.0, mode="absolute", engaged=True, frame="world")
+        sa, _, ta = ca.tick(ca.initial_state(), q, ref, 0.0)
+        sb, _, tb = cb.tick(cb.initial_state(), q, ref, 0.0)
+        assert ta == tb
+        exact, got = sa.cond_prev, sb.cond_prev
+        if not np.isfinite(exact) or exact == 1.0:  # no IK step ran
+            continue
+        checked += 1
+        factor = 6 ** 0.25 * (1.01 if method == "dls" else 1 + 1e-9)
+        if sb.cond_bounded:
+            bounded += 1
+            assert exact * (1 - 1e-9) <= got <= factor * exact, (exact, got)
+        else:  # both from the eigenvalues of a Gram matrix: eps cond^2 apart
+            assert got == pytest.approx(exact, rel=max(1e-9, 10 * EPS * exact ** 2))
+            assert exact * factor >= 30.0, exact
+    print(f"{method}: {checked} ticks with an IK step, cond bounded on {bounded}")
+    assert checked >= 200 and bounded >= 100
+
+
 def test_kernel_state_copies_are_independent(arm7):
     from teleop.control.controller import Controller, ControllerParams
     ctl = Controller(arm7, ControllerParams(kernel="on"))

@@ -144,6 +144,7 @@ static const double COND_MAX = 1e8;  // teleop.linalg.COND_MAX
 struct Stepper {
   Eigen::Index m = -1, n = -1;
   MatX B, V, G, Jt;  // Jacobi SVD: B (p x r, p >= r) and V (r x r); Gram matrix; J^T
+  MatX Li, Gi, P;    // cond_upper_bound: L^-1, G^-1, a square (k x k)
   VecX sigma, x_m, x_n, z, g, y, u;
   Eigen::SelfAdjointEigenSolver<MatX> eig;
   Eigen::PartialPivLU<MatX> lu;
@@ -156,6 +157,7 @@ struct Stepper {
     Eigen::Index p = std::max(m, n), r = std::min(m, n), k = std::min(m, n);
     B.resize(p, r); V.resize(r, r); sigma.resize(r);
     G.resize(k, k); Jt.resize(n, m);
+    Li.resize(k, k); Gi.resize(k, k); P.resize(k, k);
     x_m.resize(m); x_n.resize(n); z.resize(n); g.resize(n); y.resize(n); u.resize(std::max(m, n));
     eig = Eigen::SelfAdjointEigenSolver<MatX>(k);
     lu = Eigen::PartialPivLU<MatX>(k);
@@ -218,23 +220,22 @@ struct Stepper {
     return smin <= 0.0 ? INF : smax / smin;
   }
 
-  // An upper bound on cond(J), cheap: cond(J)^2 = lam_max / lam_min of the Gram matrix G <= trace(G) trace(G^-1),
-  // trace(G^-1) = |L^-1|_F^2 from G's Cholesky factor L. Infinity when G is not positive definite.
+  // An upper bound on cond(J), cheap: cond(J)^2 = lam_max / lam_min of the Gram matrix G, and for a symmetric
+  // positive definite matrix lam_max(G) <= |G^2|_F^(1/2) (= (sum lam^4)^(1/4)), likewise 1 / lam_min(G) =
+  // lam_max(G^-1) <= |G^-2|_F^(1/2), with G^-1 = L^-T L^-1 from G's Cholesky factor L: so cond(J)^2 <=
+  // (|G^2|_F |G^-2|_F)^(1/2), at most k^(1/2) times cond(J)^2 (docs/METHODS.md). Infinity when G is not
+  // positive definite.
   double cond_upper_bound(const MatX &J, bool tall_side) {
     if (tall_side) G.noalias() = J.transpose() * J; else G.noalias() = J * J.transpose();
     llt.compute(G);
     if (llt.info() != Eigen::Success) return INF;
-    const Eigen::Index k = G.rows();
-    // |L^-1|_F^2 by forward substitution, column by column of the identity
-    double inv2 = 0.0;
-    for (Eigen::Index c = 0; c < k; ++c) {
-      auto xb = x_m.head(k);
-      xb.setZero();
-      xb(c) = 1.0;
-      llt.matrixL().solveInPlace(xb);
-      inv2 += xb.squaredNorm();
-    }
-    const double b2 = G.trace() * inv2;
+    Li.setIdentity();
+    llt.matrixL().solveInPlace(Li);
+    Gi.noalias() = Li.transpose() * Li;
+    P.noalias() = G * G;
+    const double g2 = P.norm();
+    P.noalias() = Gi * Gi;
+    const double b2 = std::sqrt(g2 * P.norm());
     return std::isfinite(b2) && b2 > 0.0 ? std::sqrt(b2) * (1.0 + 1e-9) : INF;
   }
 
@@ -275,10 +276,10 @@ struct Stepper {
 
   // Damped least squares on a 6-row J (the pose task of an arm with n >= 6 joints) in fixed-size 6 x 6
   // arithmetic: A = J J^T + lambda^2 I built from the columns (rank-one updates), its Cholesky factor, and
-  // dq = J^T A^-1 e (+ z - J^T A^-1 J z). The same factor bounds cond(J) for the controller: lambda_min(J J^T)
-  // = lambda_min(A) - lambda^2 >= 1 / trace(A^-1) - lambda^2 and lambda_max(J J^T) <= trace(J J^T), so
-  // cond(J)^2 <= trace(J J^T) / (1 / trace(A^-1) - lambda^2) (docs/METHODS.md); dls_bound holds that bound,
-  // or infinity where the subtraction would cancel more than three digits.
+  // dq = J^T A^-1 e (+ z - J^T A^-1 J z). The same factor bounds cond(J) for the controller: with G = J J^T,
+  // lambda_min(G) = lambda_min(A) - lambda^2 >= |A^-2|_F^(-1/2) - lambda^2 and lambda_max(G) <= |G^2|_F^(1/2),
+  // so cond(J)^2 <= |G^2|_F^(1/2) / (|A^-2|_F^(-1/2) - lambda^2) (docs/METHODS.md), A^-1 = L^-T L^-1 from the
+  // factor; dls_bound holds that bound, or infinity where the subtraction would cancel more than three digits.
   Mat6 A6;
   double dls_bound = INF;
   void dls6(const MatX &J, const VecX &e, bool post, double lam2, Eigen::Ref<VecX> dq) {
@@ -287,7 +288,7 @@ struct Stepper {
       const auto c = J.col(k).head<6>();
       A6.noalias() += c * c.transpose();
     }
-    const double trG = A6.trace();
+    const double g2 = (A6 * A6).norm();  // |G^2|_F, before the damping
     A6.diagonal().array() += lam2;
     Eigen::LLT<Mat6> f(A6);
     const Vec6 e6 = e.head<6>();
@@ -300,20 +301,19 @@ struct Stepper {
       dq.noalias() -= J.transpose() * x;
     }
     if (f.info() != Eigen::Success) return;
-    // trace(A^-1) = |L^-1|_F^2, L^-1 by forward substitution (lower triangular, 21 entries)
+    // L^-1 by forward substitution (lower triangular, 21 entries), A^-1 = L^-T L^-1
     const Mat6 &L = f.matrixLLT();  // L in the lower triangle
-    double trAinv = 0.0;
-    for (int j = 0; j < 6; ++j) {
-      double x[6];
+    Mat6 Linv = Mat6::Zero();
+    for (int j = 0; j < 6; ++j)
       for (int i = j; i < 6; ++i) {
         double acc = i == j ? 1.0 : 0.0;
-        for (int k = j; k < i; ++k) acc -= L(i, k) * x[k];
-        x[i] = acc / L(i, i);
-        trAinv += x[i] * x[i];
+        for (int k = j; k < i; ++k) acc -= L(i, k) * Linv(k, j);
+        Linv(i, j) = acc / L(i, i);
       }
-    }
-    const double lo_a = 1.0 / trAinv, lo = lo_a - lam2;
-    if (std::isfinite(lo) && lo >= 1e-3 * lo_a && trG > 0.0) dls_bound = std::sqrt(trG / lo) * (1.0 + 1e-9);
+    Mat6 Ainv;
+    Ainv.noalias() = Linv.transpose() * Linv;
+    const double lo_a = 1.0 / std::sqrt((Ainv * Ainv).norm()), lo = lo_a - lam2;
+    if (std::isfinite(lo) && lo >= 1e-3 * lo_a && g2 > 0.0) dls_bound = std::sqrt(std::sqrt(g2) / lo) * (1.0 + 1e-9);
   }
 
   // dq for one method. Returns "" or an error text (a closed form meeting a singular J).
