@@ -76,7 +76,10 @@ import zlib
 from pathlib import Path
 
 import numpy as np
+import numpy.random  # noqa: F401 (LinkTransforms' check; numpy imports it lazily, in the middle of the work)
 import pinocchio as pin
+import zstandard  # the chunks' default compression (a dependency of mcap)
+from mcap.writer import __version__ as MCAP_VERSION
 
 from teleop.record import cdr
 from teleop.record.schema import CTL_MODES, REF_KINDS, TARGET_MODES, row_dtype
@@ -359,7 +362,6 @@ class McapSink:
         self.fsync = fsync
         self.compression = compression or ""
         if self.compression == "zstd":
-            import zstandard
             self._compress = zstandard.ZstdCompressor(level=1).compress
         elif self.compression == "lz4":
             import lz4.frame
@@ -440,13 +442,12 @@ class McapSink:
     # ------------------------------------------------------------------ setup
     def _frame_setup(self) -> None:
         """Slots of the per-tick frame: each a Message record (31-byte header + CDR) at a fixed offset."""
-        from mcap.writer import __version__ as mcap_version
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
         for topic, sname in CHANNELS:
             self._schema_ids.setdefault(sname, len(self._schema_ids) + 1)
             self._channel_ids[topic] = len(self._channel_ids) + 1
-        self._library = f"teleop McapSink ({FORMAT}; records as mcap-python {mcap_version})"
+        self._library = f"teleop McapSink ({FORMAT}; records as mcap-python {MCAP_VERSION})"
         slot_topics = PER_TICK_TOPICS + tuple(t for t, _ in SPARSE)
         self._slots = []
         off = 0

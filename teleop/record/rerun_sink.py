@@ -68,6 +68,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute  # noqa: F401 (the Rerun SDK imports it on its first send: ~50 ms in the middle of the work)
 import rerun as rr
 import rerun.blueprint as rrb
 from rerun.urdf import UrdfTree
