@@ -195,3 +195,25 @@ def test_valid_utf8_matches_python(b):
     except UnicodeDecodeError:
         ok = False
     assert kernel_mod._kernel.valid_utf8(b) is ok
+
+
+def test_crc32_equals_zlib():
+    """The kernel's CRC-32 (PCLMULQDQ folding where the CPU has it) against zlib.crc32: every length up to 300,
+    the fold boundaries, any alignment, a running value, bytes / memoryview / numpy inputs."""
+    import zlib
+
+    from teleop.record.mcap_sink import crc32
+
+    K = kernel_mod._kernel
+    rng = np.random.default_rng(3)
+    big = rng.integers(0, 256, 1 << 20).astype(np.uint8)
+    for n in list(range(300)) + [1023, 1024, 1025, 4096 + 48, 1 << 20 - 16]:
+        for off in (0, 1, 8, 15):
+            b = big[off:off + n]
+            for v in (0, 0xFFFFFFFF, 0x1234567):
+                assert K.crc32(b, v) == zlib.crc32(b, v), (n, off, v)
+    raw = big.tobytes()
+    assert K.crc32(memoryview(raw)[5:]) == zlib.crc32(raw[5:])
+    assert crc32(raw) == zlib.crc32(raw)
+    with pytest.raises((BufferError, ValueError)):
+        K.crc32(big[::2])  # not contiguous

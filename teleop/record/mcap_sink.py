@@ -274,6 +274,21 @@ def _canon(q: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ mcap records
+def _fast_crc32():
+    """zlib.crc32, or the kernel's carry-less-multiplication CRC-32 (the same values, ~3x faster than the
+    distribution's zlib) where the kernel is built and the CPU has PCLMULQDQ."""
+    try:
+        from teleop.ik import kernel as kernel_mod
+        if kernel_mod.available() and getattr(kernel_mod._kernel, "CRC32_CLMUL", False):
+            return kernel_mod._kernel.crc32
+    except ImportError:  # pragma: no cover - a broken install: the numpy path
+        pass
+    return zlib.crc32
+
+
+crc32 = _fast_crc32()  # chunk checksums, here and in teleop.replay's reader
+
+
 def _merge_copies(ops: list[list[int]]) -> list[list[int]]:
     """Adjacent COPY operations (kind 0) whose source and destination both continue: one operation."""
     out: list[list[int]] = []
@@ -902,7 +917,7 @@ class McapSink:
         records, index, nmsg = self._records(rows)
         t_start, t_end = int(rows["stamp_ns"].min()), int(rows["stamp_ns"].max())
         usize = len(records)
-        crc = zlib.crc32(records)
+        crc = crc32(records)
         data = self._compress(records) if self._compress else records
         comp = _str(self.compression)
         chunk_body_len = 8 + 8 + 8 + 4 + len(comp) + 8 + len(data)

@@ -16,9 +16,127 @@
 #include <string>
 #include <vector>
 
+#if defined(__x86_64__)
+#include <immintrin.h>
+#endif
+
 namespace nb = nanobind;
 
 namespace {
+
+// ------------------------------------------------------------------ CRC-32 (zlib's, IEEE 802.3, reflected)
+// MCAP's chunk checksum over the uncompressed records: zlib's crc32_z (no SIMD in the distribution's zlib)
+// reads ~2.3 GB/s here; carry-less multiplication folds 64 bytes a step, ~10x faster ("Fast CRC Computation
+// for Generic Polynomials Using PCLMULQDQ Instruction", V. Gopal, E. Ozturk et al., Intel, 2009; the
+// constants of its bit-reflected form for this polynomial, as in Chromium's zlib crc32_simd.c). Used where
+// the CPU has PCLMULQDQ and SSE4.1 (checked at run time; the module is built for baseline x86-64); the tests
+// compare it with zlib.crc32 on every length and alignment.
+uint32_t CRC_TABLE[256];
+bool crc_table_init() {
+  for (uint32_t i = 0; i < 256; ++i) {
+    uint32_t c = i;
+    for (int k = 0; k < 8; ++k) c = c & 1 ? 0xEDB88320u ^ (c >> 1) : c >> 1;
+    CRC_TABLE[i] = c;
+  }
+  return true;
+}
+const bool CRC_TABLE_READY = crc_table_init();
+
+uint32_t crc32_bytes(const uint8_t *b, size_t n, uint32_t c) {  // c: the inverted running value
+  for (size_t i = 0; i < n; ++i) c = CRC_TABLE[(c ^ b[i]) & 0xFF] ^ (c >> 8);
+  return c;
+}
+
+#if defined(__x86_64__)
+// len >= 64 and a multiple of 16; crc: the inverted running value; returns the inverted running value
+__attribute__((target("pclmul,sse4.1"))) uint32_t crc32_fold(const uint8_t *buf, size_t len, uint32_t crc) {
+  alignas(16) static const uint64_t k1k2[] = {0x0154442bd4, 0x01c6e41596};
+  alignas(16) static const uint64_t k3k4[] = {0x01751997d0, 0x00ccaa009e};
+  alignas(16) static const uint64_t k5k0[] = {0x0163cd6124, 0x0000000000};
+  alignas(16) static const uint64_t poly[] = {0x01db710641, 0x01f7011641};
+  __m128i x0, x1, x2, x3, x4, x5, x6, x7, x8, y5, y6, y7, y8;
+  x1 = _mm_loadu_si128((const __m128i *)(buf + 0x00));
+  x2 = _mm_loadu_si128((const __m128i *)(buf + 0x10));
+  x3 = _mm_loadu_si128((const __m128i *)(buf + 0x20));
+  x4 = _mm_loadu_si128((const __m128i *)(buf + 0x30));
+  x1 = _mm_xor_si128(x1, _mm_cvtsi32_si128((int)crc));
+  x0 = _mm_load_si128((const __m128i *)k1k2);
+  buf += 64;
+  len -= 64;
+  while (len >= 64) {  // four 128-bit lanes folded in parallel
+    x5 = _mm_clmulepi64_si128(x1, x0, 0x00);
+    x6 = _mm_clmulepi64_si128(x2, x0, 0x00);
+    x7 = _mm_clmulepi64_si128(x3, x0, 0x00);
+    x8 = _mm_clmulepi64_si128(x4, x0, 0x00);
+    x1 = _mm_clmulepi64_si128(x1, x0, 0x11);
+    x2 = _mm_clmulepi64_si128(x2, x0, 0x11);
+    x3 = _mm_clmulepi64_si128(x3, x0, 0x11);
+    x4 = _mm_clmulepi64_si128(x4, x0, 0x11);
+    y5 = _mm_loadu_si128((const __m128i *)(buf + 0x00));
+    y6 = _mm_loadu_si128((const __m128i *)(buf + 0x10));
+    y7 = _mm_loadu_si128((const __m128i *)(buf + 0x20));
+    y8 = _mm_loadu_si128((const __m128i *)(buf + 0x30));
+    x1 = _mm_xor_si128(_mm_xor_si128(x1, x5), y5);
+    x2 = _mm_xor_si128(_mm_xor_si128(x2, x6), y6);
+    x3 = _mm_xor_si128(_mm_xor_si128(x3, x7), y7);
+    x4 = _mm_xor_si128(_mm_xor_si128(x4, x8), y8);
+    buf += 64;
+    len -= 64;
+  }
+  x0 = _mm_load_si128((const __m128i *)k3k4);  // the four lanes into one
+  x5 = _mm_clmulepi64_si128(x1, x0, 0x00);
+  x1 = _mm_clmulepi64_si128(x1, x0, 0x11);
+  x1 = _mm_xor_si128(_mm_xor_si128(x1, x2), x5);
+  x5 = _mm_clmulepi64_si128(x1, x0, 0x00);
+  x1 = _mm_clmulepi64_si128(x1, x0, 0x11);
+  x1 = _mm_xor_si128(_mm_xor_si128(x1, x3), x5);
+  x5 = _mm_clmulepi64_si128(x1, x0, 0x00);
+  x1 = _mm_clmulepi64_si128(x1, x0, 0x11);
+  x1 = _mm_xor_si128(_mm_xor_si128(x1, x4), x5);
+  while (len >= 16) {  // single 16-byte folds
+    x2 = _mm_loadu_si128((const __m128i *)buf);
+    x5 = _mm_clmulepi64_si128(x1, x0, 0x00);
+    x1 = _mm_clmulepi64_si128(x1, x0, 0x11);
+    x1 = _mm_xor_si128(_mm_xor_si128(x1, x2), x5);
+    buf += 16;
+    len -= 16;
+  }
+  x2 = _mm_clmulepi64_si128(x1, x0, 0x10);  // 128 -> 64 bits
+  x3 = _mm_setr_epi32(~0, 0, ~0, 0);
+  x1 = _mm_srli_si128(x1, 8);
+  x1 = _mm_xor_si128(x1, x2);
+  x0 = _mm_loadl_epi64((const __m128i *)k5k0);
+  x2 = _mm_srli_si128(x1, 4);
+  x1 = _mm_and_si128(x1, x3);
+  x1 = _mm_clmulepi64_si128(x1, x0, 0x00);
+  x1 = _mm_xor_si128(x1, x2);
+  x0 = _mm_load_si128((const __m128i *)poly);  // Barrett reduction to 32 bits
+  x2 = _mm_and_si128(x1, x3);
+  x2 = _mm_clmulepi64_si128(x2, x0, 0x10);
+  x2 = _mm_and_si128(x2, x3);
+  x2 = _mm_clmulepi64_si128(x2, x0, 0x00);
+  x1 = _mm_xor_si128(x1, x2);
+  return (uint32_t)_mm_extract_epi32(x1, 1);
+}
+bool has_clmul() { return __builtin_cpu_supports("pclmul") && __builtin_cpu_supports("sse4.1"); }
+#else
+bool has_clmul() { return false; }
+#endif
+const bool HAS_CLMUL = has_clmul();
+
+// zlib.crc32(data, value)
+uint32_t crc32(const uint8_t *b, size_t n, uint32_t value) {
+  uint32_t c = ~value;
+#if defined(__x86_64__)
+  if (HAS_CLMUL && n >= 64) {
+    const size_t k = n & ~(size_t)15;
+    c = crc32_fold(b, k, c);
+    b += k;
+    n -= k;
+  }
+#endif
+  return ~crc32_bytes(b, n, c);
+}
 
 // one operation of a payload program: bytes of the payload at `dst` from the row (or the side row) at `src`
 enum OpKind : int32_t {
@@ -269,6 +387,19 @@ void bind_frames(nb::module_ &m) {
   m.attr("FRAME_OPS") = nb::make_tuple("copy", "stamp", "nonzero", "side", "extra", "session");
   m.attr("FRAME_WHEN") = nb::make_tuple("always", "target", "tf");
   m.def("valid_utf8", [](nb::bytes b) { return valid_utf8((const uint8_t *)b.c_str(), b.size()); });
+  m.attr("CRC32_CLMUL") = HAS_CLMUL;
+  // crc32(data, value=0): zlib.crc32 of any contiguous buffer (bytes, memoryview, numpy), the GIL released
+  m.def("crc32", [](nb::handle data, uint32_t value) {
+    Py_buffer view;
+    if (PyObject_GetBuffer(data.ptr(), &view, PyBUF_C_CONTIGUOUS) != 0) throw nb::python_error();
+    uint32_t out;
+    {
+      nb::gil_scoped_release release;
+      out = crc32((const uint8_t *)view.buf, (size_t)view.len, value);
+    }
+    PyBuffer_Release(&view);
+    return out;
+  }, nb::arg("data"), nb::arg("value") = 0);
   nb::class_<FrameEncoder>(m, "FrameEncoder")
       .def(nb::init<int64_t, int64_t, int64_t, int64_t, int64_t, int64_t, int64_t>(), nb::arg("row_size"),
            nb::arg("stamp_off"), nb::arg("tick_off"), nb::arg("has_target_off"), nb::arg("session_off"),
