@@ -23,12 +23,12 @@ from __future__ import annotations
 import json
 import mmap
 import struct
-import zlib
 from pathlib import Path
 
 import numpy as np
 
 from teleop.record import cdr
+from teleop.record.mcap_sink import crc32
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
@@ -160,7 +160,7 @@ class _Scan:
         compression = b.str()
         n = b.u64()
         data = decompress_chunk(compression, bytes(body[b.pos:b.pos + n]), usize)
-        if len(data) != usize or (crc and zlib.crc32(data) != crc):
+        if len(data) != usize or (crc and crc32(data) != crc):
             self.bad_chunks += 1
             return
         self.chunks += 1
