@@ -117,6 +117,11 @@ def cmd_bench(args) -> int:
                                  ee=args.ee, seed=args.seed)
         _emit(args, res, bench.format_record_table(res))
         return 0
+    if args.what == "replay":
+        res = bench.bench_replay(log=args.log, duration_s=60.0 if args.duration is None else args.duration,
+                                 repeat=args.repeat, python_runs=args.python_runs)
+        _emit(args, res, bench.format_replay_table(res))
+        return 0
     if args.what == "zenoh":
         from teleop.bench_zenoh import bench_zenoh, format_zenoh_table
 
@@ -421,8 +426,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "loop (the live loop's timing), record (Recorder.put, the sinks' throughput), "
                                      "zenoh (sender -> applied latency over zenoh, the loop's lateness beside UDP), "
                                      "filters (input filters: jerk and lag per scenario), serve (the loop's "
-                                     "lateness with the web viewer attached)")
-    s.add_argument("what", choices=["ik", "tick", "loop", "record", "zenoh", "filters", "serve"])
+                                     "lateness with the web viewer attached), replay (`teleop replay` speed "
+                                     "in fresh processes, with and without writing, vs issue 7's 100x)")
+    s.add_argument("what", choices=["ik", "tick", "loop", "record", "zenoh", "filters", "serve", "replay"])
     s.add_argument("--scenarios", help="filters: comma-separated scenario names (default: the noisy ones)")
     s.add_argument("--seeds", help="filters: also run each scenario's filter with these source seeds (e.g. 2,3,4)")
     s.add_argument("--robot", help="URDF path (default configs/robots/arm7.urdf)")
@@ -433,7 +439,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--interleave", choices=["pairs", "all"], default="pairs",
                    help="tick: each method beside its own placo (pairs, default) or every lane in one pass (all)")
     s.add_argument("--duration", type=float, help="loop, zenoh: seconds per variant (default 60); filters: "
-                                                    "simulated seconds per run (default 8); serve: seconds per variant (20)")
+                                                    "simulated seconds per run (default 8); serve: seconds per variant "
+                                                    "(20); replay: seconds of the live run recorded without --log (60)")
+    s.add_argument("--log", help="replay: the run to replay (a run folder or its run.mcap); default: record a live "
+                                 "`teleop run` with the defaults for --duration s into a temporary folder")
+    s.add_argument("--repeat", type=int, default=5, help="replay: repetitions of each variant (default 5)")
+    s.add_argument("--python-runs", type=int, default=1,
+                   help="replay: repetitions that also replay on the Python chain, the slow reference (default 1; "
+                        "0: none)")
     s.add_argument("--target-rate", type=float, default=97.0,
                    help="zenoh: targets per second (default 97: not a divisor of the loop rate, so every phase occurs)")
     s.add_argument("--rate", type=float, default=1000.0, help="loop: Hz; record: the rows' rate and the paced puts'")

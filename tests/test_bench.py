@@ -184,3 +184,128 @@ def test_cli_bench_record_and_loop_record(capsys):
     d = json.loads(capsys.readouterr().out)
     assert d["variants"]["recorded"]["record"]["written"] == d["variants"]["recorded"]["ticks"]
     assert main(["bench", "record", "--puts", "5", "--methods", "dls,pinv"]) == 2
+
+
+# ------------------------------------------------------------------------------------------ bench_replay
+REPLAY_KEYS = {"benchmark", "log", "log_recorded", "ticks", "duration_s", "rate_hz", "method", "finalized", "repeat",
+               "python_runs", "python_repetitions", "warmup", "command", "timer", "goal", "ratios", "identity",
+               "variants", "warmup_samples", "load1_before", "load1_after", "machine"}
+REPLAY_VARIANTS = ["out", "no_out", "out_numpy_mcap", "no_out_python"]
+SAMPLE_TIMES = ("read_s", "wall_s", "wall_plus_read_s", "x_realtime", "x_realtime_with_reading", "ticks_per_s",
+                "process_s", "process_cpu_s")
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    """A real 2 s `teleop run` with the defaults (the compiled chain replays it), and its summary."""
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("bench_replay") / "run"
+    p = subprocess.run([sys.executable, "-m", "teleop.cli", "run", "--duration", "2", "--out", str(out), "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    return out, json.loads(p.stdout)
+
+
+def _check_replay_result(d: dict, repeat: int, python_runs: int, warmup: int) -> None:
+    """Counts, structure, identity and the consistency of the numbers of a bench_replay result (never timing)."""
+    assert REPLAY_KEYS <= set(d) and d["benchmark"] == "replay" and d["repeat"] == repeat
+    names = REPLAY_VARIANTS if python_runs else REPLAY_VARIANTS[:3]
+    assert list(d["variants"]) == names
+    assert len(d["warmup_samples"]) == warmup
+    compiled = kernel.available()
+    for key, r in d["variants"].items():
+        runs = python_runs if key == "no_out_python" else repeat
+        assert r["runs"] == runs == len(r["samples"])
+        assert sorted(s["repetition"] for s in r["samples"]) == (
+            d["python_repetitions"] if key == "no_out_python" else list(range(repeat)))
+        if compiled:
+            assert r["paths"] == ["python" if key == "no_out_python" else "compiled"]
+        for s in r["samples"]:
+            assert s["ticks"] == d["ticks"] and s["bit_identical"] and s["fingerprint_match"]
+            assert all(np.isfinite(s[q]) and s[q] > 0 for q in SAMPLE_TIMES), s
+            assert s["import_s"] >= 0
+            assert s["wall_plus_read_s"] == s["wall_s"] + s["read_s"]
+            assert s["x_realtime_with_reading"] == pytest.approx(d["duration_s"] / s["wall_plus_read_s"], rel=1e-9)
+            assert s["x_realtime"] == pytest.approx(d["duration_s"] / s["wall_s"], rel=1e-9)
+            assert s["process_s"] > s["wall_plus_read_s"] + s["import_s"]  # the process holds them
+            if r["out"]:
+                assert s["record"] == {"written": d["ticks"], "drops": 0, "sink_errors": 0}
+                assert set(s["bytes"]) == {"run.mcap", "run.rrd"} and len(s["mcap_sha256"]) == 64
+            else:
+                assert "record" not in s
+        for q in SAMPLE_TIMES:  # median, min, max of the samples
+            xs = [s[q] for s in r["samples"]]
+            assert r[q] == {"median": pytest.approx(float(np.median(xs))), "min": min(xs), "max": max(xs)}
+    for rep in range(repeat):  # each repetition runs each of its variants once, in a rotating order
+        pos = sorted(s["position"] for r in d["variants"].values() for s in r["samples"] if s["repetition"] == rep)
+        assert pos == list(range(len(pos))) and len(pos) == 3 + (rep in d["python_repetitions"])
+    if repeat > 1:
+        first = [next(k for k, r in d["variants"].items() for s in r["samples"]
+                      if s["repetition"] == rep and s["position"] == 0) for rep in range(2)]
+        assert first[0] != first[1]
+    idt = d["identity"]
+    assert idt["replays"] == warmup + 3 * repeat + python_runs
+    assert idt["all_bit_identical"] and idt["fingerprints_match"] and idt["records_complete"]
+    assert idt["mcap_same_bytes"]  # both encoders, every run: the same run.mcap
+    assert idt["paths_as_expected"] == compiled
+    g = d["goal"]
+    x = d["variants"]["out"]["x_realtime_with_reading"]
+    assert g["median"] == x["median"] and g["min"] == x["min"] and g["x_realtime_with_reading_min"] == 100.0
+    assert g["met"] == {"median": x["median"] >= 100.0, "min": x["min"] >= 100.0}
+    for name, (num, den) in {"numpy_vs_compiled_mcap_encoder": ("out_numpy_mcap", "out"),
+                             "out_vs_no_out": ("out", "no_out"),
+                             "python_vs_compiled_chain": ("no_out_python", "no_out")}.items():
+        if num not in d["variants"]:
+            assert name not in d["ratios"]
+            continue
+        a, b = d["variants"][num]["wall_s"]["median"], d["variants"][den]["wall_s"]["median"]
+        assert d["ratios"][name]["ratio"] == pytest.approx(a / b)
+    json.dumps(d, allow_nan=False)
+    table = bench.format_replay_table(d)
+    assert all(r["label"] in table for r in d["variants"].values())
+    goal_line = next(line for line in table.splitlines() if line.startswith("goal"))
+    assert goal_line.count("(met)") == sum(g["met"].values())
+    assert goal_line.count("(not met)") == 2 - sum(g["met"].values())
+
+
+def test_bench_replay_of_a_given_log(short_run):
+    log, summary = short_run
+    d = bench.bench_replay(log, repeat=2, python_runs=1, warmup=1, progress=False)
+    _check_replay_result(d, repeat=2, python_runs=1, warmup=1)
+    assert d["log"] == str(log) and d["log_recorded"] is None and d["ticks"] == summary["ticks"]
+    assert d["python_repetitions"] == [1] and d["finalized"] and d["rate_hz"] == 1000.0
+    assert d["duration_s"] == pytest.approx(2.0, abs=0.01)  # the recorded span of deadlines
+
+
+def test_bench_replay_records_a_live_run_when_no_log_is_given():
+    d = bench.bench_replay(None, duration_s=1.0, repeat=1, python_runs=0, warmup=0, progress=False)
+    _check_replay_result(d, repeat=1, python_runs=0, warmup=0)
+    rec = d["log_recorded"]
+    assert rec["ticks"] == d["ticks"] and rec["ticks"] + rec["missed_deadlines"] == rec["deadlines"] == 1000
+    assert rec["record"]["written"] == rec["ticks"] and rec["record"]["drops"] == 0
+    assert "recorded live" in bench.format_replay_table(d)
+
+
+def test_bench_replay_refuses_bad_input(tmp_path):
+    for kw in ({"repeat": 0}, {"repeat": 2, "python_runs": 3}, {"python_runs": -1}, {"warmup": -1}):
+        with pytest.raises(InputError):
+            bench.bench_replay(tmp_path, progress=False, **kw)
+    with pytest.raises(InputError):
+        bench.bench_replay(tmp_path / "nope", progress=False)
+    with pytest.raises(InputError):
+        bench.bench_replay(None, duration_s=0.0, progress=False)
+
+
+def test_cli_bench_replay(short_run, capsys):
+    log, _ = short_run
+    assert main(["bench", "replay", "--log", str(log), "--repeat", "1", "--python-runs", "0"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("Replay benchmark:") and "--out (MCAP + Rerun)" in out and "goal (issue 7)" in out
+    assert main(["bench", "replay", "--log", str(log), "--repeat", "1", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["benchmark"] == "replay" and list(d["variants"]) == REPLAY_VARIANTS
+    assert d["identity"]["all_bit_identical"] and d["warmup"] == 1 and d["python_runs"] == 1
+    assert main(["bench", "replay", "--log", str(log / "nope")]) == 2
+    assert main(["bench", "replay", "--log", str(log), "--repeat", "1", "--python-runs", "2"]) == 2
