@@ -9,7 +9,10 @@ Reading (``load_log``). The MCAP is read front to back with our own decoders (te
 layouts, numpy, no per-message Python): every complete chunk up to the end of the file, so a file whose
 writer died (not finalized, possibly cut in the middle of a record) gives every tick up to its last
 complete chunk. A chunk is read through its Message Index records, or walked record by record when they
-may be incomplete (the last chunk of an unfinalized file). The schemas must be ours
+may be incomplete (the last chunk of an unfinalized file). The chunks are decompressed in two threads into
+large buffers, each channel's messages located in a few numpy operations and gathered at once (_FastReader);
+a file it would read otherwise than chunk by chunk (an index pointing outside its chunk, ...) is read
+again by the reference reader (_Reader), whose results and errors are the definition. The schemas must be ours
 (teleop.record.cdr.schema_text): replay reads logs written by teleop.record.mcap_sink only.
 What a Log holds: the "teleop" metadata (``meta``), the resolved config (``config_dict`` and ``config``,
 a teleop.config.Config), the URDF text (``/robot_description``, checked against ``urdf_sha256``), the
@@ -21,7 +24,7 @@ joints, bit-exact float64) and as Pinocchio configurations (``q``, ``q_cmd``: th
 joint has one coordinate, else (cos, sin) rebuilt from the angle, not bit-exact), v_cmd, ee and reference
 poses, the task error (6); and ``inputs``: {tick: Target} rebuilt bit for bit from ``/teleop/input``
 (session, seq, mode, engaged, pose; receive_time_s = the recorded recv_s; sender_time_s = recv_s, the
-sender's clock is not recorded).
+sender's clock is not recorded), built when first read (the compiled replay reads the decoded records).
 
 Replaying (``replay``). Robot, Controller, SimulatedArm and Pipeline are built exactly as
 teleop.runner.Run.build does, from the log's URDF text, q0 and config (plus overrides); then for each
@@ -69,6 +72,7 @@ import math
 import mmap
 import struct
 import sys
+import threading
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -89,6 +93,7 @@ INPUT_TOPIC = "/teleop/input"
 URDF_TOPIC = "/robot_description"
 READ_TOPICS = PER_TICK_TOPICS + (INPUT_TOPIC, URDF_TOPIC)
 TARGET_MODES = ("absolute", "relative")
+_WINDOW_BYTES = 64 << 20   # the fast reader's buffers of decompressed chunks (a 60 s, 1 kHz log: about one)
 
 # fingerprint fields a bit-identical replay depends on; the others (paths, CPU count / affinity) do not
 FINGERPRINT_FIELDS = ("packages", "python", "python_implementation", "platform", "os_kernel", "machine",
@@ -163,7 +168,7 @@ class Log:
     ref_p: np.ndarray
     ref_quat: np.ndarray
     err: np.ndarray                  # (n, 6)
-    inputs: dict                     # {tick: Target}
+    inputs: dict                     # {tick: Target} (load_log's: built on first access, see __getattr__)
     input_ticks: np.ndarray          # the ticks of /teleop/input, in order
     q_exact: bool                    # nq == nv: q and q_cmd are the recorded bits
     inhibit_tick: int | None = None  # summary.json: the tick after which the live run inhibited targets
@@ -172,6 +177,26 @@ class Log:
     config_dropped: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
     read_s: float = math.nan         # the time load_log took (s)
+
+    def __post_init__(self):
+        if isinstance(self.inputs, _LazyInputs):  # load_log's: the Targets are built when first read
+            self.__dict__["_input_records"] = self.inputs.records
+            del self.__dict__["inputs"]
+
+    def __getattr__(self, name: str):
+        # called only for an attribute not found: load_log's inputs, not built yet
+        d = self.__dict__
+        if name == "inputs" and "_input_records" in d:
+            inputs = d["inputs"] = _targets(d["_input_records"])
+            d["_input_targets"] = list(inputs.values())  # what _input_records(log) checks they still are
+            return inputs
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    @property
+    def input_count(self) -> int:
+        """len(inputs), without building them."""
+        d = self.__dict__
+        return len(d["inputs"]) if "inputs" in d else len(d["_input_records"])
 
     @property
     def ticks(self) -> int:
@@ -193,15 +218,50 @@ def _gather(buf: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
     return buf[offsets[:, None] + np.arange(width)]
 
 
+_tls = threading.local()
+
+
+def _decompress(compression: str, raw, usize: int) -> bytes:
+    """teleop.info.decompress_chunk, with one ZstdDecompressor per thread, reused (it resets itself per call)."""
+    if compression != "zstd":
+        return decompress_chunk(compression, raw, usize)
+    d = getattr(_tls, "zstd", None)
+    if d is None:
+        import zstandard
+        d = _tls.zstd = zstandard.ZstdDecompressor()
+    return d.decompress(raw, max_output_size=usize)
+
+
+class _Block:
+    """Messages of one channel with one payload length: their order keys (file order) and payloads, either
+    gathered (``payload``, (n, width) uint8) or where they lie: payload i is buf[starts[i]:starts[i] + width]."""
+
+    __slots__ = ("keys", "width", "payload", "buf", "starts")
+
+    def __init__(self, keys: np.ndarray, width: int, payload=None, buf=None, starts=None):
+        self.keys, self.width, self.payload, self.buf, self.starts = keys, width, payload, buf, starts
+
+    def payloads(self) -> np.ndarray:
+        return self.payload if self.payload is not None else _gather(self.buf, self.starts, self.width)
+
+    def span(self, offset: int, nbytes: int) -> np.ndarray:
+        """(n, nbytes) uint8, C-contiguous, our own: bytes offset .. offset + nbytes of every payload."""
+        if self.payload is not None:
+            return self.payload if (offset, nbytes) == (0, self.width) else \
+                np.ascontiguousarray(self.payload[:, offset:offset + nbytes])
+        return _gather(self.buf, self.starts + offset, nbytes)
+
+
 class _Reader:
-    """Schemas, channels, metadata and per-channel message payloads of an MCAP file."""
+    """Schemas, channels, metadata and per-channel message payloads of an MCAP file: the reference reader,
+    chunk by chunk (_FastReader reads well-formed files faster, with the same results)."""
 
     def __init__(self, path: Path):
         self.path = path
         self.schemas: dict[int, tuple[str, str, bytes]] = {}
         self.channels: dict[int, tuple[str, int]] = {}
         self.metadata: dict[str, dict[str, str]] = {}
-        self.blocks: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # cid -> [(order keys, payloads)]
+        self.blocks: dict[int, list[_Block]] = {}
         self.finalized = self.truncated = False
         self.chunks = self.bad_chunks = 0
         self._order = 0
@@ -232,19 +292,51 @@ class _Reader:
                 v, p = self._str(body, p)
                 d[k] = v
             self.metadata[name] = d
-        elif op == OP_MESSAGE:  # a message outside any chunk (not ours, but legal)
+        elif op == OP_MESSAGE:  # a message outside any chunk (not ours, but legal); a copy of our own (writable)
             (cid,) = struct.unpack_from("<H", body, 0)
-            data = np.frombuffer(bytes(body[22:]), np.uint8)[None]
-            self.blocks.setdefault(cid, []).append((np.array([self._order], np.int64), data))
+            data = np.frombuffer(bytearray(body[22:]), np.uint8)[None]
+            self.blocks.setdefault(cid, []).append(_Block(np.array([self._order], np.int64), data.shape[1], data))
             self._order += 1
 
-    def _chunk(self, body, indexes: list[tuple[int, np.ndarray]] | None) -> None:
+    def _walk(self, data) -> dict[int, list[int]]:
+        """The records of a chunk whose message indexes may be incomplete, one by one: message offsets per
+        channel; the other records (schemas, channels, metadata) read as at the top level."""
+        offs: dict[int, list[int]] = {}
+        pos, size = 0, len(data)
+        unpack = struct.unpack_from
+        while pos + 9 <= size:
+            op, ln = unpack("<BQ", data, pos)
+            if pos + 9 + ln > size:
+                break
+            if op == OP_MESSAGE:
+                (cid,) = unpack("<H", data, pos + 9)
+                offs.setdefault(cid, []).append(pos)
+            else:
+                self._record(op, memoryview(data)[pos + 9:pos + 9 + ln])
+            pos += 9 + ln
+        return offs
+
+    @classmethod
+    def _chunk_header(cls, body) -> tuple[int, int, str, object]:
+        """A Chunk record's (uncompressed size, CRC, compression, compressed records: a view of body)."""
         t0, t1, usize, crc = struct.unpack_from("<QQQI", body, 0)
-        compression, p = self._str(body, 28)
+        compression, p = cls._str(body, 28)
         (n,) = struct.unpack_from("<Q", body, p)
-        raw = bytes(body[p + 8:p + 8 + n])
+        return usize, crc, compression, body[p + 8:p + 8 + n]
+
+    def _wanted(self) -> set[int]:
+        """The channels read (READ_TOPICS) among those known so far."""
+        return {cid for cid, (topic, _) in self.channels.items() if topic in READ_TOPICS}
+
+    def _start_chunk(self, body):
+        """At a Chunk record: what _chunk gets once its message indexes are read (here: the record itself)."""
+        return body
+
+    def _chunk(self, body, indexes: list[tuple[int, np.ndarray]] | None) -> None:
+        """A chunk and its message indexes [(channel id, (log time, offset) pairs)], or None: walk its records."""
+        usize, crc, compression, raw = self._chunk_header(body)
         try:
-            data = decompress_chunk(compression, raw, usize)
+            data = _decompress(compression, bytes(raw), usize)
         except Exception:
             self.bad_chunks += 1
             return
@@ -254,25 +346,12 @@ class _Reader:
         self.chunks += 1
         arr = np.frombuffer(data, np.uint8)
         if indexes is None:  # walk the records: message offsets per channel
-            offs: dict[int, list[int]] = {}
-            pos, size = 0, len(data)
-            unpack = struct.unpack_from
-            while pos + 9 <= size:
-                op, ln = unpack("<BQ", data, pos)
-                if pos + 9 + ln > size:
-                    break
-                if op == OP_MESSAGE:
-                    (cid,) = unpack("<H", data, pos + 9)
-                    offs.setdefault(cid, []).append(pos)
-                else:
-                    self._record(op, memoryview(data)[pos + 9:pos + 9 + ln])
-                pos += 9 + ln
-            indexes = [(cid, np.array(o, np.int64)) for cid, o in offs.items()]
+            indexes = [(cid, np.array(o, np.int64)) for cid, o in self._walk(data).items()]
         else:
             indexes = [(cid, e[:, 1].astype(np.int64)) for cid, e in indexes]
         base = self._order
         self._order += len(data) + 1
-        wanted = {cid for cid, (topic, _) in self.channels.items() if topic in READ_TOPICS}
+        wanted = self._wanted()
         for cid, offs in indexes:
             if cid not in wanted or not len(offs):
                 continue
@@ -285,7 +364,10 @@ class _Reader:
                 if sel[-1] + MSG_HEADER + L > len(arr):
                     raise ReplayError(f"{self.path}: a message runs past the end of its chunk")
                 payload = _gather(arr, sel + MSG_HEADER, int(L))
-                self.blocks.setdefault(cid, []).append((base + sel, payload))
+                self.blocks.setdefault(cid, []).append(_Block(base + sel, payload.shape[1], payload))
+
+    def _end(self) -> None:
+        """After the last record."""
 
     def read(self) -> "_Reader":
         path = self.path
@@ -297,7 +379,7 @@ class _Reader:
         try:
             mv = memoryview(mm)
             pos = len(MAGIC)
-            pending = None            # (chunk body, [(cid, entries)])
+            pending = None            # (what _start_chunk gave, [(cid, entries)])
             while True:
                 if pos + 9 > size:
                     self.truncated = pos != size
@@ -316,7 +398,7 @@ class _Reader:
                     self._chunk(pending[0], pending[1] or None)
                     pending = None
                 if op == OP_CHUNK:
-                    pending = (body, [])
+                    pending = (self._start_chunk(body), [])
                 elif op == OP_FOOTER:
                     self.finalized = bytes(mv[pos:pos + len(MAGIC)]) == MAGIC
                     break
@@ -326,13 +408,19 @@ class _Reader:
                     self._record(op, body)
             if pending is not None:  # the last chunk of an unfinalized file: its indexes may be cut short
                 self._chunk(pending[0], None)
-            pending = body = mv = None
+            pending = body = None
+            self._end()
+            mv = None
         finally:
+            self._close()
             try:
                 mm.close()
             except BufferError:
                 pass
         return self
+
+    def _close(self) -> None:
+        """Before the file is closed (also after an error)."""
 
     # ------------------------------------------------------------------ channels
     def cid(self, topic: str) -> int | None:
@@ -352,27 +440,219 @@ class _Reader:
             raise ReplayError(f"{self.path}: channel {topic} has schema {name!r} ({enc}) that is not teleop's "
                               f"{expected_name}: replay reads only logs written by teleop.record.mcap_sink")
 
-    def payloads(self, topic: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    def _blocks(self, topic: str) -> list[_Block]:
         cid = self.cid(topic)
         return [] if cid is None else self.blocks.get(cid, [])
 
-    def fixed(self, topic: str, codec) -> np.ndarray | None:
-        """The topic's messages, decoded with a fixed-layout codec, in file order (None: no channel)."""
-        blocks = self.payloads(topic)
+    def payloads(self, topic: str) -> list[tuple[np.ndarray, np.ndarray]]:
+        """[(order keys, (n, width) uint8 payloads)] of the topic's messages, a list entry per payload length
+        and chunk (the fast reader: per window)."""
+        return [(b.keys, b.payloads()) for b in self._blocks(topic)]
+
+    def fixed(self, topic: str, codec, fields: tuple[str, ...] | None = None) -> np.ndarray | None:
+        """The topic's messages, decoded with a fixed-layout codec, in file order (None: no channel): a record
+        array of our own with the given fields (default: all), gathered as the byte span holding them."""
+        blocks = self._blocks(topic)
         if self.cid(topic) is None:
             return None
         if not blocks:
             return np.zeros(0, codec.dtype)
-        for _, b in blocks:
-            if b.shape[1] != codec.width:
-                raise ReplayError(f"{self.path}: {topic} messages of {b.shape[1]} bytes, expected {codec.width} "
+        for b in blocks:
+            if b.width != codec.width:
+                raise ReplayError(f"{self.path}: {topic} messages of {b.width} bytes, expected {codec.width} "
                                   "(not teleop's layout for this robot)")
-        keys = np.concatenate([k for k, _ in blocks])
-        data = np.concatenate([b for _, b in blocks])
-        order = np.argsort(keys, kind="stable")
-        if np.any(order != np.arange(len(order))):  # file order already, from one writer: no copy then
-            data = data[order]
-        return codec.decode(np.ascontiguousarray(data))  # a view of an array of our own (writable)
+        names = fields or codec.dtype.names
+        at = {name: codec.dtype.fields[name][:2] for name in names}
+        lo = min(off for _, off in at.values())
+        hi = max(off + dt.itemsize for dt, off in at.values())
+        dtype = np.dtype({"names": list(names), "formats": [dt for dt, _ in at.values()],
+                          "offsets": [off - lo for _, off in at.values()], "itemsize": hi - lo})
+        if len(blocks) == 1:  # the fast reader's usual case
+            keys, data = blocks[0].keys, blocks[0].span(lo, hi - lo)
+        else:
+            keys = np.concatenate([b.keys for b in blocks])
+            data = np.concatenate([b.span(lo, hi - lo) for b in blocks])
+        if np.any(keys[1:] < keys[:-1]):  # not in file order yet (a stable sort of ordered keys is a no-op)
+            data = data[np.argsort(keys, kind="stable")]
+        return data.view(dtype).reshape(len(data))
+
+
+class _NotFast(Exception):
+    """The fast reader does not read this file as the reference reader would (load_log then reads it again
+    with the reference reader)."""
+
+
+class _Window:
+    """Decompressed chunks side by side in one buffer (the fast reader's)."""
+
+    def __init__(self, size: int):
+        self.buf = np.empty(size, np.uint8)
+        self.used = 0
+        self.chunks: list[_Chunk] = []
+
+
+@dataclass(eq=False)
+class _Chunk:
+    window: _Window
+    start: int                       # in window.buf
+    usize: int
+    crc: int
+    compression: str
+    raw: object                      # the compressed records (a view of the file), until decompressed
+    base: int = 0                    # order key of its byte 0 (as the reference reader's)
+    channels: list = field(default_factory=list)  # [(channel id, message count)] read, in _lengths' order
+    done: object = None              # done.result(): _inflate_lengths'
+
+
+class _Now:
+    """A function's result, computed now (the fast reader's threads = 0)."""
+
+    def __init__(self, fn, *args):
+        self._r = fn(*args)
+
+    def result(self):
+        return self._r
+
+
+def _inflate(ch: _Chunk) -> bool:
+    """Decompress a chunk into its place in its window and check it as the reference reader does: False for a
+    corrupt chunk. zstd, crc32 and numpy's copy release the GIL (the reader's threads run this)."""
+    try:
+        data = _decompress(ch.compression, ch.raw, ch.usize)
+    except Exception:
+        return False
+    if len(data) != ch.usize or (ch.crc and zlib.crc32(data) != ch.crc):
+        return False
+    ch.window.buf[ch.start:ch.start + ch.usize] = np.frombuffer(data, np.uint8)
+    return True
+
+
+def _lengths(ch: _Chunk, offsets: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The record lengths of the (decompressed) chunk's messages at these offsets (index entries of the channels
+    read, one channel after the other): (offsets, lengths), int64; _NotFast for an offset outside the chunk
+    (the lengths are checked by _FastReader._flush)."""
+    if not offsets:  # no message of a channel read in this chunk
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    offs = (np.concatenate(offsets) if len(offsets) > 1 else offsets[0]).astype(np.int64)
+    if offs.min() < 0 or offs.max() > ch.usize - MSG_HEADER:
+        raise _NotFast("a message index points outside its chunk")
+    lens = _gather(ch.window.buf[ch.start:ch.start + ch.usize], offs + 1, 8)
+    return offs, lens.view("<u8")[:, 0].astype(np.int64)
+
+
+def _inflate_lengths(ch: _Chunk, offsets: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray] | None:
+    """_inflate, then _lengths while the chunk is in the cache; None for a corrupt chunk."""
+    return _lengths(ch, offsets) if _inflate(ch) else None
+
+
+class _FastReader(_Reader):
+    """The reference reader's results, read faster. While the records are walked, each chunk is decompressed
+    (and checked) in a thread, from the file's own bytes, into a window (a buffer holding consecutive chunks),
+    and the lengths of the messages its indexes point at are read there. The messages of a window are then
+    checked and ordered per channel in a few numpy operations (not per chunk), and make one block per channel
+    and payload length, gathered only when read (fixed: one gather per channel, of the byte span of the
+    fields read). Anything the reference reader would treat otherwise than by reading the message (an index or
+    a length pointing outside its chunk, ...) raises _NotFast (or whatever error): load_log then reads the
+    file with _Reader, whose results and errors are the definition."""
+
+    THREADS = 2                      # decompressing threads (0: in the reading thread)
+
+    def __init__(self, path: Path):
+        super().__init__(path)
+        self._windows: list[_Window] = []
+        self._pool = None
+
+    def _run(self, fn, *args):
+        if not self.THREADS:
+            return _Now(fn, *args)
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+            self._pool = ThreadPoolExecutor(self.THREADS, thread_name_prefix="teleop-read")
+        return self._pool.submit(fn, *args)
+
+    def _start_chunk(self, body) -> _Chunk:
+        usize, crc, compression, raw = self._chunk_header(body)
+        w = self._windows[-1] if self._windows else None
+        if w is None or w.used + usize > len(w.buf):
+            if len(self._windows) >= 2:  # two windows at most: the last but one is read while the last fills
+                self._flush(self._windows.pop(0))
+            w = _Window(max(usize, _WINDOW_BYTES))
+            self._windows.append(w)
+        ch = _Chunk(w, w.used, usize, crc, compression, raw)
+        w.used += usize
+        w.chunks.append(ch)
+        return ch
+
+    def _chunk(self, ch: _Chunk, indexes: list[tuple[int, np.ndarray]] | None) -> None:
+        ch.base = self._order
+        self._order += ch.usize + 1  # keys of corrupt chunks are never used: the same order as the reference's
+        walk = indexes is None
+        if walk:  # walk the records now: they may add channels (and schemas, metadata)
+            if not self._run(_inflate, ch).result():
+                ch.done = _Now(lambda: None)
+                return
+            indexes = [(cid, np.array(o, np.uint64)) for cid, o in
+                       self._walk(ch.window.buf[ch.start:ch.start + ch.usize]).items()]
+        else:
+            indexes = [(cid, e[:, 1]) for cid, e in indexes]
+        wanted = self._wanted()
+        indexes = [(cid, o) for cid, o in indexes if cid in wanted and len(o)]
+        ch.channels = [(cid, len(o)) for cid, o in indexes]
+        ch.done = _Now(_lengths, ch, [o for _, o in indexes]) if walk else \
+            self._run(_inflate_lengths, ch, [o for _, o in indexes])
+
+    def _flush(self, w: _Window) -> None:
+        """Count the window's chunks (good or corrupt) and make the blocks of its good ones' messages: per
+        channel, the checks and arithmetic of the reference reader's per chunk, in a few numpy operations."""
+        per_cid: dict[int, list] = {}
+        for ch in w.chunks:
+            located = ch.done.result()  # (raises what _inflate_lengths raised)
+            ch.raw = ch.done = None
+            if located is None:
+                self.bad_chunks += 1
+                continue
+            self.chunks += 1
+            at = 0
+            for cid, n in ch.channels:
+                per_cid.setdefault(cid, []).append((ch, located[0][at:at + n], located[1][at:at + n]))
+                at += n
+        for cid, located in per_cid.items():
+            counts = [len(o) for _, o, _ in located]
+            offs = np.concatenate([o for _, o, _ in located])  # in their chunks
+            lens = np.concatenate([n for _, _, n in located]) - (MSG_HEADER - 9)
+            size = np.repeat(np.array([ch.usize for ch, _, _ in located], np.int64), counts)
+            if np.any(lens < 0) or np.any(lens > size - MSG_HEADER - offs):  # (offsets: checked by _lengths)
+                raise _NotFast("a message runs past the end of its chunk")
+            pos = offs + np.repeat(np.array([ch.start for ch, _, _ in located], np.int64), counts)  # in the window
+            keys = offs + np.repeat(np.array([ch.base for ch, _, _ in located], np.int64), counts)
+            if np.any(pos[1:] < pos[:-1]):  # sorted by offset in each chunk, as the reference reader does
+                o = np.argsort(pos, kind="stable")
+                pos, keys, lens = pos[o], keys[o], lens[o]
+            if lens.min() == lens.max():  # one payload length (the usual case): no selection
+                groups = [(int(lens[0]), slice(None))]
+            else:
+                groups = [(int(L), lens == L) for L in np.unique(lens)]
+            for L, sel in groups:  # gathered when read (fixed: only the fields read)
+                self.blocks.setdefault(cid, []).append(_Block(keys[sel], L, buf=w.buf, starts=pos[sel] + MSG_HEADER))
+        w.chunks.clear()
+        w.buf = None
+
+    def _end(self) -> None:
+        while self._windows:
+            self._flush(self._windows.pop(0))
+        # /robot_description is read from the first of its blocks: with more than one message, which one that
+        # is depends on the reference reader's blocks (one per chunk)
+        if sum(len(b.keys) for b in self._blocks(URDF_TOPIC)) > 1:
+            raise _NotFast("more than one /robot_description message")
+
+    def _close(self) -> None:
+        if self._pool is not None:  # after an error too: no thread reads the file any more when it is closed
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        for w in self._windows:
+            for ch in w.chunks:
+                ch.raw = None
+        self._windows.clear()
 
 
 def _flatten(cfg: dict) -> dict:
@@ -436,11 +716,12 @@ def _session_offset(root: str) -> int:
 
 
 def _decode_inputs(rd: _Reader, root: str) -> np.ndarray:
-    """/teleop/input records (session as bytes of any length up to 32), in file order."""
+    """/teleop/input records (session as bytes of any length up to SESSION_BYTES, 64), in file order."""
     from teleop.record.cdr import InputCodec
+    from teleop.record.schema import SESSION_BYTES
 
-    out_dtype = np.dtype([("session", "S32"), ("seq", "<i8"), ("recv_s", "<f8"), ("recv_tick", "<i8"),
-                          ("mode", "u1"), ("engaged", "u1"), ("p", "<f8", (3,)), ("q", "<f8", (4,)),
+    out_dtype = np.dtype([("session", f"S{SESSION_BYTES}"), ("seq", "<i8"), ("recv_s", "<f8"),
+                          ("recv_tick", "<i8"), ("mode", "u1"), ("engaged", "u1"), ("p", "<f8", (3,)), ("q", "<f8", (4,)),
                           ("_key", "<i8")])
     blocks = rd.payloads(INPUT_TOPIC)
     if not blocks:
@@ -472,17 +753,49 @@ def _decode_inputs(rd: _Reader, root: str) -> np.ndarray:
     return allrec[np.argsort(allrec["_key"], kind="stable")]
 
 
-def _target(rec) -> Target:
-    p = np.array(rec["p"], dtype=np.float64)
-    q = np.array(rec["q"], dtype=np.float64)
+def _target_mode(code: int) -> str:
+    return TARGET_MODES[code] if code < len(TARGET_MODES) else "absolute"
+
+
+def _targets(rec: np.ndarray) -> dict:
+    """{recv_tick: Target} from decoded /teleop/input records (_decode_inputs), in their order: session
+    (UTF-8, invalid bytes replaced), seq, receive_time_s = sender_time_s = recv_s, mode, engaged, and the pose
+    as read-only float64 (3,) and (4,) arrays (rows of one array each)."""
+    if not len(rec):
+        return {}
+    p = np.array(rec["p"], np.float64)
+    q = np.array(rec["q"], np.float64)
     p.flags.writeable = False
     q.flags.writeable = False
-    recv = float(rec["recv_s"])
-    mode = int(rec["mode"])
-    return Target(session=bytes(rec["session"]).decode("utf-8", "replace"), seq=int(rec["seq"]),
-                  sender_time_s=recv, receive_time_s=recv,
-                  mode=TARGET_MODES[mode] if mode < len(TARGET_MODES) else "absolute",
-                  engaged=bool(rec["engaged"]), position_m=p, quat_xyzw=q)
+    names, session = np.unique(rec["session"], return_inverse=True)
+    names = [bytes(s).decode("utf-8", "replace") for s in names]
+    modes = [_target_mode(m) for m in range(256)]
+    cols = (rec["recv_tick"].tolist(), session.tolist(), rec["seq"].tolist(), rec["recv_s"].tolist(),
+            rec["mode"].tolist(), rec["engaged"].tolist())
+    return {k: Target(names[s], seq, t, t, modes[m], e != 0, p[i], q[i])
+            for i, (k, s, seq, t, m, e) in enumerate(zip(*cols))}
+
+
+class _LazyInputs:
+    """Log(inputs=_LazyInputs(records)): the Log builds its inputs from the records when they are first read."""
+
+    __slots__ = ("records",)
+
+    def __init__(self, records: np.ndarray):
+        self.records = records
+
+
+def _input_records(log) -> np.ndarray | None:
+    """The decoded /teleop/input records (in file order) that log.inputs is, or will be, built from, while it
+    holds exactly the Targets built from them (load_log's Log, its inputs not replaced or changed); else None."""
+    d = getattr(log, "__dict__", {})
+    rec = d.get("_input_records")
+    if rec is None or "inputs" not in d:
+        return rec
+    inputs, built = d["inputs"], d.get("_input_targets", ())
+    if len(inputs) != len(built) or any(inputs.get(k) is not t for k, t in zip(rec["recv_tick"].tolist(), built)):
+        return None
+    return rec
 
 
 def _urdf(rd: _Reader, meta: dict, path: Path) -> str:
@@ -510,10 +823,21 @@ def _urdf(rd: _Reader, meta: dict, path: Path) -> str:
 
 def load_log(path) -> Log:
     """Read a teleop run (a run folder holding run.mcap, or the .mcap file itself), finalized or not."""
+    t_read = time.perf_counter()
+    try:
+        log = _load_log(path, _FastReader)
+    except Exception:
+        # not a file the fast reader reads as the reference reader does (or a bad log): read it again with the
+        # reference reader, chunk by chunk, whose results and errors are the definition
+        log = _load_log(path, _Reader)
+    log.read_s = time.perf_counter() - t_read
+    return log
+
+
+def _load_log(path, reader: type[_Reader]) -> Log:
     from teleop.record import cdr
     from teleop.robot import Robot
 
-    t_read = time.perf_counter()
     path = Path(path)
     folder = path if path.is_dir() else path.parent
     if path.is_dir():
@@ -521,7 +845,7 @@ def load_log(path) -> Log:
     if not path.is_file():
         raise ReplayError(f"{path}: no such log (expected a run folder or a run.mcap)")
     try:
-        rd = _Reader(path).read()
+        rd = reader(path).read()
     except (OSError, struct.error, ValueError) as exc:
         if isinstance(exc, TeleopError):
             raise
@@ -555,11 +879,13 @@ def load_log(path) -> Log:
     if ticks is None:
         raise ReplayError(f"{path}: no /teleop/tick channel")
     n = len(ticks)
-    js = rd.fixed("/joint_states", cdr.JointStateCodec(names))
-    jc = rd.fixed("/joint_command", cdr.JointStateCodec(names, with_velocity=True))
-    ee = rd.fixed("/ee_pose", cdr.PoseStampedCodec(root))
-    ref = rd.fixed("/reference_pose", cdr.PoseStampedCodec(root))
-    er = rd.fixed("/ik/error", cdr.TwistStampedCodec(error_frame))
+    # only the fields read below (without joints, JointState has no position field)
+    js = rd.fixed("/joint_states", cdr.JointStateCodec(names), ("position",) if names else None)
+    jc = rd.fixed("/joint_command", cdr.JointStateCodec(names, with_velocity=True),
+                  ("position", "velocity") if names else None)
+    ee = rd.fixed("/ee_pose", cdr.PoseStampedCodec(root), ("p", "q"))
+    ref = rd.fixed("/reference_pose", cdr.PoseStampedCodec(root), ("p", "q"))
+    er = rd.fixed("/ik/error", cdr.TwistStampedCodec(error_frame), ("linear", "angular"))
     for topic, arr in (("/joint_states", js), ("/joint_command", jc), ("/ee_pose", ee), ("/reference_pose", ref),
                        ("/ik/error", er)):
         if arr is None or len(arr) != n:
@@ -581,15 +907,15 @@ def load_log(path) -> Log:
     if dropped:
         warnings.append(f"recorded config keys unknown to this teleop, ignored: {', '.join(dropped)}")
 
-    inp = _decode_inputs(rd, root)
-    inputs: dict[int, Target] = {}
-    for rec in inp:
-        k = int(rec["recv_tick"])
-        if k in inputs:
-            raise ReplayError(f"{path}: two /teleop/input messages for tick {k}")
-        inputs[k] = _target(rec)
+    inp = _decode_inputs(rd, root)  # the Log's inputs: {tick: Target} built from them when first read
+    input_ticks = inp["recv_tick"].astype(np.int64)
+    tick_set, first = np.unique(input_ticks, return_index=True)
+    if len(tick_set) < len(input_ticks):  # the first message (in file order) at a tick seen before
+        again = np.ones(len(input_ticks), bool)
+        again[first] = False
+        raise ReplayError(f"{path}: two /teleop/input messages for tick {int(input_ticks[np.argmax(again)])}")
     has_t = ticks["has_target"].astype(bool)
-    if set(inputs) != set(int(k) for k in tk[has_t]):
+    if not np.array_equal(tick_set, tk[has_t]):  # (both sorted sets: tk is strictly increasing)
         warnings.append("the ticks of /teleop/input differ from the ticks with has_target in /teleop/tick")
 
     q_joint = np.ascontiguousarray(js["position"]) if len(names) else np.zeros((n, 0))
@@ -626,10 +952,9 @@ def load_log(path) -> Log:
         ee_p=np.ascontiguousarray(ee["p"]), ee_quat=np.ascontiguousarray(ee["q"]),
         ref_p=np.ascontiguousarray(ref["p"]), ref_quat=np.ascontiguousarray(ref["q"]),
         err=np.concatenate([er["linear"], er["angular"]], axis=1) if n else np.zeros((0, 6)),
-        inputs=inputs, input_ticks=inp["recv_tick"].astype(np.int64), q_exact=q_exact,
+        inputs=_LazyInputs(inp), input_ticks=input_ticks, q_exact=q_exact,
         inhibit_tick=None if inhibit is None else int(inhibit), chunks=rd.chunks, bad_chunks=rd.bad_chunks,
         config_dropped=dropped, warnings=warnings)
-    log.read_s = time.perf_counter() - t_read
     return log
 
 
@@ -787,20 +1112,37 @@ def _compiled_pipeline(ctl, sim, cfg, log, robot):
 
 
 def _run_args(pl, log) -> list:
-    """Pipeline.run's arguments for a log (without the rows): its targets as columns (sessions registered with
-    pl, modes as teleop.control.shaping_kernel.MODES), each tick's target index (-1: none), the deadlines,
-    deadline indexes, ticks and the inhibit tick (-1: none)."""
+    """Pipeline.run's arguments for a log (without the rows): its targets as columns, in tick order (sessions
+    registered with pl in order of first appearance, modes as teleop.control.shaping_kernel.MODES), each
+    tick's target index (-1: none), the deadlines, deadline indexes, ticks and the inhibit tick (-1: none).
+    The columns come straight from the decoded records while log.inputs is load_log's (_input_records), else
+    from the Targets of log.inputs: the same arrays either way."""
+    rec = _input_records(log)
+    target_ticks, cols = _target_columns(pl, log.inputs) if rec is None else _record_columns(pl, rec)
+    index = np.full(len(log.tick), -1, np.int64)
+    if len(target_ticks):
+        ticks = np.asarray(log.tick, np.int64)
+        i = np.minimum(np.searchsorted(target_ticks, ticks), len(target_ticks) - 1)
+        hit = target_ticks[i] == ticks
+        index[hit] = i[hit]
+    return [*cols, index, np.ascontiguousarray(log.deadline_s, float),
+            np.ascontiguousarray(log.deadline_index, np.int64), np.ascontiguousarray(log.tick, np.int64),
+            -1 if log.inhibit_tick is None else int(log.inhibit_tick)]
+
+
+def _target_columns(pl, inputs: dict) -> tuple[np.ndarray, list]:
+    """(the target ticks, sorted; [recv, seq, session, mode, engaged, p, q]) from {tick: Target}."""
     from teleop.control.shaping_kernel import MODES
     from teleop.record.schema import SESSION_BYTES
 
-    order = sorted(log.inputs)
+    order = sorted(inputs)
     nt = len(order)
     recv, seq = np.empty(nt), np.empty(nt, np.int64)
     session, mode, engaged = np.empty(nt, np.int32), np.empty(nt, np.uint8), np.empty(nt, np.uint8)
     p, q = np.empty((nt, 3)), np.empty((nt, 4))
     ids: dict = {}
     for j, tick in enumerate(order):
-        tg = log.inputs[tick]
+        tg = inputs[tick]
         recv[j], seq[j] = tg.receive_time_s, tg.seq
         sid = ids.get(tg.session)
         if sid is None:
@@ -809,11 +1151,30 @@ def _run_args(pl, log) -> list:
         mode[j] = MODES.get(tg.mode, len(MODES))
         engaged[j] = 1 if tg.engaged else 0
         p[j], q[j] = tg.position_m, tg.quat_xyzw
-    pos = {tick: j for j, tick in enumerate(order)}
-    index = np.fromiter((pos.get(int(t), -1) for t in log.tick), np.int64, count=len(log.tick))
-    return [recv, seq, session, mode, engaged, p, q, index, np.ascontiguousarray(log.deadline_s, float),
-            np.ascontiguousarray(log.deadline_index, np.int64), np.ascontiguousarray(log.tick, np.int64),
-            -1 if log.inhibit_tick is None else int(log.inhibit_tick)]
+    return np.array(order, np.int64), [recv, seq, session, mode, engaged, p, q]
+
+
+def _record_columns(pl, rec: np.ndarray) -> tuple[np.ndarray, list]:
+    """_target_columns of the Targets _targets(rec) builds, from the records themselves (with numpy)."""
+    from teleop.control.shaping_kernel import MODES
+    from teleop.record.schema import SESSION_BYTES
+
+    rec = rec[np.argsort(rec["recv_tick"], kind="stable")]  # tick order
+    # sessions: one Python string per distinct recorded value (decoded as the Target's), registered with pl
+    # in order of first appearance (two values decoding to the same string are one session, as Targets)
+    values, first, inverse = np.unique(rec["session"], return_index=True, return_inverse=True)
+    sid = np.empty(len(values), np.int32)
+    ids: dict = {}
+    for i in np.argsort(first, kind="stable"):
+        s = bytes(values[i]).decode("utf-8", "replace")
+        if s not in ids:
+            ids[s] = pl.add_session(s.encode()[:SESSION_BYTES])
+        sid[i] = ids[s]
+    mode_code = np.array([MODES.get(_target_mode(m), len(MODES)) for m in range(256)], np.uint8)
+    cols = [rec["recv_s"].astype(np.float64), rec["seq"].astype(np.int64), sid[inverse], mode_code[rec["mode"]],
+            (rec["engaged"] != 0).astype(np.uint8), np.ascontiguousarray(rec["p"], np.float64),
+            np.ascontiguousarray(rec["q"], np.float64)]
+    return rec["recv_tick"].astype(np.int64), cols
 
 
 def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=None) -> dict:
@@ -853,8 +1214,9 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
         sim = SimulatedArm(robot, q0, 1.0 / cfg.loop.rate_hz, cfg.sim.lag_tau_s)
     except (TeleopError, ValueError) as exc:
         raise ReplayError(f"cannot build the controller: {exc}") from None
-    src = ReplaySource(log)
-    built = Run(cfg, robot, ctl, sim, src, q0)
+    compiled = _compiled_pipeline(ctl, sim, cfg, log, robot)  # None: the Python loop, tick by tick
+    src = ReplaySource(log) if compiled is None else None  # (it builds log.inputs; the compiled chain reads
+    built = Run(cfg, robot, ctl, sim, src, q0)              # the records when it can: _run_args)
     pipe = Pipeline(ctl, sim, cfg.shaping.to_shaping_config())
 
     warnings = list(log.warnings)
@@ -910,7 +1272,6 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
         import_s = time.perf_counter() - t_imp
     t_wall = time.perf_counter()
     rec_report = None
-    compiled = _compiled_pipeline(ctl, sim, cfg, log, robot)
     if compiled is not None:  # every tick in C++ (in blocks while the sinks write them, with out_dir)
         rows, produce = compiled(log, shared=rec is not None)
         if rec is not None:
@@ -1012,7 +1373,7 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
     duration = float(log.deadline_s[-1] - log.deadline_s[0]) + 1.0 / log.rate_hz  # the recorded span
     report = {
         "log": str(log.path), "finalized": log.finalized, "ticks": n, "first_tick": int(ticks[0]),
-        "last_tick": int(ticks[-1]), "contiguous": log.contiguous, "inputs": len(log.inputs),
+        "last_tick": int(ticks[-1]), "contiguous": log.contiguous, "inputs": log.input_count,
         "rate_hz": cfg.loop.rate_hz,
         "method": {"recorded": log.method, "replayed": cfg.ik.method},
         "bit_identical": bool(identical),

@@ -5,23 +5,29 @@ Counts and values only, never timing."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import pickle
 import re
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import time
+import zlib
 from pathlib import Path
 
+import lz4.frame
 import numpy as np
 import pytest
+import zstandard
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from teleop.replay import (ReplayError, ReplayMismatch, compare_fingerprints, format_report, load_log, replay,
-                           report_json)
+from teleop.replay import (ReplayError, ReplayMismatch, _FastReader, _input_records, _load_log, _NotFast, _Reader,
+                           _run_args, compare_fingerprints, format_report, load_log, replay, report_json)
 from teleop.sources.replay import ReplaySource
 
 TELEOP = [sys.executable, "-m", "teleop.cli"]
@@ -474,3 +480,431 @@ def test_inhibit_recorded_in_summary_json_is_replayed(runs, tmp_path):
     assert any("inhibited" in w for w in r["warnings"])
     assert r["first_diff_tick"] == 1025  # the recording did not inhibit: identical up to the tick after it
     assert r["comparison"]["replayed"]["ctl_mode_counts"].get("hold", 0) > 0
+
+
+# ----------------------------------------------------------------------------------------- the log reader
+# load_log reads with _FastReader (chunks decompressed in threads into windows, one gather per field span)
+# and falls back to the reference reader (_Reader, chunk by chunk) for anything it does not read as that
+# one does: the logs below are real logs rewritten with other chunkings, cut short and damaged; both
+# readers must give the same Log, or the same error.
+MAGIC = b"\x89MCAP0\r\n"
+OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX = 0x05, 0x06, 0x07
+
+
+def _top_records(data: bytes):
+    """([(opcode, body)], the bytes after the last whole record) of an MCAP file."""
+    pos, out = len(MAGIC), []
+    while pos + 9 <= len(data):
+        op, ln = struct.unpack_from("<BQ", data, pos)
+        if pos + 9 + ln > len(data):
+            break
+        out.append((op, data[pos + 9:pos + 9 + ln]))
+        pos += 9 + ln
+    return out, data[pos:]
+
+
+def _inner_records(body: bytes) -> list[bytes]:
+    """The records of a Chunk record (each with its opcode and length)."""
+    (usize,) = struct.unpack_from("<Q", body, 16)
+    (n,) = struct.unpack_from("<I", body, 28)
+    compression = body[32:32 + n].decode()
+    (m,) = struct.unpack_from("<Q", body, 32 + n)
+    raw = body[40 + n:40 + n + m]
+    data = {"zstd": lambda: zstandard.ZstdDecompressor().decompress(raw, max_output_size=usize),
+            "lz4": lambda: lz4.frame.decompress(raw), "": lambda: raw}[compression]()
+    out, pos = [], 0
+    while pos < len(data):
+        (ln,) = struct.unpack_from("<Q", data, pos + 1)
+        out.append(data[pos:pos + 9 + ln])
+        pos += 9 + ln
+    return out
+
+
+def _channel_id(path: Path, topic: str) -> int:
+    for op, body in _top_records(path.read_bytes())[0]:
+        if op == 0x04 and body[8:8 + struct.unpack_from("<I", body, 4)[0]].decode() == topic:
+            return struct.unpack_from("<H", body, 0)[0]
+    raise AssertionError(topic)
+
+
+def _record_positions(data: bytes, op: int) -> list[int]:
+    """Where the top-level records with this opcode start."""
+    out, pos = [], len(MAGIC)
+    while pos + 9 <= len(data):
+        o, ln = struct.unpack_from("<BQ", data, pos)
+        if o == op:
+            out.append(pos)
+        pos += 9 + ln
+    return out
+
+
+def _rec(op: int, body: bytes) -> bytes:
+    return struct.pack("<BQ", op, len(body)) + body
+
+
+def _chunk_records(records: list[bytes], compression: str, indexes: bool, with_crc: bool = True,
+                   damage=None) -> bytes:
+    """A Chunk record holding `records` (+ a Message Index record per channel); damage(kind, value) may
+    change the uncompressed bytes ("data"), the index entries ({cid: [(log_time, offset)]}: "index") or the
+    CRC ("crc")."""
+    data, entries, pos = b"".join(records), {}, 0
+    for r in records:
+        if r[0] == OP_MESSAGE:
+            cid, = struct.unpack_from("<H", r, 9)
+            log_time, = struct.unpack_from("<Q", r, 15)
+            entries.setdefault(cid, []).append((log_time, pos))
+        pos += len(r)
+    if damage:
+        data = damage("data", data)
+        entries = damage("index", entries)
+    crc = (damage("crc", zlib.crc32(data)) if damage else zlib.crc32(data)) if with_crc else 0
+    packed = {"zstd": lambda: zstandard.ZstdCompressor().compress(data), "lz4": lambda: lz4.frame.compress(data),
+              "": lambda: data}[compression]()
+    t = [struct.unpack_from("<Q", r, 15)[0] for r in records if r[0] == OP_MESSAGE] or [0]
+    body = (struct.pack("<QQQI", min(t), max(t), len(data), crc)
+            + struct.pack("<I", len(compression)) + compression.encode() + struct.pack("<Q", len(packed)) + packed)
+    out = _rec(OP_CHUNK, body)
+    if indexes:
+        for cid, e in entries.items():
+            out += _rec(OP_MESSAGE_INDEX, struct.pack("<HI", cid, 16 * len(e)) + b"".join(struct.pack("<QQ", *x)
+                                                                                     for x in e))
+    return out
+
+
+def _rechunk(src: Path, dst: Path, per_chunk: int = 7, compression: str = "zstd", indexes: bool = True,
+             outside: bool = False, crc: bool = True, whole_ticks: bool = False, edit=None, damage=None) -> Path:
+    """A copy of a run.mcap with its messages re-packed: per_chunk records a chunk (with whole_ticks: the
+    records of per_chunk ticks, as the live writer's chunks hold whole ticks; compression "zstd", "lz4" or ""
+    for none; with message indexes or without), or every message outside chunks; the other records (header,
+    schemas, channels, metadata, summary, footer) kept, in order. edit(record) -> record may change a message
+    record; damage(chunk number, kind, value) a chunk's bytes or index (see _chunk_records)."""
+    records, tail = _top_records(src.read_bytes())
+    out, pending, n_chunks = [MAGIC], [], [0]
+
+    def groups():
+        if not whole_ticks:
+            return [pending[i:i + per_chunk] for i in range(0, len(pending), per_chunk)]
+        runs, last = [], None  # runs of records of one log time (a tick's messages)
+        for r in pending:
+            t = struct.unpack_from("<Q", r, 15)[0] if r[0] == OP_MESSAGE else last
+            if t != last or not runs:
+                runs.append([])
+            runs[-1].append(r)
+            last = t
+        return [sum(runs[i:i + per_chunk], []) for i in range(0, len(runs), per_chunk)]
+
+    def flush():
+        for group in groups():
+            if outside:
+                out.extend(group)
+            else:
+                k = n_chunks[0]
+                out.append(_chunk_records(group, compression, indexes, crc,
+                                          (lambda kind, v: damage(k, kind, v)) if damage else None))
+                n_chunks[0] += 1
+        pending.clear()
+
+    for op, body in records:
+        if op == OP_CHUNK:
+            pending.extend(edit(r) if edit and r[0] == OP_MESSAGE else r for r in _inner_records(body))
+        elif op != OP_MESSAGE_INDEX:
+            flush()
+            out.append(_rec(op, body))
+    flush()
+    dst.write_bytes(b"".join(out) + tail)
+    return dst
+
+
+def _bits_of(a) -> bytes:
+    return np.ascontiguousarray(a).view(np.uint8).tobytes()
+
+
+def _assert_same_log(a, b, ignore=("path", "read_s", "chunks"), pickled=False):
+    """Every Log field the same: arrays bit for bit (dtype, shape, layout), inputs key for key (order too),
+    Target field for field, their arrays read-only (but in a's when unpickled: pickle does not keep that)."""
+    for f in dataclasses.fields(a):
+        if f.name in ignore or f.name == "inputs":
+            continue
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert (x.dtype, x.shape, x.flags.c_contiguous, x.flags.writeable) == \
+                (y.dtype, y.shape, y.flags.c_contiguous, y.flags.writeable), f.name
+            assert _bits_of(x) == _bits_of(y), f.name
+        else:
+            assert x == y, f.name
+    assert list(a.inputs) == list(b.inputs)
+    for k, s in a.inputs.items():
+        t = b.inputs[k]
+        for n in ("session", "seq", "sender_time_s", "receive_time_s", "mode", "engaged", "frame"):
+            assert (type(getattr(s, n)), getattr(s, n)) == (type(getattr(t, n)), getattr(t, n)), (k, n)
+        for n in ("position_m", "quat_xyzw"):
+            x, y = getattr(s, n), getattr(t, n)
+            assert (x.dtype, x.shape) == (y.dtype, y.shape) and _bits_of(x) == _bits_of(y)
+            assert not y.flags.writeable and (pickled or not x.flags.writeable)
+
+
+def _outcome(fn):
+    """("log", Log) or ("error", exception type, message)."""
+    try:
+        return ("log", fn())
+    except Exception as exc:  # noqa: BLE001  (what the reader raises is the point)
+        return ("error", type(exc), str(exc))
+
+
+def _assert_same_outcome(path: Path):
+    """load_log(path) and the reference reader: the same Log, or the same error."""
+    a, b = _outcome(lambda: load_log(path)), _outcome(lambda: _load_log(path, _Reader))
+    assert a[0] == b[0], (a, b)
+    if a[0] == "log":
+        _assert_same_log(a[1], b[1], ignore=("path", "read_s"))
+    else:
+        assert a[1:] == b[1:]
+    return a
+
+
+@pytest.mark.parametrize("variant", ["zstd-7", "lz4-50", "none-1000", "zstd-no-indexes", "outside-chunks",
+                                     "zstd-no-crc-3"])
+def test_other_chunkings_read_the_same_rows(runs, logs, tmp_path, variant):
+    """The UDP log re-packed in many small chunks (7 records each: thousands of chunks), lz4, uncompressed,
+    without message indexes (every chunk walked), with every message outside chunks, without CRCs: the same Log
+    as the original (but its chunk count), read by the fast reader itself, as by the reference reader."""
+    src = runs["udp"][0] / "run.mcap"
+    kw = {"zstd-7": dict(per_chunk=7), "lz4-50": dict(per_chunk=50, compression="lz4"),
+          "none-1000": dict(per_chunk=1000, compression=""), "zstd-no-indexes": dict(per_chunk=40, indexes=False),
+          "outside-chunks": dict(outside=True), "zstd-no-crc-3": dict(per_chunk=3, crc=False)}[variant]
+    path = _rechunk(src, tmp_path / "re.mcap", **kw)
+    fast, ref = _load_log(path, _FastReader), _load_log(path, _Reader)
+    _assert_same_log(fast, ref, ignore=("path", "read_s"))
+    _assert_same_log(fast, logs["udp"])
+    assert fast.finalized and fast.bad_chunks == 0 and fast.warnings == []
+    if variant == "outside-chunks":
+        assert fast.chunks == 0
+    else:
+        assert fast.chunks > logs["udp"].chunks
+    assert replay(fast)["bit_identical"]
+
+
+def test_cut_short_anywhere_both_readers_agree(runs, logs, tmp_path):
+    """A log of small chunks cut at 60 points (inside records, chunks, indexes, the summary): the same Log or
+    error from load_log as from the reference reader; the recovered ticks a prefix of the whole log (chunks of
+    whole ticks), or an error for the tick a chunk boundary cut in two."""
+    full = logs["scripted"]
+    for whole_ticks, per_chunk in ((True, 25), (False, 200)):  # chunks of whole ticks (as live), or not
+        data = _rechunk(runs["scripted"][0] / "run.mcap", tmp_path / "re.mcap", per_chunk=per_chunk,
+                        whole_ticks=whole_ticks).read_bytes()
+        seen, errors = set(), 0
+        for i, frac in enumerate(np.linspace(0.02, 0.999, 60)):
+            cut = tmp_path / f"cut{i}.mcap"
+            cut.write_bytes(data[:int(len(data) * frac)])
+            outcome = _assert_same_outcome(cut)
+            if outcome[0] == "log":
+                log = outcome[1]
+                assert not log.finalized and log.contiguous
+                assert _bits_of(log.q_cmd_joint) == _bits_of(full.q_cmd_joint[:log.ticks])
+                seen.add(log.ticks)
+            else:  # a chunk ending inside a tick: its last tick incomplete
+                assert "messages for" in outcome[2]
+                errors += 1
+        assert len(seen) >= (40 if whole_ticks else 10) and (errors == 0) == whole_ticks
+
+
+def _damage(name: str):
+    """damage(chunk number, kind, value) for _rechunk: the 5th chunk damaged as `name` says."""
+    def damage(k, kind, v):
+        if k != 5:
+            return v
+        if kind == "crc" and name == "bad-crc":
+            return v ^ 1
+        if kind == "data" and name.startswith("length-"):  # the first message's record length
+            ln = {"length-past-end": 10 ** 6, "length-short": 5, "length-huge": 1 << 62,
+                  "length-negative": (1 << 64) - 1}[name]
+            return v[:1] + struct.pack("<Q", ln) + v[9:]
+        if kind == "index" and name.startswith("index-"):  # an index entry of the first channel
+            cid = min(v)
+            off = {"index-outside": 1 << 40, "index-negative": (1 << 64) - 8,
+                   "index-not-a-message": v[cid][0][1] + 1}[name]
+            v[cid][0] = (v[cid][0][0], off)
+        return v
+    return damage
+
+
+@pytest.mark.parametrize("name", ["bad-crc", "corrupt-frame", "index-outside", "index-negative",
+                                  "index-not-a-message", "length-past-end", "length-short", "length-huge",
+                                  "length-negative"])
+def test_damaged_chunks_both_readers_agree(runs, tmp_path, name):
+    """A damaged chunk: a CRC that does not match (a corrupt chunk: counted and skipped), its zstd frame damaged, a
+    message index entry outside its chunk, 'negative', or inside it but not at a message, a message length past
+    the end of its chunk, shorter than a message header, huge or 'negative': load_log gives the reference
+    reader's Log or error (the fast reader declines what it would read otherwise)."""
+    src = runs["scripted"][0] / "run.mcap"
+    path = tmp_path / "bad.mcap"
+    if name == "corrupt-frame":  # bytes of the 5th chunk's compressed records zeroed (and no CRC to check)
+        data = bytearray(_rechunk(src, tmp_path / "re.mcap", per_chunk=500, crc=False).read_bytes())
+        at = _record_positions(bytes(data), OP_CHUNK)[5] + 9 + 44 + 30
+        data[at:at + 20] = bytes(20)
+        path.write_bytes(bytes(data))
+    else:
+        _rechunk(src, path, per_chunk=500, damage=_damage(name))
+    outcome = _assert_same_outcome(path)
+    if name in ("bad-crc", "corrupt-frame"):
+        ref, fast = _Reader(path).read(), _FastReader(path).read()
+        assert (fast.chunks, fast.bad_chunks) == (ref.chunks, ref.bad_chunks) and ref.chunks > 5
+        assert ref.bad_chunks == 1
+    if name in ("index-outside", "length-past-end", "length-huge"):
+        assert outcome[0] == "error" and outcome[1] is ReplayError
+        assert "outside its chunk" in outcome[2] or "past the end of its chunk" in outcome[2]
+        with pytest.raises(_NotFast):
+            _FastReader(path).read()
+
+
+def test_unfinalized_log_of_small_chunks_walks_its_last_chunk(runs, logs, tmp_path):
+    """Cut inside a chunk's message indexes (a writer dying mid-flush): that chunk is walked record by record
+    (its indexes may be incomplete); the fast reader gives the reference reader's Log, and the ticks up to it."""
+    data = _rechunk(runs["udp"][0] / "run.mcap", tmp_path / "re.mcap", per_chunk=40, whole_ticks=True).read_bytes()
+    index = _record_positions(data, OP_MESSAGE_INDEX)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:index[len(index) // 2] + 5])
+    fast, ref = _load_log(cut, _FastReader), _load_log(cut, _Reader)
+    _assert_same_log(fast, ref, ignore=("path", "read_s"))
+    assert not fast.finalized and fast.truncated and fast.ticks > 0
+    assert _bits_of(fast.q_joint) == _bits_of(logs["udp"].q_joint[:fast.ticks])
+
+
+# ----------------------------------------------------------------------------------------- lazy inputs
+def _eager_inputs(log) -> dict:
+    """log.inputs as load_log built them before they were lazy: a Target per decoded record, in file order."""
+    from teleop.sources.base import Target
+    out = {}
+    for rec in log.__dict__["_input_records"]:
+        p, q = np.array(rec["p"], dtype=np.float64), np.array(rec["q"], dtype=np.float64)
+        p.flags.writeable = q.flags.writeable = False
+        mode = int(rec["mode"])
+        out[int(rec["recv_tick"])] = Target(
+            session=bytes(rec["session"]).decode("utf-8", "replace"), seq=int(rec["seq"]),
+            sender_time_s=float(rec["recv_s"]), receive_time_s=float(rec["recv_s"]),
+            mode=("absolute", "relative")[mode] if mode < 2 else "absolute", engaged=bool(rec["engaged"]),
+            position_m=p, quat_xyzw=q)
+    return out
+
+
+def test_inputs_are_built_on_first_access_as_they_were_eagerly(runs):
+    log = load_log(runs["udp"][0])
+    assert "inputs" not in log.__dict__ and log.input_count == len(log.input_ticks) > 50
+    eager = _eager_inputs(log)
+    inputs = log.inputs
+    assert inputs is log.inputs and log.input_count == len(inputs)
+    assert list(inputs) == list(eager) == [int(k) for k in log.input_ticks]
+    for k, t in eager.items():
+        u = inputs[k]
+        assert (u.session, u.seq, u.sender_time_s, u.receive_time_s, u.mode, u.engaged, u.frame) == \
+            (t.session, t.seq, t.sender_time_s, t.receive_time_s, t.mode, t.engaged, t.frame)
+        assert type(u.seq) is int and type(u.receive_time_s) is float and type(u.engaged) is bool
+        for n in ("position_m", "quat_xyzw"):
+            assert _bits_of(getattr(u, n)) == _bits_of(getattr(t, n)) and not getattr(u, n).flags.writeable
+    # a copy, a pickle and dataclasses.replace see the same inputs (built or not)
+    fresh = load_log(runs["udp"][0])
+    for other, pickled in ((pickle.loads(pickle.dumps(fresh)), True),
+                           (dataclasses.replace(fresh, warnings=["x"]), False), (pickle.loads(pickle.dumps(log)), True)):
+        _assert_same_log(other, log, ignore=("path", "read_s", "warnings"), pickled=pickled)
+
+
+# ----------------------------------------------------------------------------------------- _run_args
+def _edited_inputs(root: str, cid: int):
+    """edit(record) for _rechunk: the /teleop/input messages (channel cid) given other sessions (of other lengths,
+    not valid UTF-8, two byte strings decoding to the same text, empty, 32 bytes, two of 48 alike in their first
+    32, 64: the stream's limit) and modes (1, and 7: unknown, read as absolute), in turn."""
+    from teleop.record.cdr import InputCodec
+    from teleop.replay import _session_offset
+    codec, soff = InputCodec(root), _session_offset(root)
+    sessions = [b"op", b"second-op", b"\xff\xfe", b"op", b"\xfe\xff", b"", b"s" * 32, b"second-op",
+                b"s" * 32 + b"-a" * 8, b"s" * 32 + b"-b" * 8, b"x" * 64]
+    count = [0]
+
+    def edit(r: bytes) -> bytes:
+        if struct.unpack_from("<H", r, 9)[0] != cid:
+            return r
+        payload = r[31:]
+        old = np.frombuffer(payload, codec._codec(struct.unpack_from("<I", payload, soff)[0] - 1).dtype)[0]
+        i = count[0] = count[0] + 1
+        s = sessions[(i // 7) % len(sessions)]
+        buf, rec = codec._codec(len(s)).new(1)
+        for name in ("sec", "nanosec", "seq", "recv_s", "recv_tick", "engaged", "p", "q"):
+            rec[name] = old[name]
+        rec["mode"] = (0, 1, 7)[(i // 11) % 3]
+        if s:
+            rec["session"] = s
+        return _rec(OP_MESSAGE, r[9:31] + buf.tobytes())
+    return edit
+
+
+def _kernel_parts(log):
+    from teleop.control.controller import Controller
+    from teleop.replay import resolve_config
+    from teleop.robot import Robot
+    from teleop.runner import controller_params
+    from teleop.sim import SimulatedArm
+    cfg, _ = resolve_config(log)
+    robot = Robot.from_urdf_string(log.urdf_text, log.ee_frame, freeze=tuple(log.freeze))
+    ctl = Controller(robot, controller_params(cfg), q_rest=np.asarray(cfg.ik.q_rest or log.q0, float))
+    sim = SimulatedArm(robot, log.q0.copy(), 1.0 / cfg.loop.rate_hz, cfg.sim.lag_tau_s)
+    return cfg, robot, ctl, sim
+
+
+def _rows_and_args(log):
+    """(the compiled replay's rows, _run_args' arrays, the session ids registered in order) for log."""
+    from teleop.control.pipeline import kernel_pipeline
+    cfg, robot, ctl, sim = _kernel_parts(log)
+    pl, offsets, template, dt = kernel_pipeline(ctl, sim, cfg.shaping.to_shaping_config())
+    pl.set_rows(offsets, template, float(log.deadline_s[0]), int(log.stamp_ns[0]))
+    args = _run_args(pl, log)
+    rows = np.empty(log.ticks, dt)
+    assert pl.run(*args, rows) == log.ticks
+    return rows, args
+
+
+def test_run_args_from_the_records_are_the_target_based_ones(runs, tmp_path):
+    """_run_args straight from the decoded records (load_log's inputs, built or not) and from the Targets (an
+    inputs dict of one's own): the same arrays bit for bit, the same sessions registered in the same order
+    (the rows carry the session bytes), the same replayed rows; on the UDP log and on it with 9 sessions (other
+    lengths up to 64 bytes, not valid UTF-8, two decoding alike: 8 sessions, empty) and an unknown mode, in
+    many small chunks."""
+    from teleop.ik import kernel as K
+    if not K.available() or not hasattr(K._kernel, "Pipeline"):
+        pytest.skip("the kernel (with Pipeline) is not built")
+    src = runs["udp"][0] / "run.mcap"
+    base = load_log(src)
+    path = _rechunk(src, tmp_path / "sessions.mcap", per_chunk=9,
+                    edit=_edited_inputs(base.root_frame, _channel_id(src, "/teleop/input")))
+    unbuilt, built = load_log(path), load_log(path)
+    raw = built.__dict__["_input_records"]["session"]
+    assert len(set(raw.tolist())) == 9 and len({t.session for t in built.inputs.values()}) == 8  # 2 alike
+    assert {"s" * 32 + "-a" * 8, "s" * 32 + "-b" * 8, "x" * 64} <= {t.session for t in built.inputs.values()}
+    assert "inputs" not in unbuilt.__dict__
+    assert {t.mode for t in built.inputs.values()} == {"absolute", "relative"}
+    assert set(built.__dict__["_input_records"]["mode"].tolist()) == {0, 1, 7}
+    for log in (unbuilt, built, base):
+        assert _input_records(log) is not None
+        rows_r, args_r = _rows_and_args(log)
+        own = dataclasses.replace(log, inputs=dict(log.inputs))  # the Targets' path
+        assert _input_records(own) is None
+        rows_t, args_t = _rows_and_args(own)
+        assert len(args_r) == len(args_t) == 12
+        for a, b in zip(args_r, args_t):
+            if isinstance(a, np.ndarray):
+                assert (a.dtype, a.shape) == (b.dtype, b.shape) and _bits_of(a) == _bits_of(b)
+            else:
+                assert a == b
+        assert rows_r.tobytes() == rows_t.tobytes()
+    assert len(set(rows_r["session"][rows_r["has_target"] != 0].tolist())) == 1  # base: one session
+    rows, args = _rows_and_args(built)
+    assert len(set(rows["session"][rows["has_target"] != 0].tolist())) == 8  # whole: 64 bytes, as recorded
+    assert b"x" * 64 in set(rows["session"].tolist())
+    ids = args[2]  # session ids, registered in order of first appearance (by tick)
+    assert [int(np.argmax(ids == k)) for k in range(8)] == sorted(int(np.argmax(ids == k)) for k in range(8))
+    assert sorted(set(ids.tolist())) == list(range(8))
+    # inputs changed once built: the Targets' path, which sees the change
+    gone = int(built.input_ticks[3])
+    built.inputs.pop(gone)
+    assert _input_records(built) is None
+    rows, args = _rows_and_args(built)
+    assert len(args[0]) == len(built.input_ticks) - 1 and args[7][gone] == -1

@@ -416,7 +416,7 @@ class InputCodec:
 
 
 def sanitize_sessions(sessions: np.ndarray) -> np.ndarray:
-    """Session ids (S32, truncated to 32 bytes by the recorder) as valid UTF-8: a multi-byte character
+    """Session ids (S64, truncated to 64 bytes by the recorder) as valid UTF-8: a multi-byte character
     cut by the truncation is dropped, so every decoder can read the string. Usually a no-op."""
     sessions = np.asarray(sessions)
     uniq = np.unique(sessions)
