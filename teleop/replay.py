@@ -74,7 +74,6 @@ import struct
 import sys
 import threading
 import time
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -221,6 +220,13 @@ def _gather(buf: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
 _tls = threading.local()
 
 
+def _crc32(data) -> int:
+    """zlib.crc32 (teleop.record.mcap_sink.crc32: the kernel's carry-less-multiplication CRC where it has one)."""
+    from teleop.record.mcap_sink import crc32
+
+    return crc32(data)
+
+
 def _decompress(compression: str, raw, usize: int) -> bytes:
     """teleop.info.decompress_chunk, with one ZstdDecompressor per thread, reused (it resets itself per call)."""
     if compression != "zstd":
@@ -340,7 +346,7 @@ class _Reader:
         except Exception:
             self.bad_chunks += 1
             return
-        if len(data) != usize or (crc and zlib.crc32(data) != crc):
+        if len(data) != usize or (crc and _crc32(data) != crc):
             self.bad_chunks += 1
             return
         self.chunks += 1
@@ -521,7 +527,7 @@ def _inflate(ch: _Chunk) -> bool:
         data = _decompress(ch.compression, ch.raw, ch.usize)
     except Exception:
         return False
-    if len(data) != ch.usize or (ch.crc and zlib.crc32(data) != ch.crc):
+    if len(data) != ch.usize or (ch.crc and _crc32(data) != ch.crc):
         return False
     ch.window.buf[ch.start:ch.start + ch.usize] = np.frombuffer(data, np.uint8)
     return True
