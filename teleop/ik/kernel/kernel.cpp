@@ -282,13 +282,14 @@ struct Stepper {
   // factor; dls_bound holds that bound, or infinity where the subtraction would cancel more than three digits.
   Mat6 A6;
   double dls_bound = INF;
+  bool want_bound = false;  // dls6 computes dls_bound only when asked (the controller's first step of a tick)
   void dls6(const MatX &J, const VecX &e, bool post, double lam2, Eigen::Ref<VecX> dq) {
     A6.setZero();
     for (Eigen::Index k = 0; k < n; ++k) {
       const auto c = J.col(k).head<6>();
       A6.noalias() += c * c.transpose();
     }
-    const double g2 = (A6 * A6).norm();  // |G^2|_F, before the damping
+    const double g2 = want_bound ? (A6 * A6).norm() : 0.0;  // |G^2|_F, before the damping
     A6.diagonal().array() += lam2;
     Eigen::LLT<Mat6> f(A6);
     const Vec6 e6 = e.head<6>();
@@ -300,7 +301,7 @@ struct Stepper {
       dq += z;
       dq.noalias() -= J.transpose() * x;
     }
-    if (f.info() != Eigen::Success) return;
+    if (!want_bound || f.info() != Eigen::Success) return;
     // L^-1 by forward substitution (lower triangular, 21 entries), A^-1 = L^-T L^-1
     const Mat6 &L = f.matrixLLT();  // L in the lower triangle
     Mat6 Linv = Mat6::Zero();
@@ -748,6 +749,7 @@ struct Controller {
           if (n > p.max_error_m) e *= p.max_error_m / n;
           const bool post = p.step.posture_weight > 0.0;
           if (post) robot.difference(q_ik, q_rest, d_post);
+          stepper.want_bound = k == 0;  // cond is read after the first step only
           std::string err = stepper.step(p.method, J, e, post ? &d_post : nullptr, p.step, st.mem, dq);
           if (k == 0) {  // cond(J): pinv has the singular values already, the others ask the Gram matrix
             // Below min(cond_slowdown, cond_halt) the value of cond changes nothing the controller does (no
