@@ -303,10 +303,11 @@ def test_tick_in_lockstep_through_a_singular_stretch(arm7, method):
 @pytest.mark.parametrize("method", ["dls", "right-pinv", "transpose"])
 def test_cond_bound_is_certified_and_tight(arm7, method):
     """One tick from each of 300 random configurations toward a target near the end effector: where the
-    kernel keeps its bound on cond(J) (cond_bounded counts it) the bound lies between cond and 6^(1/4) cond
-    (cond^2 <= (|G^2|_F |G^-2|_F)^(1/2) <= sqrt(6) cond^2, docs/METHODS.md; dls's damping term adds under 1 %
-    there), cond from the numpy tick's eigenvalues; elsewhere the kernel's cond is the exact one, and every
-    tick whose cond is below the threshold (30) over that factor is one where the bound was kept."""
+    kernel keeps its bound on cond(J) (cond_bounded counts it) the bound is certified (>= cond, from the numpy
+    tick's eigenvalues), below the threshold (30), and within 6 cond (the trace bound; the Frobenius one it
+    falls back to is within 6^(1/4) cond: docs/METHODS.md; dls's damping term adds under 1 % there); every tick
+    whose cond is below the threshold over 6^(1/4) is one where the bound was kept; elsewhere the kernel's cond
+    is the exact one."""
     import pinocchio as pin
     from teleop.control.controller import Controller, ControllerParams
     from teleop.control.shaping import Reference
@@ -328,10 +329,11 @@ def test_cond_bound_is_certified_and_tight(arm7, method):
         if not np.isfinite(exact) or exact == 1.0:  # no IK step ran
             continue
         checked += 1
-        factor = 6 ** 0.25 * (1.01 if method == "dls" else 1 + 1e-9)
+        slack = 1.01 if method == "dls" else 1 + 1e-9
+        factor = 6 ** 0.25 * slack
         if sb.cond_bounded:
             bounded += 1
-            assert exact * (1 - 1e-9) <= got <= factor * exact, (exact, got)
+            assert exact * (1 - 1e-9) <= got < 30.0 and got <= 6 * slack * exact, (exact, got)
         else:  # both from the eigenvalues of a Gram matrix: eps cond^2 apart
             assert got == pytest.approx(exact, rel=max(1e-9, 10 * EPS * exact ** 2))
             assert exact * factor >= 30.0, exact

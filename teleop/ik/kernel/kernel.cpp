@@ -220,23 +220,27 @@ struct Stepper {
     return smin <= 0.0 ? INF : smax / smin;
   }
 
-  // An upper bound on cond(J), cheap: cond(J)^2 = lam_max / lam_min of the Gram matrix G, and for a symmetric
-  // positive definite matrix lam_max(G) <= |G^2|_F^(1/2) (= (sum lam^4)^(1/4)), likewise 1 / lam_min(G) =
-  // lam_max(G^-1) <= |G^-2|_F^(1/2), with G^-1 = L^-T L^-1 from G's Cholesky factor L: so cond(J)^2 <=
-  // (|G^2|_F |G^-2|_F)^(1/2), at most k^(1/2) times cond(J)^2 (docs/METHODS.md). Infinity when G is not
-  // positive definite.
-  double cond_upper_bound(const MatX &J, bool tall_side) {
+  // An upper bound on cond(J), cheap, from the Gram matrix G (k x k) and its Cholesky factor L (docs/METHODS.md):
+  // cond(J)^2 = lam_max / lam_min of G <= trace(G) trace(G^-1), trace(G^-1) = |L^-1|_F^2 (up to k^2 cond^2, the
+  // cheapest); when that is not below `below`, the tighter lam_max(G) <= |G^2|_F^(1/2) (= (sum lam^4)^(1/4))
+  // and 1 / lam_min(G) <= |G^-2|_F^(1/2), G^-1 = L^-T L^-1: cond(J)^2 <= (|G^2|_F |G^-2|_F)^(1/2) (up to
+  // k^(1/2) cond^2). Infinity when G is not positive definite.
+  double cond_upper_bound(const MatX &J, bool tall_side, double below) {
     if (tall_side) G.noalias() = J.transpose() * J; else G.noalias() = J * J.transpose();
     llt.compute(G);
     if (llt.info() != Eigen::Success) return INF;
     Li.setIdentity();
     llt.matrixL().solveInPlace(Li);
+    const double bt = G.trace() * Li.squaredNorm();
+    double b = std::isfinite(bt) && bt > 0.0 ? std::sqrt(bt) * (1.0 + 1e-9) : INF;
+    if (b < below) return b;
     Gi.noalias() = Li.transpose() * Li;
     P.noalias() = G * G;
     const double g2 = P.norm();
     P.noalias() = Gi * Gi;
-    const double b2 = std::sqrt(g2 * P.norm());
-    return std::isfinite(b2) && b2 > 0.0 ? std::sqrt(b2) * (1.0 + 1e-9) : INF;
+    const double bf = std::sqrt(g2 * P.norm());
+    if (std::isfinite(bf) && bf > 0.0) b = std::min(b, std::sqrt(bf) * (1.0 + 1e-9));
+    return b;
   }
 
   // Gram matrix of the smaller side and its eigenvalues: cond(J) = sqrt(lam_max / lam_min).
@@ -277,11 +281,13 @@ struct Stepper {
   // Damped least squares on a 6-row J (the pose task of an arm with n >= 6 joints) in fixed-size 6 x 6
   // arithmetic: A = J J^T + lambda^2 I built from the columns (rank-one updates), its Cholesky factor, and
   // dq = J^T A^-1 e (+ z - J^T A^-1 J z). The same factor bounds cond(J) for the controller: with G = J J^T,
-  // lambda_min(G) = lambda_min(A) - lambda^2 >= |A^-2|_F^(-1/2) - lambda^2 and lambda_max(G) <= |G^2|_F^(1/2),
-  // so cond(J)^2 <= |G^2|_F^(1/2) / (|A^-2|_F^(-1/2) - lambda^2) (docs/METHODS.md), A^-1 = L^-T L^-1 from the
-  // factor; dls_bound holds that bound, or infinity where the subtraction would cancel more than three digits.
-  Mat6 A6;
-  double dls_bound = INF;
+  // lambda_min(G) = lambda_min(A) - lambda^2 >= 1 / trace(A^-1) - lambda^2 and lambda_max(G) <= trace(G), so
+  // cond(J)^2 <= trace(G) / (1 / trace(A^-1) - lambda^2), trace(A^-1) = |L^-1|_F^2 (the cheapest); when that is
+  // not below bound_below, the tighter lambda_min(A) >= |A^-2|_F^(-1/2) and lambda_max(G) <= |G^2|_F^(1/2) with
+  // A^-1 = L^-T L^-1 (docs/METHODS.md); dls_bound holds the smaller, or infinity where the subtraction would
+  // cancel more than three digits.
+  Mat6 A6, G6;
+  double dls_bound = INF, bound_below = INF;
   bool want_bound = false;  // dls6 computes dls_bound only when asked (the controller's first step of a tick)
   void dls6(const MatX &J, const VecX &e, bool post, double lam2, Eigen::Ref<VecX> dq) {
     A6.setZero();
@@ -289,7 +295,8 @@ struct Stepper {
       const auto c = J.col(k).head<6>();
       A6.noalias() += c * c.transpose();
     }
-    const double g2 = want_bound ? (A6 * A6).norm() : 0.0;  // |G^2|_F, before the damping
+    const double trG = A6.trace();
+    if (want_bound) G6 = A6;  // G = J J^T, before the damping
     A6.diagonal().array() += lam2;
     Eigen::LLT<Mat6> f(A6);
     const Vec6 e6 = e.head<6>();
@@ -305,16 +312,23 @@ struct Stepper {
     // L^-1 by forward substitution (lower triangular, 21 entries), A^-1 = L^-T L^-1
     const Mat6 &L = f.matrixLLT();  // L in the lower triangle
     Mat6 Linv = Mat6::Zero();
+    double trAinv = 0.0;
     for (int j = 0; j < 6; ++j)
       for (int i = j; i < 6; ++i) {
         double acc = i == j ? 1.0 : 0.0;
         for (int k = j; k < i; ++k) acc -= L(i, k) * Linv(k, j);
         Linv(i, j) = acc / L(i, i);
+        trAinv += Linv(i, j) * Linv(i, j);
       }
+    const double lo_t = 1.0 / trAinv, lt = lo_t - lam2;
+    if (std::isfinite(lt) && lt >= 1e-3 * lo_t && trG > 0.0) dls_bound = std::sqrt(trG / lt) * (1.0 + 1e-9);
+    if (dls_bound < bound_below) return;
     Mat6 Ainv;
     Ainv.noalias() = Linv.transpose() * Linv;
-    const double lo_a = 1.0 / std::sqrt((Ainv * Ainv).norm()), lo = lo_a - lam2;
-    if (std::isfinite(lo) && lo >= 1e-3 * lo_a && g2 > 0.0) dls_bound = std::sqrt(std::sqrt(g2) / lo) * (1.0 + 1e-9);
+    const double g2 = (G6 * G6).norm();
+    const double lo_f = 1.0 / std::sqrt((Ainv * Ainv).norm()), lf = lo_f - lam2;
+    if (std::isfinite(lf) && lf >= 1e-3 * lo_f && g2 > 0.0)
+      dls_bound = std::min(dls_bound, std::sqrt(std::sqrt(g2) / lf) * (1.0 + 1e-9));
   }
 
   // dq for one method. Returns "" or an error text (a closed form meeting a singular J).
@@ -750,6 +764,7 @@ struct Controller {
           const bool post = p.step.posture_weight > 0.0;
           if (post) robot.difference(q_ik, q_rest, d_post);
           stepper.want_bound = k == 0;  // cond is read after the first step only
+          stepper.bound_below = std::min(p.cond_slowdown, p.cond_halt);
           std::string err = stepper.step(p.method, J, e, post ? &d_post : nullptr, p.step, st.mem, dq);
           if (k == 0) {  // cond(J): pinv has the singular values already, the others ask the Gram matrix
             // Below min(cond_slowdown, cond_halt) the value of cond changes nothing the controller does (no
@@ -763,7 +778,7 @@ struct Controller {
             } else if (p.method == DLS && stepper.dls_bound < thr) {
               c = stepper.dls_bound;
               st.cond_bounded += 1;
-            } else if ((c = stepper.cond_upper_bound(J, J.rows() > J.cols())) < thr) {
+            } else if ((c = stepper.cond_upper_bound(J, J.rows() > J.cols(), thr)) < thr) {
               st.cond_bounded += 1;
             } else {
               c = stepper.gram_cond(J, J.rows() > J.cols());
