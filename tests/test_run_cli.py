@@ -136,6 +136,16 @@ def test_reporting_commands_print_one_json_object(cmd):
     assert isinstance(obj, dict)
 
 
+def test_python_dash_m_teleop_is_the_command():
+    """`python -m teleop` runs the same CLI (its output and its exit codes)."""
+    a = subprocess.run([sys.executable, "-m", "teleop", "methods", "--json"], capture_output=True, text=True, timeout=60)
+    b = subprocess.run(TELEOP + ["methods", "--json"], capture_output=True, text=True, timeout=60)
+    assert a.returncode == b.returncode == 0 and json.loads(a.stdout) == json.loads(b.stdout)
+    bad = subprocess.run([sys.executable, "-m", "teleop", "ik", "--target", "1 2"], capture_output=True, text=True,
+                         timeout=60)
+    assert bad.returncode == 2 and bad.stderr.startswith("teleop: error:")
+
+
 def test_ik_bad_input_exits_2():
     for args in (["--target", "0 0 0 0 0 0 0"], ["--target", "1 2"], ["--method", "left-pinv", "--target", "0.4 0 0.5"],
                  ["--robot", "missing.urdf", "--target", "0.4 0 0.5"], ["--ee", "nope", "--target", "0.4 0 0.5"]):

@@ -11,6 +11,9 @@ kernel mirrors it operation for operation, except where the maths is computed an
   relatively accurate for the small singular values, which the eigenvalues of J J^T are not (cond^2).
 - the closed forms solve with an LU factorisation instead of forming the inverse.
 tests/test_kernel.py checks every method per call on identical inputs, and the tick and the solve end to end.
+Beside the IK: the compiled shaping (shaping.hpp, shaping_bind.cpp), the whole replay/live chain (Pipeline,
+SimArm, the log row), and for the logs (frames.cpp) the MCAP sink's frame assembler (FrameEncoder) and a
+CRC-32 by carry-less multiplication (crc32, CRC32_CLMUL), each held to its Python/zlib reference by tests.
 
 Choosing the path: ``resolve("auto" | "on" | "off")``. The environment variable TELEOP_NO_KERNEL=1 hides the
 compiled module (the numpy path then runs, as after a failed build). "auto" takes the kernel when it imports and otherwise
