@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import itertools
 import json
+import os
 import shutil
 import subprocess
 import time
@@ -26,6 +27,35 @@ def find_chromium() -> str | None:
         if path:
             return path
     return None
+
+
+def _group_alive(pgid: int) -> bool:
+    """Whether a process of the group still runs (zombies, which write nothing, do not count; Linux /proc)."""
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()  # after "pid (comm) ": state, ppid, pgrp, ...
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            return True
+    return False
+
+
+def _end_group(pgid: int, timeout_s: float = 10.0) -> None:
+    """SIGKILL whatever is left of the process group, then wait until none of it runs."""
+    import signal
+
+    try:
+        os.killpg(pgid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        return  # nothing left
+    deadline = time.monotonic() + timeout_s
+    while _group_alive(pgid) and time.monotonic() < deadline:
+        time.sleep(0.02)
 
 
 class Browser:
@@ -45,8 +75,10 @@ class Browser:
                "--disable-extensions", "--enable-unsafe-swiftshader", "--remote-debugging-address=127.0.0.1",
                "--remote-debugging-port=0", f"--user-data-dir={profile}", f"--window-size={width},{height}",
                "about:blank"]
+        # its own process group: close() ends Chromium's helper processes too (renderer, GPU, crash handler),
+        # which otherwise outlive the browser for a moment and keep writing into the profile folder
         self.proc = subprocess.Popen((["nice", "-n", str(nice)] if nice else []) + cmd, stdin=subprocess.DEVNULL,
-                                     stdout=self.log, stderr=self.log)
+                                     stdout=self.log, stderr=self.log, start_new_session=True)
         try:
             port = self._port(profile / "DevToolsActivePort", timeout_s)
             page = self._page(port, timeout_s)
@@ -128,6 +160,7 @@ class Browser:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout=10)
+        _end_group(self.proc.pid)
         self.log.close()
 
     def __enter__(self) -> Browser:
