@@ -21,7 +21,6 @@ Progress goes to stderr; stdout is left to the caller (the CLI prints the table 
 from __future__ import annotations
 
 import gc
-import importlib
 import importlib.metadata
 import json
 import math
@@ -48,6 +47,7 @@ from teleop.ik.solve import IKResult, run_restarts, solve
 from teleop.ik.tasks import make_task
 from teleop.linalg import shape_kind
 from teleop.pose import pose_errors
+from teleop.record.recorder import sink_factory
 from teleop.robot import Robot
 from teleop.runner import Run, controller_params, make_recorder, run as run_live, scripted_trajectory
 from teleop.sim import SimulatedArm
@@ -727,15 +727,6 @@ def format_loop_table(d: dict) -> str:
 
 
 # ---------------------------------------------------------------------------- bench_record
-def _sink_class(spec: str):
-    """The class named by a Recorder sink spec "module:Class" (imported as the writer does)."""
-    module, _, cls = spec.partition(":")
-    obj = importlib.import_module(module)
-    for part in cls.split("."):
-        obj = getattr(obj, part)
-    return obj
-
-
 def record_rows(robot: Robot, n: int, rate_hz: float = 1000.0, method: str = "dls", t0_unix_ns: int = 0,
                 seed: int = 0, target_hz: float = 60.0) -> np.ndarray:
     """n realistic, smoothly varying record rows (teleop.record.schema.row_dtype) of a run at rate_hz.
@@ -955,7 +946,7 @@ def _bench_writers(data: np.ndarray, sinks, meta: dict, batches, tmp: Path, say)
     for write_rows, flush_rows in batches:
         for label, chosen in (("mcap", [mcap]), ("rerun", [rerun]), ("both", [mcap, rerun])):
             folder = tmp / f"writer-{label}-{write_rows}-{flush_rows}"
-            objs = [_sink_class(spec)(run_dir=folder, meta=meta, **kw) for spec, kw in chosen]
+            objs = [sink_factory(spec)(run_dir=folder, meta=meta, **kw) for spec, kw in chosen]
             gc.collect()
             w0, c0 = time.perf_counter(), time.process_time()
             since = 0

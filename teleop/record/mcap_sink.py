@@ -584,7 +584,8 @@ class McapSink:
                 raise ValueError(f"McapSink: {topic}: no source for {sorted(missing)}")
             return _merge_copies(out)
 
-        when = {"/target_pose": 1, "/teleop/input": 1, "/tf": 2}
+        whens = {name: i for i, name in enumerate(K.FRAME_WHEN)}  # always / target / tf
+        when = {"/target_pose": whens["target"], "/teleop/input": whens["target"], "/tf": whens["tf"]}
         for topic, _, _ in self._slots:
             c = self.codecs[topic]
             if isinstance(c, cdr.InputCodec):
@@ -592,7 +593,7 @@ class McapSink:
                             for nb in range(c.max_session_bytes + 1)]
             else:
                 variants = [(c.template.tobytes(), program(c, topic))]
-            fe.add_slot(when.get(topic, 0), self._channel_ids[topic], isinstance(c, cdr.InputCodec), variants)
+            fe.add_slot(when.get(topic, whens["always"]), self._channel_ids[topic], isinstance(c, cdr.InputCodec), variants)
         return fe
 
     def _teleop_metadata(self) -> dict[str, str]:

@@ -435,16 +435,20 @@ class Recorder:
             children.append((s, pid, r, bw))
         local = w.sinks[-1:] if forking else w.sinks
 
+        def in_threads(ends_of) -> None:  # each local sink in a thread of its own, over the ends ends_of() gives
+            ts = [threading.Thread(target=one, args=(s, ends_of()), name=f"teleop-write-all-{s['index']}")
+                  for s in local]
+            for t in ts:
+                t.start()
+            for t in ts:
+                t.join()
+
         failure = []
         if produce is None:
             for _, _, _, bw in children:
                 os.close(bw)
             if threads:
-                ts = [threading.Thread(target=one, args=(s, [n]), name=f"teleop-write-all-{s['index']}") for s in local]
-                for t in ts:
-                    t.start()
-                for t in ts:
-                    t.join()
+                in_threads(lambda: [n])
             else:
                 for s in local:
                     one(s, [n])
@@ -490,12 +494,7 @@ class Recorder:
             thread.start()
             try:
                 if threads:
-                    ts = [threading.Thread(target=one, args=(s, local_ends()), name=f"teleop-write-all-{s['index']}")
-                          for s in local]
-                    for t in ts:
-                        t.start()
-                    for t in ts:
-                        t.join()
+                    in_threads(local_ends)
                 elif len(local) == 1:
                     one(local[0], local_ends())
                 else:  # no fork: the sinks one after the other, once every row is there
