@@ -709,16 +709,25 @@ def test_cut_short_anywhere_both_readers_agree(runs, logs, tmp_path):
 
 
 def _damage(name: str):
-    """damage(chunk number, kind, value) for _rechunk: the 5th chunk damaged as `name` says."""
+    """damage(chunk number, kind, value) for _rechunk: the 5th chunk damaged as `name` says, always on its first
+    channel's first message (whatever the live run's timing put first in the chunk)."""
     def damage(k, kind, v):
         if k != 5:
             return v
         if kind == "crc" and name == "bad-crc":
             return v ^ 1
-        if kind == "data" and name.startswith("length-"):  # the first message's record length
+        if kind == "data" and name.startswith("length-"):
+            # the record length of the first message of the chunk's first channel (/teleop/tick: every tick has
+            # one, and the readers read it; the chunk's first record may be of a channel they skip, e.g. /tf)
+            at, pos = {}, 0
+            while pos < len(v):
+                if v[pos] == OP_MESSAGE:
+                    at.setdefault(struct.unpack_from("<H", v, pos + 9)[0], pos)
+                pos += 9 + struct.unpack_from("<Q", v, pos + 1)[0]
+            p = at[min(at)]
             ln = {"length-past-end": 10 ** 6, "length-short": 5, "length-huge": 1 << 62,
                   "length-negative": (1 << 64) - 1}[name]
-            return v[:1] + struct.pack("<Q", ln) + v[9:]
+            return v[:p + 1] + struct.pack("<Q", ln) + v[p + 9:]
         if kind == "index" and name.startswith("index-"):  # an index entry of the first channel
             cid = min(v)
             off = {"index-outside": 1 << 40, "index-negative": (1 << 64) - 8,
