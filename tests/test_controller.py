@@ -9,6 +9,7 @@ import pytest
 
 from teleop.control.controller import HALT, HOLD, TRACK, Controller, ControllerParams, Status
 from teleop.control.pipeline import Pipeline
+from teleop.control.safety import ee_speed_excess
 from teleop.pose import pose_errors, pq_from_se3
 from teleop.sim import SimulatedArm
 from teleop.sources.base import Target
@@ -85,25 +86,39 @@ def test_circle_is_tracked_after_one_second(robot_name, method, request):
 
 
 def _check_limits(robot, ctl, q_prev, q, v_prev, v):
+    """Every limit on the final command v (q_prev: the measured q it was computed at, q: the next measured q).
+    Returns 1 when the end-effector speed is over its limit on a tick where that is allowed (v_prev itself was
+    over it at q_prev, and the excess shrank), else 0; any other excess fails."""
     assert np.all(np.isfinite(q)) and np.all(np.isfinite(v))
     assert robot.within_limits(q, tol=1e-9)
     assert np.all(np.abs(v) <= ctl.v_max * (1 + 1e-9) + 1e-12)
     assert np.all(np.abs(v - v_prev) <= ctl.dv_max * (1 + 1e-9) + 1e-12)
     v_meas = robot.difference(q_prev, q) / DT
     assert np.all(np.abs(v_meas) <= ctl.v_max * (1 + 1e-6) + 1e-9)
+    J = robot.fk_jacobian(q_prev)[1]  # the twist J(q) v at the tick's measured q
+    lin, ang = ctl.p.max_ee_speed_mps, ctl.p.max_ee_angular_speed_radps
+    ex, ex_prev = ee_speed_excess(J @ v, lin, ang), ee_speed_excess(J @ v_prev, lin, ang)
+    if ex <= 1.0 + 1e-9:
+        return 0
+    assert ex_prev > 1.0 and ex < ex_prev, f"end-effector speed {ex:.6f} x the limit (previous command {ex_prev:.6f})"
+    return 1
 
 
-def test_limits_hold_on_every_tick_under_random_unreachable_and_singular_targets(arm7):
+@pytest.mark.parametrize("kernel", ["off", "on"])
+def test_limits_hold_on_every_tick_under_random_unreachable_and_singular_targets(arm7, kernel):
     """60 000 ticks: every 0.3 s a new target drawn from reachable, unreachable (up to 3 m away) and
-    singular (arm stretched) poses, in random orientations, absolute mode."""
+    singular (arm stretched) poses, in random orientations, absolute mode. Every limit on every final command,
+    the end-effector speed included (before the final pullback: 352 ticks over it, by up to 2.7 %)."""
     robot = arm7
-    sim = Sim(robot, "dls", resume_distance_m=10.0, resume_angle_rad=10.0)
+    sim = Sim(robot, "dls", resume_distance_m=10.0, resume_angle_rad=10.0, kernel=kernel)
+    assert sim.ctl.path == ("compiled" if kernel == "on" else "numpy")
     rng = np.random.default_rng(42)
     q_stretched = np.zeros(7)
     q_stretched[3] = -0.0698
     seq, target = 0, None
     q_prev, v_prev = sim.q, np.zeros(robot.nv)
     counts = np.zeros(len(Status), int)
+    over = 0
     for k in range(60_000):
         t = k * DT
         if k % 300 == 0:
@@ -125,11 +140,43 @@ def test_limits_hold_on_every_tick_under_random_unreachable_and_singular_targets
         counts[status] += 1
         v = sim.state.v
         assert robot.within_limits(q_cmd, tol=1e-9)
-        _check_limits(robot, sim.ctl, q_prev, sim.q, v_prev, v)
+        over += _check_limits(robot, sim.ctl, q_prev, sim.q, v_prev, v)
         q_prev, v_prev = sim.q, v.copy()
+    assert over == sim.state.ee_speed_over == 0  # v_prev over at the new q happens, but braking always sufficed
     # the hostile targets were really hostile: the safety layer acted
     assert counts[Status.VELOCITY_CLAMPED] + counts[Status.JOINT_LIMIT] > 1000
     assert counts[Status.SINGULAR_SLOWDOWN] + counts[Status.SINGULAR_HALT] > 0
+
+
+@pytest.mark.parametrize("kernel", ["off", "on"])
+def test_a_command_far_over_the_ee_speed_limit_brakes_at_the_acceleration_limit(arm7, kernel):
+    """From a previous command far over the end-effector speed limit (set by hand: every joint at 95 % of its speed
+    limit, signed to add up along x), the limit cannot be met in one tick: every tick brakes at the full acceleration limit,
+    the excess shrinks each tick until it is met, each such tick counts in ee_speed_over, and after it every
+    tick meets the limit."""
+    robot = arm7
+    sim = Sim(robot, "dls", kernel=kernel)
+    p0, quat0 = pq_from_se3(robot.fk(sim.q0))
+    J = robot.fk_jacobian(sim.q0)[1]
+    v0 = 0.95 * sim.ctl.v_max * np.sign(J[0])
+    lin, ang = sim.ctl.p.max_ee_speed_mps, sim.ctl.p.max_ee_angular_speed_radps
+    assert ee_speed_excess(J @ v0, lin, ang) > 2.0
+    sim.step(_target(1, 0.0, p0, quat0))
+    assert sim.state.mode == TRACK
+    sim.state.v[:] = v0  # the state's own array (the kernel's too)
+    q_prev, v_prev = sim.q, sim.state.v.copy()
+    over, shrinking = 0, True
+    for k in range(1, 400):
+        _, _, status = sim.step(_target(k + 1, k * DT, p0, quat0) if k % 17 == 0 else None)
+        v = sim.state.v.copy()
+        if _check_limits(robot, sim.ctl, q_prev, sim.q, v_prev, v):
+            over += 1
+            assert status >= Status.VELOCITY_CLAMPED
+            # braked at the full acceleration limit: some joint changed by exactly its bound
+            assert np.max(np.abs(v - v_prev) / sim.ctl.dv_max) == pytest.approx(1.0, rel=1e-9)
+            shrinking = shrinking and over == k  # the over ticks come first, one run of them
+        q_prev, v_prev = sim.q, v
+    assert shrinking and 3 <= over == sim.state.ee_speed_over < 400
 
 
 def _target(seq, t, p, quat, mode="absolute", engaged=True, session="s"):

@@ -24,9 +24,14 @@ Each tick, working from the MEASURED q:
    condition number decreases; hysteresis: a singular halt is left only below cond_slowdown); joint
    acceleration limit (the change of velocity scaled by one factor, keeping its direction); joint position
    limits with a margin (each joint's speed limited so that it can still stop before lower + margin /
-   upper - margin at its acceleration limit, and within its acceleration bound); NaN guard (a non-finite
-   command is replaced by braking).
-   The acceleration limit comes after the scalings (which all shrink v), so every limit holds at once.
+   upper - margin at its acceleration limit, and within its acceleration bound); the end-effector speed
+   limit again on the final command (blending in v_prev, whose twist at this q can be over the limit, or a
+   position limit's clipping, may have raised it): pulled back toward an anchor that meets every limit
+   (_ee_speed_pullback); NaN guard (a non-finite command is replaced by braking).
+   The acceleration limit comes after the scalings (which all shrink v), and the pullback keeps every joint
+   limit (each is a convex set holding both ends of its segment), so every limit holds at once — except the
+   end-effector speed where v_prev itself is over it at this q by more than one tick of braking at the full
+   acceleration limit removes: then the excess shrinks at that rate and the tick counts in ee_speed_over.
 5. Status: one code per tick, the most important that applied (see Status).
 Faults: an exception raised anywhere in the IK part of the tick (the method's step, the task, the
 kinematics, the condition number) is never swallowed silently: the tick halts (mode HALT, v_des = 0, so
@@ -47,7 +52,8 @@ from enum import IntEnum
 import numpy as np
 import pinocchio as pin
 
-from teleop.control.safety import singularity_scale, stopping_speed, uniform_scale
+from teleop.control.safety import (ee_speed_excess, segment_fraction, singularity_scale, stopping_speed,
+                                   uniform_scale)
 from teleop.ik import kernel as kernel_mod
 from teleop.ik.methods import StepState, check_fits, get_method
 from teleop.ik.tasks import make_task
@@ -126,6 +132,8 @@ class ControllerState:
     fault: str | None = None         # traceback text of the first exception raised in the IK part of a tick
     faults: int = 0                  # ticks whose IK part raised (each one halted the arm)
     fault_braking: bool = False      # a fault halted the arm: no resume before it has come to rest
+    ee_speed_over: int = 0           # ticks whose command stayed over the end-effector speed limits (v_prev was
+                                     # over them at the new q by more than one tick of braking removes)
 
 
 def _se3(p, quat_xyzw) -> pin.SE3:
@@ -284,6 +292,11 @@ class Controller:
             v, hit = self._position_limits(q, v, v_prev)
             if hit:
                 status = max(status, Status.JOINT_LIMIT)
+        tw = J_local @ v  # the final command's end-effector speed: blending in v_prev may have raised it
+        if ee_speed_excess(tw, p.max_ee_speed_mps, p.max_ee_angular_speed_radps) > 1.0:
+            v, over = self._ee_speed_pullback(J_local, q, v, v_prev, tw)
+            st.ee_speed_over += over
+            status = max(status, Status.VELOCITY_CLAMPED)
         if not np.all(np.isfinite(v)):
             v = v_prev - np.clip(v_prev, -self.dv_max, self.dv_max)  # NaN guard: brake
             status = max(status, Status.REJECTED_INPUT)
@@ -318,17 +331,22 @@ class Controller:
         p = st.clutch_ee.translation + (T_op.translation - st.clutch_op.translation)
         return pin.SE3(R, p), fresh, status
 
-    def _position_limits(self, q, v, v_prev):
-        """Per bounded joint: a speed from which it can still stop before its limit (minus the margin),
-        kept within its acceleration bound around v_prev. Returns (v, whether any joint was limited)."""
-        iq, iv, dt = self._iq, self._iv, self.p.dt
+    def _position_box(self, q, v_prev):
+        """Per bounded joint (limit_v_idx): the speeds [lo, hi] from which it can still stop before its limit
+        (minus the margin), widened to stay within its acceleration bound around v_prev; lo <= 0 <= hi."""
+        iq, iv = self._iq, self._iv
         qi = q[iq]
-        room = stopping_speed(np.concatenate((self._hi_q - qi, qi - self._lo_q)), self._a_lim2, dt)
+        room = stopping_speed(np.concatenate((self._hi_q - qi, qi - self._lo_q)), self._a_lim2, self.p.dt)
         m = qi.size
-        hi, lo = room[:m], -room[m:]
         # never demand more deceleration than the limit allows: the bound moves at most a dt per tick
-        hi = np.maximum(hi, v_prev[iv] - self.dv_max[iv])
-        lo = np.minimum(lo, v_prev[iv] + self.dv_max[iv])
+        hi = np.maximum(room[:m], v_prev[iv] - self.dv_max[iv])
+        lo = np.minimum(-room[m:], v_prev[iv] + self.dv_max[iv])
+        return lo, hi
+
+    def _position_limits(self, q, v, v_prev):
+        """Each bounded joint's speed clipped to its _position_box. Returns (v, whether any joint was limited)."""
+        iv = self._iv
+        lo, hi = self._position_box(q, v_prev)
         vi = v[iv]
         clipped = np.clip(vi, lo, hi)
         hit = bool(np.any(clipped != vi))
@@ -336,6 +354,35 @@ class Controller:
             v = v.copy()
             v[iv] = clipped
         return v, hit
+
+    def _ee_speed_pullback(self, J, q, v, v_prev, tw):
+        """The final command v (within every joint limit) is over the end-effector speed limits at this q.
+        Pull it back along the segment toward an anchor that meets every joint limit and the speed limits: v_prev
+        kept inside the position box (the speed limits hold on the segment, the norms being convex), or else
+        v_prev braked at the full acceleration limit (one factor, keeping its direction). Where neither anchor
+        meets the speed limits (v_prev itself is over them at this q by more than one tick of braking removes),
+        the braked anchor is taken (or v, when it is less over) and the tick counts as over: the excess shrinks
+        at the full acceleration limit. Returns (v, 1 when still over the limits, else 0)."""
+        p, iv = self.p, self._iv
+        lin, ang = p.max_ee_speed_mps, p.max_ee_angular_speed_radps
+        lo, hi = self._position_box(q, v_prev) if iv.size else (None, None)
+
+        def into_box(u):
+            if lo is not None:
+                u[iv] = np.clip(u[iv], lo, hi)
+            return u
+
+        a = into_box(v_prev.copy())
+        ta = J @ a
+        if ee_speed_excess(ta, lin, ang) > 1.0:
+            a = into_box(v_prev - uniform_scale(v_prev, self.dv_max) * v_prev)
+            ta = J @ a
+            ex = ee_speed_excess(ta, lin, ang)
+            if ex > 1.0:
+                return (v, 1) if ee_speed_excess(tw, lin, ang) <= ex else (a, 1)
+        d = tw - ta
+        s = min(segment_fraction(ta[:3], d[:3], lin), segment_fraction(ta[3:], d[3:], ang))
+        return a + s * (v - a), 0
 
 
 _MODES = (TRACK, HOLD, HALT)  # the kernel's mode codes

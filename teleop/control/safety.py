@@ -9,6 +9,12 @@ import math
 
 import numpy as np
 
+# The version of the controller's arithmetic: bumped by any change that alters the bits of a tick (the numpy
+# controller's or the C++ kernel's, which reports the same number as _kernel.ARITHMETIC_VERSION; a test holds
+# the two equal). Written into every log's fingerprint ("arithmetic_version"); replay compares it (a log
+# whose fingerprint lacks it was made with version 1).
+ARITHMETIC_VERSION = 2
+
 
 def uniform_scale(v: np.ndarray, limit: np.ndarray) -> float:
     """The largest factor k <= 1 with |k v_i| <= limit_i for every i: one factor for all joints, so the
@@ -38,3 +44,22 @@ def singularity_scale(cond: float, low: float, high: float, moving_away: bool) -
     if cond <= low:
         return 1.0
     return (high - cond) / (high - low)
+
+
+def ee_speed_excess(tw: np.ndarray, max_lin: float, max_ang: float) -> float:
+    """How far an end-effector twist (v, w) is over the speed limits: max(|v| / max_lin, |w| / max_ang);
+    <= 1 within them (NaN for a non-finite twist)."""
+    lin, ang = tw[:3], tw[3:]
+    return max(math.sqrt(float(lin @ lin)) / max_lin, math.sqrt(float(ang @ ang)) / max_ang)
+
+
+def segment_fraction(a: np.ndarray, d: np.ndarray, limit: float) -> float:
+    """The largest s in [0, 1] with |a + s d| <= limit, for |a| <= limit: the positive root of
+    |d|^2 s^2 + 2 (a.d) s + |a|^2 - limit^2 = 0, in the form that does not cancel."""
+    dd, ad = float(d @ d), float(a @ d)
+    rest = limit * limit - float(a @ a)  # >= 0
+    if dd + 2.0 * ad <= rest:  # |a + d| <= limit
+        return 1.0
+    if rest <= 0.0:
+        return 0.0
+    return rest / (ad + math.sqrt(ad * ad + dd * rest))

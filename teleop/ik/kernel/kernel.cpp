@@ -595,6 +595,7 @@ struct CtlState {  // ControllerState
   double cond = NaN;  // the condition number of this tick's task Jacobian (nan when no IK step ran), or its
                      // certified upper bound when that is below the singularity thresholds
   long cond_bounded = 0;  // ticks whose cond was such a bound
+  long ee_speed_over = 0;  // ticks whose command stayed over the end-effector speed limits (ControllerState's)
   int session = -1;       // relative mode: the session id of the last reference (TickRef.session)
 };
 
@@ -636,7 +637,7 @@ struct Controller {
   // buffers
   pin::SE3 T, Tk;
   MatX Jl, Jl0, J;
-  VecX e, dq, d_post, q_ik, q_next, s, v_des, v, tw, q_tmp;
+  VecX e, dq, d_post, q_ik, q_next, s, v_des, v, tw, q_tmp, box_lo, box_hi, anchor, ta;
   Mat6 Jlog;
   Stepper stepper;
 
@@ -659,7 +660,53 @@ struct Controller {
     Jl.resize(6, nv); Jl0.resize(6, nv); J.resize(6, nv);
     e.resize(6); dq.resize(nv); d_post.resize(nv); q_ik.resize(nq); q_next.resize(nq); s.resize(nv);
     v_des.resize(nv); v.resize(nv); tw.resize(6); q_tmp.resize(nq);
+    box_lo.resize(iq.size()); box_hi.resize(iq.size()); anchor.resize(nv); ta.resize(6);
     stepper.size(6, nv);
+  }
+
+  // Per bounded joint: the speeds [box_lo, box_hi] from which it can still stop before its limit (minus the
+  // margin), widened to stay within its acceleration bound around v_prev (Controller._position_box).
+  void position_box(const Eigen::Ref<const VecX> &q, const VecX &v_prev) {
+    for (size_t k = 0; k < iq.size(); ++k) {
+      const double qi = q(iq[k]), vp = v_prev(iv[k]), dvm = dv_max(iv[k]);
+      box_hi(k) = std::max(stopping_speed(hi_q(k) - qi, a_lim(k), p.dt), vp - dvm);
+      box_lo(k) = std::min(-stopping_speed(qi - lo_q(k), a_lim(k), p.dt), vp + dvm);
+    }
+  }
+  void into_box(VecX &u) const {
+    for (size_t k = 0; k < iq.size(); ++k) u(iv[k]) = std::min(std::max(u(iv[k]), box_lo(k)), box_hi(k));
+  }
+  double ee_speed_excess(const VecX &t) const {  // teleop.control.safety.ee_speed_excess
+    return std::max(std::sqrt(t.head<3>().squaredNorm()) / p.max_ee_speed_mps,
+                    std::sqrt(t.tail<3>().squaredNorm()) / p.max_ee_angular_speed_radps);
+  }
+  static double segment_fraction(const Vec3 &a, const Vec3 &d, double limit) {  // safety.segment_fraction
+    const double dd = d.dot(d), ad = a.dot(d), rest = limit * limit - a.dot(a);
+    if (dd + 2.0 * ad <= rest) return 1.0;
+    if (rest <= 0.0) return 0.0;
+    return rest / (ad + std::sqrt(ad * ad + dd * rest));
+  }
+  // v (within every joint limit, tw = Jl0 v) is over the end-effector speed limits: Controller._ee_speed_pullback.
+  // Returns 1 when the command stays over them (v_prev over them at this q beyond one tick of braking), else 0.
+  int ee_speed_pullback(const VecX &v_prev) {
+    anchor = v_prev;
+    into_box(anchor);
+    ta.noalias() = Jl0 * anchor;
+    if (ee_speed_excess(ta) > 1.0) {
+      anchor = v_prev - uniform_scale(v_prev, dv_max) * v_prev;
+      into_box(anchor);
+      ta.noalias() = Jl0 * anchor;
+      const double ex = ee_speed_excess(ta);
+      if (ex > 1.0) {
+        if (ee_speed_excess(tw) > ex) v = anchor;
+        return 1;
+      }
+    }
+    const Vec6 d = tw - ta;
+    const double sf = std::min(segment_fraction(ta.head<3>(), d.head<3>(), p.max_ee_speed_mps),
+                               segment_fraction(ta.tail<3>(), d.tail<3>(), p.max_ee_angular_speed_radps));
+    v = anchor + sf * (v - anchor);
+    return 0;
   }
 
   CtlState initial_state() const {
@@ -844,18 +891,20 @@ struct Controller {
     const double k_a = uniform_scale(v, dv_max);
     v = st.v + k_a * v;
     if (k_a < 1.0 && status < VELOCITY_CLAMPED) status = VELOCITY_CLAMPED;
+    position_box(q, st.v);
     bool hit = false;
     for (size_t k = 0; k < iq.size(); ++k) {
-      const double qi = q(iq[k]), vp = st.v(iv[k]), dvm = dv_max(iv[k]);
-      double hi = stopping_speed(hi_q(k) - qi, a_lim(k), p.dt);
-      double lo = -stopping_speed(qi - lo_q(k), a_lim(k), p.dt);
-      hi = std::max(hi, vp - dvm);
-      lo = std::min(lo, vp + dvm);
       const double vi = v(iv[k]);
-      const double c = std::min(std::max(vi, lo), hi);
+      const double c = std::min(std::max(vi, box_lo(k)), box_hi(k));
       if (c != vi) { hit = true; v(iv[k]) = c; }
     }
     if (hit) status = std::max(status, (int)JOINT_LIMIT);
+    // the final command's end-effector speed: blending in v_prev may have raised it (Controller._ee_speed_pullback)
+    tw.noalias() = Jl0 * v;
+    if (ee_speed_excess(tw) > 1.0) {
+      st.ee_speed_over += ee_speed_pullback(st.v);
+      status = std::max(status, (int)VELOCITY_CLAMPED);
+    }
     if (!v.allFinite()) {
       for (Eigen::Index i = 0; i < v.size(); ++i)
         v(i) = st.v(i) - std::min(std::max(st.v(i), -dv_max(i)), dv_max(i));
@@ -1357,6 +1406,9 @@ NB_MODULE(_kernel, m) {
   bind_frames(m);
   m.doc() = "teleop's compiled tick and IK (C++ on Pinocchio); teleop/ik and teleop/control hold the numpy reference";
   m.attr("METHODS") = std::vector<std::string>(METHOD_NAMES, METHOD_NAMES + N_METHODS);
+  // The controller arithmetic's version: bumped by any change that alters a tick's bits; equal to the numpy
+  // path's (teleop.control) and recorded in every log's fingerprint (tests check the two agree).
+  m.attr("ARITHMETIC_VERSION") = 2;
   m.def("method_id", &method_id);
 
   nb::class_<StepParams>(m, "StepParams")
@@ -1490,7 +1542,7 @@ NB_MODULE(_kernel, m) {
       }, nb::arg("out").noconvert())
       .def_ro("engaged", &CtlState::engaged).def_ro("has_clutch", &CtlState::has_clutch)
       .def_ro("cond_prev", &CtlState::cond_prev).def_ro("cond", &CtlState::cond)
-      .def_ro("cond_bounded", &CtlState::cond_bounded)
+      .def_ro("cond_bounded", &CtlState::cond_bounded).def_ro("ee_speed_over", &CtlState::ee_speed_over)
       .def_ro("singular_halt", &CtlState::singular_halt)
       .def_ro("err_pos_m", &CtlState::err_pos_m).def_ro("err_rot_rad", &CtlState::err_rot_rad)
       .def_ro("iterations", &CtlState::iterations).def_ro("captured", &CtlState::captured)
