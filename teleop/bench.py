@@ -49,7 +49,7 @@ from teleop.linalg import shape_kind
 from teleop.pose import pose_errors
 from teleop.record.recorder import sink_factory
 from teleop.robot import Robot
-from teleop.runner import Run, controller_params, make_recorder, run as run_live, scripted_trajectory
+from teleop.runner import Run, controller_params, loop_cpu, make_recorder, run as run_live, scripted_trajectory
 from teleop.sim import SimulatedArm
 from teleop.sources.scripted import ScriptedSource
 
@@ -577,7 +577,8 @@ def _file_sizes(folder: Path, names=("run.mcap", "run.rrd")) -> dict:
 
 
 def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = "dls", *, record: bool = False,
-               realtime: bool = False, cpu: int | None = None, urdf: str | None = None, ee: str | None = None,
+               realtime: bool | str = "auto", cpu: int | str | None = "auto", urdf: str | None = None,
+               ee: str | None = None,
                progress: bool = True) -> dict:
     """The real live loop, then the loop alone, each for duration_s at rate_hz, as FixedRateLoop measured them.
 
@@ -593,14 +594,16 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
     obtained, the 1-minute load average before it ran, and whether the goal (0 missed deadlines and
     lateness p99.9 <= 100 us; recording, also 0 dropped records and every row written by every sink) was
     met. "recorded" adds ``record``: rows put, rows written, drops, lost, sink errors, per sink rows, the
-    files' sizes and bytes per tick, and the writer process's CPU time. `realtime` asks for SCHED_FIFO,
-    `cpu` pins to a CPU (both fall back quietly; the result says what was obtained).
+    files' sizes and bytes per tick, and the writer process's CPU time. `realtime` and `cpu` are loop.realtime
+    and loop.cpu ("auto": SCHED_FIFO, memory lock and pinning where granted; True: required, InputError when
+    refused; False: none; cpu None = -1, no pinning); each variant says what was obtained (scheduler,
+    affinity, memory_locked) and why not (realtime_fallback).
     """
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise InputError(f"duration_s must be a positive number of seconds, got {duration_s!r}")
     sets = {"source.kind": "scripted", "source.trajectory": "figure8", "run.duration_s": float(duration_s),
-            "loop.rate_hz": float(rate_hz), "ik.method": method, "loop.realtime": bool(realtime),
-            "loop.cpu": -1 if cpu is None else int(cpu)}
+            "loop.rate_hz": float(rate_hz), "ik.method": method, "loop.realtime": realtime,
+            "loop.cpu": -1 if cpu is None else cpu}
     if record:
         sets |= {"record.mcap": True, "record.rerun": True}
     cfg = _bench_config(sets, urdf, ee)
@@ -624,7 +627,8 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
         "ticks": s["ticks"], "deadlines": s["deadlines"], "missed_deadlines": s["missed_deadlines"],
         "lateness_us": {k: _nan_none(x) for k, x in s["lateness_us"].items()},
         "compute_us": {k: _nan_none(x) for k, x in s["compute_us"].items()},
-        "scheduler": s["scheduler"], "affinity": s["affinity"], "stopped_by": s["stopped_by"],
+        "scheduler": s["scheduler"], "affinity": s["affinity"], "memory_locked": s["memory_locked"],
+        "realtime_fallback": s["realtime_fallback"], "stopped_by": s["stopped_by"],
         "load1_before": load1, "tracking_error_m": s["tracking_error_m"], "status_counts": s["status_counts"],
         "source": s["source"]}
     say(f"{name} loop: {s['ticks']} ticks of {s['deadlines']} deadlines, {s['missed_deadlines']} missed, "
@@ -642,7 +646,7 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
     load1 = os.getloadavg()[0]
     say(f"empty loop (no-op tick) at {rate_hz:g} Hz for {duration_s:g} s (load {load1:.2f}) ...")
     loop = FixedRateLoop(rate_hz, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
-                         cpu=None if cfg.loop.cpu < 0 else cfg.loop.cpu)
+                         priority=cfg.loop.priority, cpu=loop_cpu(cfg))
     st = loop.run(lambda k, t: None, duration_s=duration_s)
     variants["empty"] = {
         "ticks": st.executed_ticks, "deadlines": st.deadline_index + 1, "missed_deadlines": st.missed_deadlines,
@@ -650,7 +654,8 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
                         "p99.9": _nan_none(st.lateness_p999_us), "max": _nan_none(st.lateness_max_us)},
         "compute_us": {"p50": _nan_none(st.compute_p50_us), "p99": _nan_none(st.compute_p99_us),
                        "p99.9": _nan_none(st.compute_p999_us), "max": _nan_none(st.compute_max_us)},
-        "scheduler": st.scheduler, "affinity": st.affinity, "fallback_reason": loop.fallback_reason,
+        "scheduler": st.scheduler, "affinity": st.affinity, "memory_locked": st.memory_locked,
+        "realtime_fallback": st.realtime_fallback,
         "load1_before": load1}
     say(f"empty loop: {st.executed_ticks} ticks of {st.deadline_index + 1} deadlines, {st.missed_deadlines} "
         f"missed, lateness p99.9 {st.lateness_p999_us:.1f} us")
@@ -666,8 +671,8 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
             "robot": str(cfg.robot.urdf), "ee": cfg.robot.ee, "source": "scripted figure8", "record": bool(record),
             "record_settings": {k: getattr(cfg.record, k) for k in ("mcap", "rerun", "tf_every", "ring_rows",
                                                                     "flush_s")} if record else None,
-            "spin_margin_s": cfg.loop.spin_margin_s, "realtime_requested": bool(realtime),
-            "cpu_requested": cpu, "goal": goal, "machine": machine_info(), "variants": variants}
+            "spin_margin_s": cfg.loop.spin_margin_s, "realtime_requested": cfg.loop.realtime,
+            "cpu_requested": cfg.loop.cpu, "goal": goal, "machine": machine_info(), "variants": variants}
 
 
 def _mb(b) -> str:
@@ -685,9 +690,8 @@ def format_loop_table(d: dict) -> str:
     rs = d.get("record_settings")
     lines = [
         f"Loop benchmark: {d['rate_hz']:g} Hz for {d['duration_s']:g} s per variant, method {d['method']}, "
-        f"source {d['source']}, spin margin {1e6 * d['spin_margin_s']:g} us, realtime "
-        f"{'requested' if d['realtime_requested'] else 'not requested'}, cpu "
-        f"{'-' if d['cpu_requested'] is None else d['cpu_requested']}"
+        f"source {d['source']}, spin margin {1e6 * d['spin_margin_s']:g} us, loop.realtime "
+        f"{str(d['realtime_requested']).lower()}, loop.cpu {d['cpu_requested']}"
         + (f", recording MCAP + Rerun (tf_every {rs['tf_every']}, ring {rs['ring_rows']} rows, flush "
            f"{rs['flush_s']:g} s)" if rs else "")
         + f"; goal: {g['missed_deadlines']} missed deadlines and wake lateness p99.9 <= "
@@ -697,16 +701,20 @@ def format_loop_table(d: dict) -> str:
         f"pin {v['pin']}",
         "",
         f"{'variant':<11} {'ticks':>7} {'deadlines':>9} {'missed':>7} {'late p50':>9} {'p99':>7} {'p99.9':>7} "
-        f"{'max':>8} {'compute p50':>12} {'p99':>7} {'load1':>6}  {'goal':<6} scheduler, affinity",
+        f"{'max':>8} {'compute p50':>12} {'p99':>7} {'load1':>6}  {'goal':<6} scheduler, affinity, memory",
     ]
     for name, r in d["variants"].items():
         la, co = r["lateness_us"], r["compute_us"]
         lines.append(f"{name:<11} {r['ticks']:>7} {r['deadlines']:>9} {r['missed_deadlines']:>7} "
                      f"{f(la['p50']):>9} {f(la['p99']):>7} {f(la['p99.9']):>7} {f(la['max']):>8} "
                      f"{f(co['p50']):>12} {f(co['p99']):>7} {r['load1_before']:>6.2f}  "
-                     f"{'met' if r['goal_met'] else 'MISSED':<6} {r['scheduler']}, {r['affinity']}")
+                     f"{'met' if r['goal_met'] else 'MISSED':<6} {r['scheduler']}, {r['affinity']}, "
+                     f"{'locked' if r.get('memory_locked') else 'not locked'}")
     lines.append("late: wake time - deadline, us; compute: wake to end of tick, us; load1: 1-min load average "
                  "before the variant")
+    for name, r in d["variants"].items():
+        if r.get("realtime_fallback"):
+            lines.append(f"{name}: real time not obtained: {r['realtime_fallback']}")
     for name, r in d["variants"].items():
         rec = r.get("record")
         if rec is None:
@@ -1174,11 +1182,12 @@ def _teleop(args: list, env: dict, timeout: float):
     return p, wall, _children_cpu_s() - cpu0
 
 
-def _record_for_replay(out: Path, duration_s: float, env: dict, say) -> dict:
-    """A live `teleop run --duration D --out OUT` with the project's defaults (what issue 7 records by hand):
-    the summary's counts of what was recorded."""
+def _record_for_replay(out: Path, duration_s: float, env: dict, say, realtime="auto") -> dict:
+    """A live `teleop run --duration D --out OUT` with the project's defaults (what issue 7 records by hand; a
+    realtime other than "auto" is set as loop.realtime): the summary's counts of what was recorded."""
     say(f"recording a live {duration_s:g} s run (teleop run --duration {duration_s:g}, the defaults) into {out} ...")
-    p, wall, _ = _teleop(["run", "--duration", repr(float(duration_s)), "--out", str(out), "--json"], env,
+    rt = [] if realtime == "auto" else ["--set", f"loop.realtime={str(realtime).lower()}"]
+    p, wall, _ = _teleop(["run", *rt, "--duration", repr(float(duration_s)), "--out", str(out), "--json"], env,
                          duration_s + REPLAY_TIMEOUT_S)
     s = json.loads(p.stdout)
     rec = s.get("record") or {}
@@ -1224,14 +1233,14 @@ def _spread(x) -> dict:
 
 
 def bench_replay(log: str | Path | None = None, duration_s: float = 60.0, repeat: int = 5, python_runs: int = 1,
-                 warmup: int = 1, progress: bool = True) -> dict:
+                 warmup: int = 1, progress: bool = True, realtime="auto") -> dict:
     """The replay speed of issue 7 ("replay of a 60 s, 1 kHz run >= 100x real time, reading and writing
     included") as users get it: each replay is `teleop replay LOG --json` in a fresh process (the first
     replay in a process: cold imports and first-use costs), its report's "speed" parsed.
 
     The log: `log` (a run folder or its run.mcap), else a live `teleop run --duration duration_s` with the
-    project's defaults, recorded into a temporary folder first (and removed at the end). It is read once
-    here (teleop.replay.load_log) for its ticks and duration, which also puts it in the OS page cache, as
+    project's defaults (and loop.realtime = `realtime`), recorded into a temporary folder first (and removed
+    at the end). It is read once here (teleop.replay.load_log) for its ticks and duration, which also puts it in the OS page cache, as
     it is right after a run; `warmup` untimed replays (the "--out" variant) warm the rest (libraries,
     .pyc files) so the first repetition is not an outlier; their identity is checked all the same.
     Variants (REPLAY_VARIANTS), each repetition running them once, interleaved, the order rotating every
@@ -1275,7 +1284,7 @@ def bench_replay(log: str | Path | None = None, duration_s: float = 60.0, repeat
         recorded = None
         if log is None:
             log = tmp / "run"
-            recorded = _record_for_replay(log, duration_s, env, say)
+            recorded = _record_for_replay(log, duration_s, env, say, realtime)
         log = Path(log)
         lg = load_log(log)
         if lg.ticks == 0:

@@ -15,6 +15,7 @@ Lateness is FixedRateLoop's (wake - deadline, µs); the recording's drops and lo
 
 from __future__ import annotations
 
+import os
 import socket
 import tempfile
 import threading
@@ -37,10 +38,14 @@ class _Viewer(threading.Thread):
         self.url, self.profile = url, profile
         self.stop_flag = threading.Event()
         self.connected, self.ticks, self.error = False, 0, None
+        self.cpus = os.sched_getaffinity(0)  # built before the loop: the CPUs before its thread is pinned
 
     def run(self) -> None:
         from teleop.browser import Browser, rerun_state
 
+        # started by the loop thread (on_first_tick): SCHED_OTHER (SCHED_RESET_ON_FORK), but pinned to the loop's
+        # CPU as it is; chromium, started from here, gets the machine's CPUs back
+        os.sched_setaffinity(0, self.cpus)
         try:
             with Browser(self.profile, nice=19) as b:
                 b.navigate(self.url)
@@ -55,11 +60,11 @@ class _Viewer(threading.Thread):
             self.error = f"{type(exc).__name__}: {exc}"
 
 
-def _one(serve: bool, duration_s: float, rate_hz: float, browser: bool) -> dict:
+def _one(serve: bool, duration_s: float, rate_hz: float, browser: bool, realtime="auto") -> dict:
     from teleop.runner import Run, run
 
     cfg = load_config(None, {"loop.rate_hz": float(rate_hz), "run.duration_s": float(duration_s),
-                             "source.kind": "scripted", "source.trajectory": "figure8"})
+                             "source.kind": "scripted", "source.trajectory": "figure8", "loop.realtime": realtime})
     with tempfile.TemporaryDirectory(prefix="teleop-bench-serve-") as tmp:
         spec = {"bind": "127.0.0.1", "grpc_port": _free_port(), "web_port": _free_port()} if serve else None
         viewer = None
@@ -81,7 +86,9 @@ def _one(serve: bool, duration_s: float, rate_hz: float, browser: bool) -> dict:
     return out
 
 
-def bench_serve(duration_s: float = 20.0, rate_hz: float = 1000.0, rounds: int = 2, say=None) -> dict:
+def bench_serve(duration_s: float = 20.0, rate_hz: float = 1000.0, rounds: int = 2, say=None,
+                realtime="auto") -> dict:
+    """The variants (module docstring), `rounds` times alternated; realtime: loop.realtime of every run."""
     from teleop.bench import machine_info
     from teleop.browser import find_chromium
 
@@ -93,7 +100,7 @@ def bench_serve(duration_s: float = 20.0, rate_hz: float = 1000.0, rounds: int =
             if say:
                 say(f"bench serve: {name}, round {k + 1} of {rounds}, {duration_s:g} s")
             load1 = _load1()
-            r = _one(serve, duration_s, rate_hz, page)
+            r = _one(serve, duration_s, rate_hz, page, realtime)
             r["load1_before"] = load1
             runs[name].append(r)
     return {"duration_s": duration_s, "rate_hz": rate_hz, "rounds": rounds, "browser": browser,

@@ -150,12 +150,14 @@ def _transport(say) -> dict:
     return res
 
 
-def _live(variant: str, duration_s: float, rate_hz: float, target_rate_hz: float, method: str, say) -> dict:
+def _live(variant: str, duration_s: float, rate_hz: float, target_rate_hz: float, method: str, say,
+          realtime="auto") -> dict:
     """The live loop fed by a sender process over UDP or zenoh (optionally publishing its state)."""
     from teleop.config import load
     from teleop.runner import Run, run
 
-    sets = {"loop.rate_hz": float(rate_hz), "ik.method": method, "run.duration_s": duration_s + SENDER_LEAD_S + 1.0}
+    sets = {"loop.rate_hz": float(rate_hz), "ik.method": method, "run.duration_s": duration_s + SENDER_LEAD_S + 1.0,
+            "loop.realtime": realtime}
     port = _free_tcp_port()
     if variant == "udp":
         sets |= {"source.kind": "udp", "source.url": "udp://127.0.0.1:0"}
@@ -221,8 +223,9 @@ def _live(variant: str, duration_s: float, rate_hz: float, target_rate_hz: float
 
 
 def bench_zenoh(duration_s: float = 60.0, rate_hz: float = 1000.0, target_rate_hz: float = 97.0, method: str = "dls",
-                variants=("transport", "udp", "zenoh", "zenoh+state"), progress: bool = True) -> dict:
-    """Run the variants (module docstring); a JSON-able dict."""
+                variants=("transport", "udp", "zenoh", "zenoh+state"), progress: bool = True,
+                realtime="auto") -> dict:
+    """Run the variants (module docstring); a JSON-able dict. realtime: loop.realtime of the live runs."""
     from teleop.bench import machine_info
     from teleop.errors import InputError
 
@@ -239,7 +242,7 @@ def bench_zenoh(duration_s: float = 60.0, rate_hz: float = 1000.0, target_rate_h
     for v in variants:
         say(f"{v} ...")
         out["variants"][v] = _transport(say) if v == "transport" else _live(v, duration_s, rate_hz, target_rate_hz,
-                                                                                method, say)
+                                                                                method, say, realtime)
     return out
 
 

@@ -103,8 +103,8 @@ def cmd_bench(args) -> int:
         if methods and len(methods) != 1:
             raise TeleopError(f"bench loop runs one method, got --methods {args.methods!r}")
         res = bench.bench_loop(duration_s=60.0 if args.duration is None else args.duration, rate_hz=args.rate,
-                               method=methods[0] if methods else "dls", record=args.record, realtime=args.realtime,
-                               cpu=args.cpu, urdf=args.robot, ee=args.ee)
+                               method=methods[0] if methods else "dls", record=args.record,
+                               realtime=args.realtime, cpu=args.cpu, urdf=args.robot, ee=args.ee)
         _emit(args, res, bench.format_loop_table(res))
         return 0
     if args.what == "record":
@@ -455,8 +455,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--puts", type=int, help="record: Recorder.put calls timed back to back (default 100000)")
     s.add_argument("--paced-puts", type=int, help="record: puts timed at --rate, as the loop waits (default 10000)")
     s.add_argument("--rows", type=int, help="record: rows through the sinks offline (default 60000)")
-    s.add_argument("--realtime", action="store_true", help="loop: try SCHED_FIFO (the result says what was obtained)")
-    s.add_argument("--cpu", type=int, help="loop: pin the loop to this CPU")
+    s.add_argument("--realtime", nargs="?", const="true", default="auto", choices=["auto", "true", "false"],
+                   help="loop: loop.realtime (default auto: SCHED_FIFO, memory lock and pinning where granted; "
+                        "--realtime alone = true: required, exit 2 when refused; false: none)")
+    s.add_argument("--cpu", default="auto", help="loop: loop.cpu, the loop thread's CPU (default auto: the last one "
+                                                 "with real time on; -1: no pinning)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--methods", help="comma-separated; ik: methods and/or placo (default: every method that "
                                      "fits, and placo); tick: methods (default: every method that fits), placo "

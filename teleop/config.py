@@ -1,7 +1,9 @@
 """Run configuration: TOML (stdlib ``tomllib``) checked against a schema, written back with ``tomli_w``.
 
 The schema is the dataclasses below: every field has a type (that of its default; a tuple default means a
-list of floats), a unit (in its name, e.g. ``_s``, ``_hz``, ``_m``, ``_rad``), a range, a default and a doc.
+list of floats; a field declared with ``kind`` takes a value of that type or one of its string ``choices``,
+e.g. ``loop.cpu``: an integer or "auto"), a unit (in its name, e.g. ``_s``, ``_hz``, ``_m``, ``_rad``), a range,
+a default and a doc.
 ``load(path, overrides)`` layers defaults, then the file, then overrides (``{"loop.rate_hz": "500"}`` or
 ``["loop.rate_hz=500"]``; strings are parsed to the key's type). Any unknown key or bad value raises
 ``ConfigError`` naming the dotted key and where it came from (the file, or ``--set key=value``).
@@ -23,14 +25,16 @@ from teleop.control.shaping import ShapingConfig
 from teleop.errors import ConfigError, InputError
 from teleop.ik.methods import METHODS
 from teleop.sources.udp import parse_udp_url
+from teleop.stream import MAX_POSITION_M
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 TRAJECTORY_NAMES = ("circle", "figure8", "line", "waypoints", "hold")
 
 
-def _f(default, unit="", lo=None, hi=None, doc="", *, lo_open=False, hi_open=False, choices=None):
-    """A schema field: the default plus its unit, range [lo, hi] (open ends if asked), choices and doc."""
-    meta = dict(unit=unit, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, choices=choices, doc=doc)
+def _f(default, unit="", lo=None, hi=None, doc="", *, lo_open=False, hi_open=False, choices=None, kind=None):
+    """A schema field: the default plus its unit, range [lo, hi] (open ends if asked), choices and doc. With
+    `kind` (bool or int), the value is of that type (in [lo, hi]) or one of the strings in `choices`."""
+    meta = dict(unit=unit, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, choices=choices, doc=doc, kind=kind)
     return field(default=default, metadata=meta)
 
 
@@ -42,9 +46,15 @@ class _Section:
 @dataclass(frozen=True)
 class LoopConfig(_Section):
     rate_hz: float = _f(1000.0, "Hz", 1, 10000, "control loop rate")
-    spin_margin_s: float = _f(0.0002, "s", 0, 0.01, "busy-wait this long before each deadline instead of sleeping")
-    realtime: bool = _f(False, "", doc="try SCHED_FIFO (needs privileges; a warning if refused)")
-    cpu: int = _f(-1, "", -1, 4095, "pin the loop to this CPU; -1 = no pinning")
+    spin_margin_s: float = _f(0.0002, "s", 0, 0.01, "busy-wait this long before each deadline instead of sleeping; "
+                           "a SCHED_FIFO loop at most a quarter of a period")
+    realtime: bool | str = _f("auto", "", doc="real-time loop thread: SCHED_FIFO at loop.priority, mlockall, pinned "
+                              "to loop.cpu; auto = each where granted (the summary says what and why not), true = "
+                              "required (exit 2 when refused), false = none", choices=("auto",), kind=bool)
+    priority: int = _f(50, "", 1, 99, "SCHED_FIFO priority of the loop thread (loop.realtime)")
+    cpu: int | str = _f("auto", "", -1, 4095, "pin the loop thread to this CPU; auto = the last allowed CPU when "
+                        "loop.realtime is auto or true, none when it is false; -1 = no pinning",
+                        choices=("auto",), kind=int)
 
 
 @dataclass(frozen=True)
@@ -121,6 +131,8 @@ class SourceConfig(_Section):
     max_per_poll: int = _f(64, "datagrams", 1, 10000, "read at most this many datagrams per poll (zenoh: also its receive buffer)")
     session: str = _f("", "", doc="accept only this session id; empty = accept sender restarts")
     allow: str = _f("", "", doc="udp: comma-separated sender addresses / networks to accept (e.g. '127.0.0.1,10.0.0.0/24'); empty = any")
+    max_position_m: float = _f(MAX_POSITION_M, "m", 0, 1000, "udp, zenoh: a target position farther than this from "
+                               "the origin (relative mode: from the position at engage) is out-of-range", lo_open=True)
     trajectory: str = _f("figure8", "", doc="scripted trajectory, centred on the initial ee pose", choices=TRAJECTORY_NAMES)
     rate_hz: float = _f(60.0, "Hz", 0, 10000, "scripted target rate", lo_open=True)
     jitter_s: float = _f(0.003, "s", 0, 1, "scripted send-time jitter (uniform, +-); < 0.5 / rate_hz")
@@ -204,8 +216,12 @@ def _range(m) -> str:
 def _check(key: str, value, where: str):
     """The value converted to the key's type (list -> tuple of float), or ConfigError."""
     f = FIELDS[key]
-    m, kind = f.metadata, type(f.default)
+    m, kind = f.metadata, _kind(f)
     bad = f"{where}: {key} = {value!r} must be"
+    if m["kind"] is not None:
+        if isinstance(value, str) and value in m["choices"]:
+            return value
+        bad += "".join(f" {c!r} or" for c in m["choices"])
     number = isinstance(value, (int, float)) and not isinstance(value, bool)
     if kind is float and not number or kind is int and (isinstance(value, bool) or not isinstance(value, int)):
         raise ConfigError(f"{bad} {'an integer' if kind is int else 'a number'}")
@@ -216,7 +232,7 @@ def _check(key: str, value, where: str):
                 isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
             raise ConfigError(f"{bad} a list of finite numbers")
         return tuple(float(v) for v in value)
-    if m["choices"] and value not in m["choices"]:
+    if m["choices"] and m["kind"] is None and value not in m["choices"]:
         raise ConfigError(f"{bad} one of {', '.join(m['choices'])}")
     if m["lo"] is not None:
         lo, hi = m["lo"], m["hi"]
@@ -225,9 +241,18 @@ def _check(key: str, value, where: str):
     return float(value) if kind is float else value
 
 
+def _kind(f) -> type:
+    """The type of a field's values: its declared `kind`, else that of its default."""
+    return f.metadata["kind"] or type(f.default)
+
+
 def _parse(key: str, text: str, where: str):
-    """An override string parsed to the key's type ("500" -> 500.0, "true" -> True, "1,2" -> [1.0, 2.0])."""
-    kind = type(FIELDS[key].default)
+    """An override string parsed to the key's type ("500" -> 500.0, "true" -> True, "1,2" -> [1.0, 2.0]); a
+    field with a `kind` keeps its string choices ("auto")."""
+    f = FIELDS[key]
+    kind = _kind(f)
+    if f.metadata["kind"] is not None and text.strip() in f.metadata["choices"]:
+        return text.strip()
     try:
         if kind is bool:
             return {"true": True, "1": True, "yes": True, "on": True,
@@ -238,7 +263,8 @@ def _parse(key: str, text: str, where: str):
         return kind(text.strip()) if kind in (int, float) else text
     except (KeyError, ValueError):
         what = {bool: "true or false", tuple: "a list of numbers", int: "an integer"}.get(kind, "a number")
-        raise ConfigError(f"{where}: {key} = {text!r} must be {what}") from None
+        alt = "".join(f"{c!r} or " for c in f.metadata["choices"] or ()) if f.metadata["kind"] else ""
+        raise ConfigError(f"{where}: {key} = {text!r} must be {alt}{what}") from None
 
 
 def _read(path) -> dict:
@@ -360,5 +386,7 @@ def schema_table() -> str:
     for key, f in FIELDS.items():
         m = f.metadata
         default = tomli_w.dumps({"x": list(f.default) if isinstance(f.default, tuple) else f.default})[4:].strip()
-        rows.append(f"| `{key}` | {names[type(f.default)]} | {m['unit'] or '—'} | {_range(m)} | `{default}` | {m['doc']} |")
+        kind = names[_kind(f)] + "".join(f' or "{c}"' for c in m["choices"]) if m["kind"] else names[type(f.default)]
+        rng = "" if m["kind"] and m["lo"] is None else _range(m)
+        rows.append(f"| `{key}` | {kind} | {m['unit'] or '—'} | {rng} | `{default}` | {m['doc']} |")
     return "\n".join(rows)

@@ -365,11 +365,12 @@ def format_info(d: dict) -> str:
         lines += ["", "fingerprint",
                   "  packages " + ", ".join(f"{k} {v}" for k, v in pk.items()),
                   f"  python   {str(fp.get('python', '')).split()[0] if fp.get('python') else '?'}"
-                  f"   ik kernel {fp.get('ik_kernel')}",
+                  f"   ik kernel {fp.get('ik_kernel')}   controller arithmetic v{fp.get('arithmetic_version', 1)}",
                   f"  platform {fp.get('platform')}",
                   f"  cpu      {fp.get('cpu_model')} ({fp.get('cpu_count')} cpus)"]
         blas = fp.get("blas") or {}
         if isinstance(blas, dict) and "blas" in blas:
             b = blas["blas"]
-            lines.append(f"  blas     {b.get('name')} {b.get('version')}")
+            lines.append(f"  blas     {b.get('name')} {b.get('version')}"
+                         + (f" ({fp['blas_core']} kernels)" if fp.get("blas_core") else ""))
     return "\n".join(lines)

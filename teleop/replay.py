@@ -41,9 +41,11 @@ replay.json (the report). The report (a dict, JSON-able apart from ``per_tick``'
     first_diff_tick    the first tick where any compared field differs (None when none does)
     fields             {field: {"differing_ticks", "first_tick"}} for each compared field
     fingerprint        {"match", "differs" [field names], "details" {field: {recorded, current}},
-                        "ignored_differences"} (teleop.record.fingerprint: package versions, python,
-                        platform and kernel, machine, IK kernel, CPU model and flags, BLAS/LAPACK and
-                        numpy's SIMD; executable, cpu_count and cpu_affinity are ignored)
+                        "ignored_differences", "libraries_differ" (the package versions and BLAS among
+                        "differs"), "arithmetic_version" {recorded, current}} (teleop.record.fingerprint:
+                        package versions, python, platform and kernel, machine, IK kernel, CPU model and
+                        flags, BLAS/LAPACK and its runtime core, numpy's SIMD and the controller arithmetic's
+                        version, 1 for a log without it; executable, cpu_count and cpu_affinity are ignored)
     what_if            True when the config (or q0) differs from the recorded one; config_changes
                        {key: [recorded, replayed]}
     comparison         recorded vs replayed side by side: tracking error (position m, rotation rad; mean,
@@ -96,12 +98,18 @@ _WINDOW_BYTES = 64 << 20   # the fast reader's buffers of decompressed chunks (a
 
 # fingerprint fields a bit-identical replay depends on; the others (paths, CPU count / affinity) do not
 FINGERPRINT_FIELDS = ("packages", "python", "python_implementation", "platform", "os_kernel", "machine",
-                      "ik_kernel", "cpu_model", "cpu_flags", "blas", "numpy_simd")
+                      "ik_kernel", "cpu_model", "cpu_flags", "blas", "blas_core", "numpy_simd",
+                      "arithmetic_version")
+# the fields naming the libraries the arithmetic runs on: a difference there can change the bits without any
+# change of ours (each package version, "packages.NAME", and the BLAS build and its runtime kernels)
+LIBRARY_FIELDS = ("blas", "blas_core")
+# a log whose fingerprint has no "arithmetic_version" was made before it existed: controller arithmetic v1
+UNVERSIONED_ARITHMETIC = 1
 FINGERPRINT_IGNORED = ("executable", "cpu_count", "cpu_affinity")
 _BLAS_KEYS = ("name", "version", "found", "openblas configuration")  # not the include / lib directories
 # config keys that do not change what the controller computes in a replay
 INERT_PREFIXES = ("source.", "run.", "record.")
-INERT_KEYS = ("loop.spin_margin_s", "loop.realtime", "loop.cpu")
+INERT_KEYS = ("loop.spin_margin_s", "loop.realtime", "loop.priority", "loop.cpu")
 ROBOT_KEYS = ("robot.urdf", "robot.ee")
 
 
@@ -986,6 +994,8 @@ def compare_fingerprints(recorded: dict, current: dict | None = None) -> dict:
         current = fingerprint()
     current = json.loads(json.dumps(current, sort_keys=True, default=str))  # as the log stores it
     recorded = recorded or {}
+    if recorded and "arithmetic_version" not in recorded:
+        recorded = {**recorded, "arithmetic_version": UNVERSIONED_ARITHMETIC}
     differs, details = [], {}
     for name in FINGERPRINT_FIELDS:
         a, b = _fp_norm(name, recorded.get(name)), _fp_norm(name, current.get(name))
@@ -999,7 +1009,20 @@ def compare_fingerprints(recorded: dict, current: dict | None = None) -> dict:
             details[name] = {"recorded": a, "current": b}
     ignored = [k for k in FINGERPRINT_IGNORED if recorded.get(k) != current.get(k)]
     return {"match": not differs and bool(recorded), "recorded": bool(recorded), "differs": differs,
-            "details": details, "ignored_differences": ignored}
+            "details": details, "ignored_differences": ignored,
+            "libraries_differ": [k for k in differs if k.startswith("packages.") or k in LIBRARY_FIELDS],
+            "arithmetic_version": {"recorded": recorded.get("arithmetic_version"),
+                                   "current": current.get("arithmetic_version")}}
+
+
+def arithmetic_note(fp: dict) -> str | None:
+    """The sentence saying the log's controller arithmetic is not this code's (None when they are the same or
+    the log has no fingerprint); fp: compare_fingerprints' result."""
+    v = fp.get("arithmetic_version") or {}
+    if not fp.get("recorded") or v.get("recorded") == v.get("current"):
+        return None
+    return (f"the recording was made with controller arithmetic v{v.get('recorded')}, this code is "
+            f"v{v.get('current')}: the replay is not expected to be bit-identical (remake the recording)")
 
 
 # =============================================================================================== replay
@@ -1076,6 +1099,9 @@ def _difference_reasons(r: dict) -> list[str]:
     if not fp.get("match"):
         out.append("fingerprint " + ("differs: " + ", ".join(fp.get("differs", [])) if fp.get("recorded")
                                      else "missing from the log"))
+    note = arithmetic_note(fp)
+    if note:
+        out.append(note)
     if r.get("what_if"):
         out.append("config changed: " + ", ".join(r.get("config_changes", {})))
     return out
@@ -1232,6 +1258,8 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
     elif fpc["differs"]:
         warnings.append("the environment differs from the recording's (" + ", ".join(fpc["differs"])
                         + "): the replay may differ bit for bit")
+    if arithmetic_note(fpc):
+        warnings.append(arithmetic_note(fpc))
     if not log.contiguous:
         warnings.append("executed ticks are missing from the log (lost rows): the targets of the missing ticks "
                         "are unknown, so the replay diverges from the first gap")
@@ -1445,7 +1473,8 @@ def format_report(r: dict) -> str:
         bad = [f"{k} {v['differing_ticks']}" for k, v in r["fields"].items() if v["differing_ticks"]]
         lines.append("  differing ticks per field: " + ", ".join(bad))
     if fp["match"]:
-        lines.append("fingerprint: matches the recording (packages, python, kernel, CPU, BLAS)")
+        lines.append("fingerprint: matches the recording (packages, python, kernel, CPU, BLAS, controller "
+                     f"arithmetic v{fp['arithmetic_version']['current']})")
     elif not fp["recorded"]:
         lines.append("fingerprint: WARNING: none in the log")
     else:
@@ -1456,6 +1485,8 @@ def format_report(r: dict) -> str:
             det.append(f"{k} ({a} -> {b})" if isinstance(a, (str, int, float, type(None))) and
                        isinstance(b, (str, int, float, type(None))) and len(str(a)) + len(str(b)) < 80 else k)
         lines.append("fingerprint: WARNING: differs from the recording: " + ", ".join(det))
+        if arithmetic_note(fp):
+            lines.append("fingerprint: " + arithmetic_note(fp))
     if r["config_changes"]:
         lines.append("config: " + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in r["config_changes"].items())
                      + (" (what-if)" if r["what_if"] else " (no effect on the replay)"))

@@ -96,12 +96,17 @@ class Run:
         elif sc.kind == "udp":
             allow = [a.strip() for a in sc.allow.split(",") if a.strip()] or None
             src = UdpSource.from_url(sc.url, max_per_poll=sc.max_per_poll, clock=clock, session=sc.session or None,
-                                     allow=allow)
+                                     allow=allow, max_position_m=sc.max_position_m)
         else:
             src = ScriptedSource(scripted_trajectory(cfg, robot.fk(q0)), clock=clock, **scripted_options(cfg))
         if net is None and publishes_state(cfg):
             net = open_zenoh_node(cfg)
         return cls(cfg, robot, ctl, sim, src, q0, net)
+
+
+def loop_cpu(cfg: Config):
+    """FixedRateLoop's cpu of loop.cpu: "auto", a CPU number, or None (-1: no pinning)."""
+    return None if cfg.loop.cpu == -1 else cfg.loop.cpu
 
 
 def publishes_state(cfg: Config) -> bool:
@@ -122,7 +127,7 @@ def zenoh_source(cfg: Config, net, clock):
 
     try:
         return ZenohSource(cfg.zenoh.target_key, net.session, max_per_poll=cfg.source.max_per_poll, clock=clock,
-                           session_id=cfg.source.session or None)
+                           session_id=cfg.source.session or None, max_position_m=cfg.source.max_position_m)
     except BaseException:
         net.close()
         raise
@@ -196,7 +201,7 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
                                                                               cfg.ik.method, 0.0, 0)
     put = rec.put if rec is not None else None
     loop = FixedRateLoop(rate, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
-                         cpu=None if cfg.loop.cpu < 0 else cfg.loop.cpu, on_first_tick=on_first_tick)
+                         priority=cfg.loop.priority, cpu=loop_cpu(cfg), on_first_tick=on_first_tick)
 
     def tick(k: int, t: float) -> None:
         target = src.poll()
@@ -235,7 +240,9 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
             old[s] = signal.signal(s, handler)
     report = None
     try:
-        if rec is not None:
+        if cfg.loop.realtime is True:  # required: a refusal is an error now, before the writer process starts
+            loop.probe()
+        if rec is not None:  # started before the loop thread turns SCHED_FIFO and is pinned (never inherited)
             rec.start()
         stats = loop.run(tick, duration_s=duration, max_ticks=n_max - 1, should_stop=lambda: stop["flag"])
     finally:
@@ -251,6 +258,7 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     summary["faults"] = int(pipe.state.faults)
     summary["fault"] = pipe.state.fault
     summary["fault_tick"] = last["fault_tick"]
+    summary["ee_speed_over"] = int(pipe.state.ee_speed_over)
     if report is not None:
         sinks = report.get("sinks") or _read_json(out_dir / "recorder.json").get("sinks", [])
         lost = sum(int(x.get("lost") or 0) for x in sinks)
@@ -307,7 +315,8 @@ def _summary(r: Run, stats, err_p, err_r, delays, status_counts, events, stopped
         "source": {"kind": r.cfg.source.kind, **{k: v for k, v in counters.items()}},
         "status_counts": {s.label: int(status_counts[s]) for s in Status if status_counts[s]},
         "events": events, "method": r.controller.method.name,
-        "scheduler": stats.scheduler, "affinity": stats.affinity,
+        "scheduler": stats.scheduler, "affinity": stats.affinity, "memory_locked": stats.memory_locked,
+        "realtime_fallback": stats.realtime_fallback,
     }
 
 
@@ -337,8 +346,13 @@ def format_summary(s: dict) -> str:
         lines.append(f"scripted targets: emitted {src.get('emitted')}  returned {src.get('returned')}")
     lines.append("status: " + ", ".join(f"{k} {v}" for k, v in s["status_counts"].items()))
     ev = s["events"]
-    lines.append(f"events: hold {ev['hold']}  halt {ev['halt']}  resume {ev['resume']};  scheduler "
-                 f"{s['scheduler']}, affinity {s['affinity']}")
+    lines.append(f"events: hold {ev['hold']}  halt {ev['halt']}  resume {ev['resume']}")
+    lines.append(f"real time: scheduler {s['scheduler']}, affinity {s['affinity']}, memory "
+                 f"{'locked' if s.get('memory_locked') else 'not locked'}"
+                 + (f"; not obtained: {s['realtime_fallback']}" if s.get("realtime_fallback") else ""))
+    if s.get("ee_speed_over"):
+        lines.append(f"end-effector speed: {s['ee_speed_over']} ticks over the limit (the previous command was over it "
+                     "at the new pose; braked at the full acceleration limit)")
     if s.get("faults"):
         first = (s.get("fault") or "").strip().splitlines()
         lines.append(f"controller faults: {s['faults']} ticks halted by an exception in the IK, first at tick "

@@ -1,9 +1,9 @@
 """Target stream format v1: one JSON object per UDP datagram (see docs/FORMATS.md).
 
 `decode_datagram` checks one datagram on its own (size, syntax, types, finiteness, quaternion);
-`SessionGate` applies the stateful session / sequence rules across datagrams. Both reject by
-raising `StreamReject`, whose `reason` is one of `REJECT_REASONS`. Neither ever raises anything
-else, whatever the bytes.
+`SessionGate` applies the stateful session / sequence rules across datagrams, then the position bound
+(which in relative mode is about the session's engage position). Both reject by raising `StreamReject`,
+whose `reason` is one of `REJECT_REASONS`. Neither ever raises anything else, whatever the bytes.
 """
 
 from __future__ import annotations
@@ -25,6 +25,8 @@ MAX_FRAME_CHARS = 64
 MAX_SEQ = 2**63 - 1
 QUAT_NORM_TOL = 1e-3  # |‖q‖ − 1| above this is "bad-quaternion"; within it q is normalised
 MODES = ("absolute", "relative")
+MAX_POSITION_M = 10.0  # the default of source.max_position_m (teleop.config): the bound on |p| (see SessionGate)
+RELATIVE_FRAME_FACTOR = 1000.0  # relative mode: |p| itself (the sender's own coordinates) up to this x the bound
 
 REJECT_REASONS = (
     "oversized",
@@ -36,6 +38,7 @@ REJECT_REASONS = (
     "duplicate",
     "wrong-session",
     "not-allowed",  # the sender's address is not in the source's allowlist (UdpSource(allow=...))
+    "out-of-range",  # |p| (relative mode: |p - p at engage|) over the bound (SessionGate(max_position_m=...))
 )
 
 _REQUIRED = ("v", "session", "seq", "t", "mode", "engaged", "p", "q")
@@ -214,9 +217,9 @@ def _vector(key, xs, n) -> list[float]:
 def admit_payload(data: bytes, receive_time_s: float, gate: "SessionGate", counters: StreamCounters,
                   newest: Target | None) -> Target | None:
     """One payload a source has read (already counted in counters.read): checked (decode_datagram), put
-    through the session rule (gate) and counted (accepted, or rejected by reason; a newer accepted one
-    supersedes `newest`). Returns the newest accepted target so far: the new one, or `newest` unchanged.
-    The one accounting path of every stream source (UdpSource, ZenohSource)."""
+    through the session rule and the position bound (gate) and counted (accepted, or rejected by reason; a
+    newer accepted one supersedes `newest`). Returns the newest accepted target so far: the new one, or
+    `newest` unchanged. The one accounting path of every stream source (UdpSource, ZenohSource)."""
     try:
         target = decode_datagram(data, receive_time_s)
         if gate.admit(target):
@@ -231,7 +234,8 @@ def admit_payload(data: bytes, receive_time_s: float, gate: "SessionGate", count
 
 
 class SessionGate:
-    """The stateful session and sequence rules (see docs/FORMATS.md, "Session rule").
+    """The stateful session and sequence rules (see docs/FORMATS.md, "Session rule"), then the position
+    bound (docs/FORMATS.md, "Position bound").
 
     pinned=None: the first accepted datagram fixes the session; a datagram with a session id never
     seen before is a sender restart: it replaces the session and restarts the seq rule; a datagram
@@ -239,12 +243,25 @@ class SessionGate:
     is accepted, any other is "wrong-session". Within the current session, seq must increase
     strictly: lower than the newest accepted is "stale-seq", equal is "duplicate".
     The `remember` most recent replaced ids are kept (older ones are forgotten).
+
+    Position bound, on a datagram that passed the session rule, with B = max_position_m: absolute mode,
+    |p| <= B. Relative mode, the offset from the session's engage position: |p - engage_p| <= B, where
+    engage_p is the position of the relative datagram that engaged (the first engaged relative one of a
+    session, or after a released one, or after absolute-mode ones: where the controller's clutch
+    captures); that datagram itself, released ones and every other relative one are held to
+    |p| <= RELATIVE_FRAME_FACTOR * B (the sender's own coordinates: anything reasonable). Beyond the bound:
+    "out-of-range". A rejected datagram changes no state (session, newest seq, engage position).
     """
 
-    def __init__(self, pinned: str | None = None, remember: int = 64):
+    def __init__(self, pinned: str | None = None, remember: int = 64, max_position_m: float = MAX_POSITION_M):
+        if (isinstance(max_position_m, bool) or not isinstance(max_position_m, (int, float))
+                or not 0 < max_position_m < math.inf):
+            raise InputError(f"max_position_m must be a finite number > 0, got {max_position_m!r}")
         self.pinned = pinned
+        self.max_position_m = float(max_position_m)
         self.session: str | None = pinned
         self.newest_seq: int | None = None
+        self.engage_p: tuple[float, float, float] | None = None  # relative mode: p of the engaging datagram
         self._retired: deque[str] = deque(maxlen=remember)
 
     def admit(self, target: Target) -> bool:
@@ -257,14 +274,37 @@ class SessionGate:
                     raise StreamReject("stale-seq", f"seq {target.seq} < newest {newest}")
                 if target.seq == newest:
                     raise StreamReject("duplicate", f"seq {target.seq} already accepted")
+            self.engage_p = self._in_range(target, self.engage_p)
             self.newest_seq = target.seq
             return False
         if self.pinned is not None:
             raise StreamReject("wrong-session", f"session {sid!r} is not the pinned one")
         if sid in self._retired:
             raise StreamReject("wrong-session", f"session {sid!r} was already replaced")
+        self.engage_p = self._in_range(target, None)  # a new session engages afresh
         changed = self.session is not None
         if changed:
             self._retired.append(self.session)
         self.session, self.newest_seq = sid, target.seq
         return changed
+
+    def _in_range(self, target: Target, engage_p):
+        """Raise "out-of-range" unless target's position is within the bound; return the session's engage
+        position after it (None outside an engaged relative stretch)."""
+        x, y, z = (float(v) for v in target.position_m)
+        bound = self.max_position_m
+        r = math.hypot(x, y, z)
+        if target.mode != "relative":
+            if not r <= bound:
+                raise StreamReject("out-of-range", f"|p| = {r:.6g} m > {bound:g} m")
+            return None
+        if not r <= RELATIVE_FRAME_FACTOR * bound:
+            raise StreamReject("out-of-range", f"relative mode |p| = {r:.6g} m > {RELATIVE_FRAME_FACTOR * bound:g} m")
+        if not target.engaged:
+            return None
+        if engage_p is None:
+            return (x, y, z)  # this datagram engages
+        d = math.hypot(x - engage_p[0], y - engage_p[1], z - engage_p[2])
+        if not d <= bound:
+            raise StreamReject("out-of-range", f"|p - p at engage| = {d:.6g} m > {bound:g} m")
+        return engage_p

@@ -5,10 +5,13 @@ import json
 import numpy as np
 import pytest
 
+from conftest import NO_RT
 from teleop import bench
 from teleop.cli import main
 from teleop.errors import InputError
 from teleop.ik import kernel
+
+NO_RT_FLAG = ("--realtime", "false")  # bench loop's loop.realtime (tests/conftest.py, NO_RT)
 
 
 def _lanes(methods):
@@ -81,7 +84,7 @@ def test_bench_tick_refuses_methods_that_do_not_fit(arm7):
 
 
 def test_bench_loop_structure_and_counts():
-    d = bench.bench_loop(duration_s=0.2, progress=False)
+    d = bench.bench_loop(duration_s=0.2, realtime=False, progress=False)
     assert LOOP_KEYS <= set(d) and d["benchmark"] == "loop" and d["method"] == "dls"
     assert list(d["variants"]) == ["controller", "empty"]
     for v in d["variants"].values():
@@ -101,7 +104,7 @@ def test_cli_bench_tick_and_loop(capsys):
     assert main(["bench", "tick", "--ticks", "20", "--warmup", "0", "--methods", "dls", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert list(d["methods"]) == _lanes(["dls"]) + ["placo"] and d["ticks"] == 20
-    assert main(["bench", "loop", "--duration", "0.05", "--json"]) == 0
+    assert main(["bench", "loop", "--duration", "0.05", *NO_RT_FLAG, "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert all(v["ticks"] + v["missed_deadlines"] == v["deadlines"] for v in d["variants"].values())
     assert main(["bench", "loop", "--duration", "0.05", "--methods", "dls,pinv"]) == 2
@@ -163,7 +166,7 @@ def test_bench_record_structure_and_counts():
 
 
 def test_bench_loop_records_every_tick():
-    d = bench.bench_loop(duration_s=0.2, record=True, progress=False)
+    d = bench.bench_loop(duration_s=0.2, record=True, realtime=False, progress=False)
     assert list(d["variants"]) == ["recorded", "empty"] and d["record"] is True
     assert d["goal"]["dropped_records"] == 0
     v = d["variants"]["recorded"]
@@ -180,7 +183,7 @@ def test_cli_bench_record_and_loop_record(capsys):
     assert main(["bench", "record", "--puts", "50", "--paced-puts", "5", "--rows", "60", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["put"]["drops"] == 0 and len(d["writers"]) == 3 * len(bench.RECORD_BATCHES)
-    assert main(["bench", "loop", "--record", "--duration", "0.05", "--json"]) == 0
+    assert main(["bench", "loop", "--record", "--duration", "0.05", *NO_RT_FLAG, "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["variants"]["recorded"]["record"]["written"] == d["variants"]["recorded"]["ticks"]
     assert main(["bench", "record", "--puts", "5", "--methods", "dls,pinv"]) == 2
@@ -202,8 +205,8 @@ def short_run(tmp_path_factory):
     import sys
 
     out = tmp_path_factory.mktemp("bench_replay") / "run"
-    p = subprocess.run([sys.executable, "-m", "teleop.cli", "run", "--duration", "2", "--out", str(out), "--json"],
-                       capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "teleop.cli", "run", *NO_RT, "--duration", "2", "--out", str(out),
+                        "--json"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     return out, json.loads(p.stdout)
 
@@ -280,7 +283,7 @@ def test_bench_replay_of_a_given_log(short_run):
 
 
 def test_bench_replay_records_a_live_run_when_no_log_is_given():
-    d = bench.bench_replay(None, duration_s=1.0, repeat=1, python_runs=0, warmup=0, progress=False)
+    d = bench.bench_replay(None, duration_s=1.0, repeat=1, python_runs=0, warmup=0, progress=False, realtime=False)
     _check_replay_result(d, repeat=1, python_runs=0, warmup=0)
     rec = d["log_recorded"]
     assert rec["ticks"] == d["ticks"] and rec["ticks"] + rec["missed_deadlines"] == rec["deadlines"] == 1000

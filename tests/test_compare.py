@@ -4,7 +4,6 @@ placo. Counts and values only, never timing asserts (the tick times are only che
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
 import shutil
@@ -22,7 +21,6 @@ from teleop.control.controller import Status
 from teleop.errors import InputError, TeleopError
 
 RERUN = shutil.which("rerun", path=str(Path(rr.__file__).parents[4] / "bin")) or shutil.which("rerun")
-HAVE_MPL = importlib.util.find_spec("matplotlib") is not None
 DURATION_S, RATE_HZ, TF_EVERY = 2.0, 1000.0, 10
 NAMES = ["pinv", "dls", "placo"]
 NJ = 7  # arm7's joints
@@ -33,7 +31,7 @@ def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("compare")
     cfg = load(None, {"source.radius_m": 0.1, "source.period_s": 10.0, "source.rate_hz": 60.0})
     d = compare("scripted:circle", methods="pinv,dls", config=cfg, duration_s=DURATION_S,
-                out_plots=out / "plots" if HAVE_MPL else None, rrd_path=out / "compare.rrd", tf_every=TF_EVERY)
+                out_plots=out / "plots", rrd_path=out / "compare.rrd", tf_every=TF_EVERY)
     return d, out
 
 
@@ -88,7 +86,6 @@ def test_table_names_every_method(result):
     assert "1.00x" in next(line for line in text.splitlines() if line.startswith("placo "))
 
 
-@pytest.mark.skipif(not HAVE_MPL, reason="matplotlib is not installed")
 def test_plots_are_png_files(result):
     d, out = result
     assert [Path(p).name for p in d["plots"]] == list(PLOT_FILES)
@@ -97,9 +94,9 @@ def test_plots_are_png_files(result):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, p
 
 
-@pytest.mark.skipif(RERUN is None, reason="no rerun CLI")
 def test_rrd_verifies_and_holds_both_arms(result):
     d, out = result
+    assert RERUN, "no rerun CLI next to rerun-sdk (a dependency)"
     path = out / "compare.rrd"
     assert d["rrd"] == str(path) and d["rrd_method"] == "dls"
     subprocess.run([RERUN, "analytics", "disable"], capture_output=True, timeout=60)
@@ -162,12 +159,12 @@ def test_a_missing_log_is_a_clear_error(tmp_path):
         compare(tmp_path / "nothing", methods="dls")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("teleop.replay") is None, reason="teleop.replay is not there yet")
 def test_a_recorded_run_is_compared_on_its_own_targets(tmp_path):
     from teleop.replay import load_log
     from teleop.runner import run
 
-    cfg = load(None, {"source.trajectory": "circle", "run.duration_s": 0.6, "record.rerun": False})
+    cfg = load(None, {"source.trajectory": "circle", "run.duration_s": 0.6, "record.rerun": False,
+                      "loop.realtime": False})
     run(cfg, out_dir=tmp_path / "run", install_signals=False)
     log = load_log(tmp_path / "run")
     d = compare(tmp_path / "run", methods="dls", settle_s=0.3)

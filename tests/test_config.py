@@ -26,8 +26,8 @@ def write(tmp_path, text: str) -> Path:
 def test_defaults():
     cfg = load()
     assert cfg == Config()
-    assert cfg.loop.rate_hz == 1000.0 and cfg.loop.spin_margin_s == 0.0002 and cfg.loop.realtime is False
-    assert cfg.loop.cpu == -1 and isinstance(cfg.loop.cpu, int)
+    assert cfg.loop.rate_hz == 1000.0 and cfg.loop.spin_margin_s == 0.0002 and cfg.loop.realtime == "auto"
+    assert cfg.loop.cpu == "auto" and cfg.loop.priority == 50
     assert cfg.robot.urdf == "configs/robots/arm7.urdf" and cfg.robot.ee == "ee" and cfg.robot.q0 == ()
     assert cfg.ik.method == "dls" and cfg.ik.steps_per_tick == 1 and cfg.ik.damping == 0.003
     assert cfg.safety.hold_after_s == 0.1 and cfg.safety.halt_after_s == 0.5
@@ -78,9 +78,13 @@ def test_file_layer(tmp_path):
     ("[loop.x]\na = 1\n", ["unknown key 'loop.x'"]),
     ('[loop]\nrate_hz = "fast"\n', ["loop.rate_hz", "must be a number"]),
     ("[loop]\nrate_hz = true\n", ["loop.rate_hz", "must be a number"]),
-    ("[loop]\ncpu = true\n", ["loop.cpu", "must be an integer"]),
-    ("[loop]\ncpu = 1.5\n", ["loop.cpu", "must be an integer"]),
-    ("[loop]\nrealtime = 1\n", ["loop.realtime", "true or false"]),
+    ("[loop]\ncpu = true\n", ["loop.cpu", "must be 'auto' or an integer"]),
+    ("[loop]\ncpu = 1.5\n", ["loop.cpu", "must be 'auto' or an integer"]),
+    ('[loop]\ncpu = "last"\n', ["loop.cpu", "must be 'auto' or an integer"]),
+    ("[loop]\ncpu = -2\n", ["loop.cpu = -2 must be 'auto' or in [-1, 4095]"]),
+    ("[loop]\nrealtime = 1\n", ["loop.realtime", "must be 'auto' or true or false"]),
+    ('[loop]\nrealtime = "yes"\n', ["loop.realtime", "must be 'auto' or true or false"]),
+    ("[loop]\npriority = 100\n", ["loop.priority = 100 must be in [1, 99]"]),
     ("[robot]\nee = 3\n", ["robot.ee", "a string"]),
     ('[robot]\nq0 = [1, "a"]\n', ["robot.q0", "list of finite numbers"]),
     ("[robot]\nq0 = [1, true]\n", ["robot.q0", "list of finite numbers"]),
@@ -131,6 +135,9 @@ def test_overrides_parse():
     assert cfg.robot.q0 == (1.0, 2.0, 3.0) == cfg.ik.q_rest
     assert cfg.ik.method == "pinv" and cfg.source.session == "abc"
     assert load(overrides=["robot.q0=[]", "loop.realtime=off"]).robot.q0 == ()
+    assert load(overrides=["loop.realtime=off"]).loop.realtime is False
+    assert load(overrides=["loop.realtime=auto", "loop.cpu=auto"]).loop == load().loop
+    assert load(overrides=["loop.cpu=-1"]).loop.cpu == -1
     assert load(overrides={"loop.rate_hz": 250, "robot.q0": [0, 1]}).robot.q0 == (0.0, 1.0)  # typed values
 
 
@@ -145,8 +152,9 @@ def test_overrides_layer_over_file(tmp_path):
     (["loop.rat_hz=500"], ["unknown key 'loop.rat_hz'", "did you mean 'loop.rate_hz'"]),
     (["loop.rate_hz"], ["expected key=value"]),
     (["loop.rate_hz=fast"], ["--set loop.rate_hz=fast: loop.rate_hz", "a number"]),
-    (["loop.cpu=1.5"], ["loop.cpu", "an integer"]),
-    (["loop.realtime=maybe"], ["loop.realtime", "true or false"]),
+    (["loop.cpu=1.5"], ["loop.cpu", "'auto' or an integer"]),
+    (["loop.cpu=Auto"], ["loop.cpu", "'auto' or an integer"]),
+    (["loop.realtime=maybe"], ["loop.realtime", "'auto' or true or false"]),
     (["robot.q0=1,x"], ["robot.q0", "list of numbers"]),
     ({"loop.rate_hz": True}, ["loop.rate_hz", "a number"]),
     (["safety.halt_after_s=0.05"], ["--set safety.halt_after_s=0.05: safety.halt_after_s = 0.05 must be >="]),
@@ -159,6 +167,9 @@ def test_bad_overrides(overrides, words):
 
 
 def test_round_trip(tmp_path):
+    for loop in (["loop.realtime=false", "loop.cpu=3"], ["loop.realtime=auto", "loop.cpu=-1"]):
+        c = load(overrides=loop)
+        assert load(dump(c, tmp_path / "loop.toml")) == c
     cfg = load(overrides={"robot.q0": "0.1,0.2,0.3", "loop.realtime": "true", "ik.method": "gd-bb",
                           "shaping.default_period_s": str(1 / 30), "run.out": "logs/x", "ik.alpha": "0.3"})
     p = dump(cfg, tmp_path / "sub" / "config.toml")
@@ -193,3 +204,5 @@ def test_schema_table():
     assert len(lines) == 2 + len(config.FIELDS)
     assert "| `loop.rate_hz` | float | Hz | [1, 10000] | `1000.0` |" in table
     assert "`ik.method` | string" in table and "gd-bb" in table
+    assert '| `loop.realtime` | bool or "auto" | — |  | `"auto"` |' in table
+    assert '| `loop.cpu` | int or "auto" | — | [-1, 4095] | `"auto"` |' in table

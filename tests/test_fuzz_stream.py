@@ -86,3 +86,42 @@ def test_quaternion_rule(qv):
         assert abs(n - 1.0) <= 1e-3
     elif math.isfinite(n) and abs(n - 1.0) <= 1e-3 * 0.999:
         assert False, f"a near-unit quaternion {qv} was rejected"
+
+
+_finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+_coordinate = st.one_of(_finite, st.floats(-12.0, 12.0), st.sampled_from([10.0, -10.0, 1e4, 5e-324, 1e160]))
+
+
+@SETTINGS
+@given(st.lists(st.tuples(st.sampled_from(["absolute", "relative"]), st.booleans(), st.sampled_from(["a", "b"]),
+                          st.lists(_coordinate, min_size=3, max_size=3)), min_size=1, max_size=30))
+def test_position_bound_on_any_finite_stream(stream):
+    """Any finite positions, modes, engage flags and two alternating sessions through the one admission path:
+    nothing but StreamReject is raised, the counts add up, and what is accepted is within the bound (absolute:
+    |p| <= 10 m; relative: |p| <= 1000 x that, and within 10 m of the stretch's engage position)."""
+    from teleop.stream import SessionGate, StreamCounters, admit_payload
+
+    gate, c = SessionGate(), StreamCounters()
+    engage = {}  # session -> the engage position of its current engaged relative stretch
+    for seq, (mode, engaged, sid, p) in enumerate(stream):
+        data = encode_target(sid, seq, 0.0, p, [0.0, 0.0, 0.0, 1.0], mode=mode, engaged=engaged)
+        c.read += 1
+        before = gate.session
+        t = admit_payload(data, 0.0, gate, c, None)
+        r = math.hypot(*p)
+        if t is None:
+            continue
+        if sid != before:
+            engage.pop(sid, None)
+        if mode == "absolute":
+            assert r <= 10.0
+            engage.pop(sid, None)
+        else:
+            assert r <= 1e4
+            if not engaged:
+                engage.pop(sid, None)
+            elif sid in engage:
+                assert math.hypot(*(np.array(p) - engage[sid])) <= 10.0
+            else:
+                engage[sid] = np.array(p)
+    assert c.read == c.accepted + c.rejected_total and set(c.rejected) == set(REJECT_REASONS)

@@ -353,9 +353,12 @@ def test_kernel_state_copies_are_independent(arm7):
 
 @pytest.mark.parametrize("robot_name", ["arm7", "panda", "ur5"])
 def test_offline_solve_matches_the_numpy_solve(robot_name, request):
+    """The same iteration from the same starts: measured, on all 80 solves of each robot (dls and pinv), both
+    paths converge, with the same status, restarts and iteration count, and |q - q_numpy| <= 1.9e-14 (asserted
+    to 1e-12)."""
     robot = request.getfixturevalue(robot_name)
     rng = np.random.default_rng(7)
-    agree = 0
+    worst = 0.0
     for i in range(40):
         qt = robot.random_q(rng)
         q0 = robot.clamp(robot.integrate(qt, rng.uniform(-0.3, 0.3, robot.nv)))
@@ -363,14 +366,13 @@ def test_offline_solve_matches_the_numpy_solve(robot_name, request):
         for method in ("dls", "pinv"):
             a = solve(robot, T, method=method, q0=q0, restarts=3, seed=i, kernel="off")
             b = solve(robot, T, method=method, q0=q0, restarts=3, seed=i, kernel="on")
-            assert b.converged or b.status in ("max-iters", "stalled", "singular")
-            if b.converged:
-                assert b.pos_err <= 1e-6 and b.rot_err <= 1e-5 and robot.within_limits(b.q)
-            if a.converged == b.converged and a.restarts_used == b.restarts_used:
-                agree += 1
-                if a.converged:
-                    assert np.abs(a.q - b.q).max() <= 1e-6
-    assert agree >= 0.95 * 80
+            where = f"target {i}, {method}: numpy {a.status} ({a.restarts_used} restarts, {a.iterations} iterations), " \
+                    f"kernel {b.status} ({b.restarts_used}, {b.iterations})"
+            assert a.converged and b.converged, where
+            assert (b.status, b.restarts_used, b.iterations) == (a.status, a.restarts_used, a.iterations), where
+            assert b.pos_err <= 1e-6 and b.rot_err <= 1e-5 and robot.within_limits(b.q)
+            worst = max(worst, float(np.abs(a.q - b.q).max()))
+    assert worst <= 1e-12, worst
 
 
 def test_position_task_and_restarts_in_the_kernel(arm7):
@@ -413,7 +415,8 @@ def test_a_kernel_run_records_its_path_and_replays_bit_identically(tmp_path):
     from teleop.replay import load_log, replay
     from teleop.runner import run
 
-    cfg = load(None, {"source.trajectory": "circle", "run.duration_s": 0.5, "record.rerun": False})
+    cfg = load(None, {"source.trajectory": "circle", "run.duration_s": 0.5, "record.rerun": False,
+                      "loop.realtime": False})
     run(cfg, out_dir=tmp_path / "run", install_signals=False)
     log = load_log(tmp_path / "run")
     assert log.fingerprint["ik_kernel"] == "compiled" and log.config.ik.kernel == "auto"
@@ -422,3 +425,23 @@ def test_a_kernel_run_records_its_path_and_replays_bit_identically(tmp_path):
     off = replay(log, overrides=["ik.kernel=off"])
     assert off["what_if"] and "ik.kernel" in off["config_changes"]
     assert "ik_kernel" in off["fingerprint"]["differs"]
+
+
+def test_the_kernel_reports_the_controller_arithmetic_version_of_the_python_code():
+    """One number for both paths' arithmetic (teleop.control.safety.ARITHMETIC_VERSION, in every log's
+    fingerprint): the C++ kernel states its own, which must be the same, so a change of either that alters a
+    tick's bits bumps both."""
+    from teleop.control.safety import ARITHMETIC_VERSION
+    from teleop.record.fingerprint import fingerprint
+
+    assert K._kernel.ARITHMETIC_VERSION == ARITHMETIC_VERSION
+    assert fingerprint(ik_kernel="compiled")["arithmetic_version"] == ARITHMETIC_VERSION
+
+
+def test_the_noise_guards_are_the_same_number_on_both_paths():
+    """ERROR_FLOOR, STATUS_TOL and COND_DEADBAND (teleop.control.safety) are declared in Python and in the kernel:
+    the two must agree, or the paths part on exactly the decisions the guards are for."""
+    from teleop.control import safety
+
+    for name in ("ERROR_FLOOR", "STATUS_TOL", "COND_DEADBAND"):
+        assert getattr(K._kernel, name) == getattr(safety, name), name

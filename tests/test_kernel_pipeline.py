@@ -39,8 +39,7 @@ import pytest
 
 from teleop.ik import kernel as K
 
-pytestmark = pytest.mark.skipif(not K.available() or not hasattr(K._kernel, "Pipeline"),
-                                reason=f"the kernel (with Pipeline) is not built: {K.UNAVAILABLE}")
+pytestmark = pytest.mark.skipif(not K.available(), reason=f"the kernel is not built: {K.UNAVAILABLE}")
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "configs" / "scenarios"
@@ -383,10 +382,7 @@ def test_the_cases_reach_what_they_are_there_for(logs):
     from teleop.record.schema import REF_KINDS
     seen = {}
     for name in CASES:
-        try:
-            log = logs(name)
-        except pytest.skip.Exception:  # example-robot-data absent
-            continue
+        log = logs(name)
         st = _status_counts(log)
         kinds = {REF_KINDS[k]: int(c) for k, c in zip(*np.unique(log.ref_kind, return_counts=True))}
         seen[name] = st

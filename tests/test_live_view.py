@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import NO_RT
 from teleop.browser import Browser, find_chromium, rerun_state
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,7 +120,7 @@ def test_served_web_viewer_shows_the_live_run(tmp_path):
     web, grpc = _free_port(), _free_port()
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "teleop.cli", "run", "--config", str(SCENARIO), "--duration", "0", "--out", str(out),
-           "--serve", "--serve-port", str(web), "--serve-grpc-port", str(grpc), "--set", "record.mcap=false"]
+           "--serve", "--serve-port", str(web), "--serve-grpc-port", str(grpc), "--set", "record.mcap=false", *NO_RT]
     run = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=lambda: [lines.put(x) for x in run.stdout], daemon=True).start()
@@ -198,7 +199,7 @@ def test_bench_serve_smoke():
     """`teleop bench serve`, very short: each variant runs the live loop, records, and reports."""
     from teleop.bench_serve import bench_serve, format_serve_table
 
-    d = bench_serve(duration_s=1.0, rounds=1)
+    d = bench_serve(duration_s=1.0, rounds=1, realtime=False)
     assert set(d["runs"]) == {"record", "serve"} | ({"serve + page"} if d["browser"] else set())
     for runs in d["runs"].values():
         (r,) = runs

@@ -14,7 +14,7 @@ import os
 import numpy as np
 import pytest
 
-from teleop.control.loop import FixedRateLoop, LoopStats
+from teleop.control.loop import FixedRateLoop, LoopStats, policy_name
 from teleop.errors import InputError
 
 US = 1e6
@@ -45,6 +45,7 @@ class FakeClock:
 def make(clock: FakeClock, frequency: float = 1000.0, **kw) -> FixedRateLoop:
     kw.setdefault("spin_margin_s", 0.0)
     kw.setdefault("manage_gc", False)
+    kw.setdefault("realtime", False)  # explicit: tests never compete as SCHED_FIFO threads (tests/conftest.py)
     return FixedRateLoop(frequency, clock=clock, sleep=clock.sleep, wall_clock=lambda: 1.7e9, **kw)
 
 
@@ -209,7 +210,8 @@ def test_duration_and_should_stop():
     for bad in ({"max_ticks": 0}, {"duration_s": 0.0}, {"duration_s": -1.0}):
         with pytest.raises(InputError):
             loop.run(lambda k, t: None, **bad)
-    for bad in ({"frequency": 0.0}, {"frequency": math.inf}, {"history": 0}, {"spin_margin_s": -1.0}):
+    for bad in ({"frequency": 0.0}, {"frequency": math.inf}, {"history": 0}, {"spin_margin_s": -1.0},
+                {"realtime": "yes"}, {"realtime": 1}, {"cpu": -1}, {"cpu": "last"}, {"cpu": True}):
         with pytest.raises(InputError):
             FixedRateLoop(**bad)
 
@@ -242,21 +244,24 @@ def test_gc_frozen_disabled_during_run_and_restored():
 
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no POSIX scheduling API")
 def test_realtime_obtained_or_reported_and_restored():
+    """realtime="auto" (more in tests/test_realtime.py, where the refusal is real: a child without the privileges)."""
     policy_before, affinity_before = os.sched_getscheduler(0), os.sched_getaffinity(0)
     cpu = max(affinity_before)
     clock = FakeClock()
-    loop = make(clock, realtime=True, cpu=cpu, priority=10)
+    loop = make(clock, realtime="auto", cpu=cpu, priority=10)
     during = []
     loop.run(lambda k, t: during.append((os.sched_getscheduler(0), os.sched_getaffinity(0))), max_ticks=3)
     policy, affinity = during[0]
     if loop.scheduler == "SCHED_FIFO":
-        assert policy == os.SCHED_FIFO
+        assert policy == os.SCHED_FIFO | os.SCHED_RESET_ON_FORK and policy_name(policy) == "SCHED_FIFO"
+        assert os.sched_getparam(0).sched_priority == 0  # restored
     else:
         assert loop.fallback_reason and "SCHED_FIFO" in loop.fallback_reason
     assert loop.affinity == sorted(affinity)
     assert loop.affinity == [cpu] or "affinity" in loop.fallback_reason
     assert os.sched_getscheduler(0) == policy_before and os.sched_getaffinity(0) == affinity_before
     assert loop.stats().scheduler == loop.scheduler
+    assert loop.stats().memory_locked is loop.memory_locked and loop.stats().realtime_fallback == loop.fallback_reason
 
     plain = make(clock, cpu=10_000)  # no such CPU: quiet fallback, reported
     plain.run(lambda k, t: None, max_ticks=2)
@@ -264,30 +269,13 @@ def test_realtime_obtained_or_reported_and_restored():
     assert plain.affinity == sorted(affinity_before) and "affinity" in plain.fallback_reason
 
 
-@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no POSIX scheduling API")
-def test_realtime_refused_falls_back_quietly(monkeypatch):
-    def refuse(*args):
-        raise PermissionError(1, "Operation not permitted")
-
-    policy_before = os.sched_getscheduler(0)
-    monkeypatch.setattr(os, "sched_setscheduler", refuse)
-    monkeypatch.setattr(os, "sched_setaffinity", refuse)
-    loop = make(FakeClock(), realtime=True, cpu=0)
-    stats = loop.run(lambda k, t: None, max_ticks=3)
-    assert stats.executed_ticks == 3 and not loop.running
-    assert loop.scheduler == stats.scheduler and loop.scheduler.startswith("SCHED_")
-    assert os.sched_getscheduler(0) == policy_before
-    assert "SCHED_FIFO" in loop.fallback_reason and "affinity" in loop.fallback_reason
-    assert loop.affinity == sorted(os.sched_getaffinity(0))
-
-
 def test_real_clock_1khz_run_completes():
-    loop = FixedRateLoop(1000.0, realtime=True)
+    loop = FixedRateLoop(1000.0, realtime=False)
     stats = loop.run(lambda k, t: None, max_ticks=200)
     assert stats.executed_ticks == 200
     assert stats.executed_ticks + stats.missed_deadlines == stats.deadline_index + 1
     assert stats.lateness_samples == 199 and stats.compute_samples == 200
     assert all(math.isfinite(v) for v in (stats.lateness_p99_us, stats.compute_max_us))
-    stats = FixedRateLoop(1000.0).run(lambda k, t: None, duration_s=0.1)
+    stats = FixedRateLoop(1000.0, realtime=False).run(lambda k, t: None, duration_s=0.1)
     assert stats.deadline_index == 99 and stats.executed_ticks > 0
     assert stats.executed_ticks + stats.missed_deadlines == 100

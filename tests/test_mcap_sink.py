@@ -9,6 +9,7 @@ import io
 import json
 import os
 import shutil
+import struct
 import subprocess
 import sys
 import textwrap
@@ -35,8 +36,9 @@ T0_NS = 1_760_000_000_123_456_789
 N = 2000
 TARGET_EVERY = 17  # a target every 17th tick (about 60 Hz at 1 kHz)
 
-mcap_reader = pytest.importorskip("mcap.reader")
-mcap_ros2_decoder = pytest.importorskip("mcap_ros2.decoder")
+import mcap.reader as mcap_reader  # noqa: E402
+import mcap_ros2.decoder as mcap_ros2_decoder  # noqa: E402
+from mcap.exceptions import EndOfFile  # noqa: E402
 from mcap.stream_reader import StreamReader  # noqa: E402
 from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic  # noqa: E402
 
@@ -153,8 +155,7 @@ def arm7_read(arm7_log):
 
 @pytest.fixture(scope="session")
 def rerun_cli():
-    if not RERUN.exists():
-        pytest.skip("rerun CLI not installed")
+    assert RERUN.exists(), f"no rerun CLI at {RERUN} (it comes with rerun-sdk, a dependency)"
     subprocess.run([str(RERUN), "analytics", "disable"], capture_output=True, timeout=60)
     return str(RERUN)
 
@@ -435,7 +436,33 @@ def test_fingerprint_keys():
     if Path("/proc/cpuinfo").exists():
         assert fp["cpu_model"] and fp["cpu_flags"]
     assert fp["blas"] is None or isinstance(fp["blas"], dict)
+    from teleop.control.safety import ARITHMETIC_VERSION
+    assert fp["arithmetic_version"] == ARITHMETIC_VERSION
     json.dumps(fp)
+
+
+def test_fingerprint_names_the_kernels_openblas_picked_at_runtime():
+    """numpy's OpenBLAS (a DYNAMIC_ARCH build) picks its kernels per CPU, and two choices can round differently
+    with the same build: the fingerprint's blas_core is that choice, as OPENBLAS_CORETYPE overrides it."""
+    import platform
+    import re
+
+    assert "openblas" in json.dumps(fingerprint()["blas"]).lower()  # numpy's wheels, as `make setup` installs
+    code = "from teleop.record.fingerprint import fingerprint; print('blas_core', fingerprint()['blas_core'])"
+    generic = {"x86_64": "Prescott", "aarch64": "ARMV8"}[platform.machine()]  # the baseline kernels
+    cores = []
+    for override in (None, generic):
+        env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_CORETYPE"}
+        env["OPENBLAS_VERBOSE"] = "2"  # OpenBLAS itself prints "Core: NAME" when it loads
+        if override:
+            env["OPENBLAS_CORETYPE"] = override
+        p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, p.stderr
+        said = re.findall(r"^Core: (\S+)$", p.stdout + p.stderr, re.M)
+        got = re.findall(r"^blas_core (\S+)$", p.stdout, re.M)
+        assert len(said) == 1 and got == said, p.stdout + p.stderr
+        cores.append(got[0])
+    assert cores[0] != cores[1], cores  # this CPU's kernels are not the baseline ones
 
 
 # ----------------------------------------------------------------------------------------- rerun
@@ -534,35 +561,49 @@ def test_streaming_reader_recovers_everything_up_to_the_last_flush(tmp_path, arm
 
 def test_torn_file_yields_only_whole_messages(tmp_path, arm7, arm7_rows):
     """Cut the file at arbitrary byte offsets (a write torn by a crash): what a streaming reader yields
-    before it stops is whole, correct messages; info() reports the complete chunks."""
+    before it stops at the end of the data is whole, correct messages, exactly those of the chunks that end
+    before the cut (counted from the whole file's chunk index); info() reports the complete chunks."""
     sink = write_log(tmp_path / "run", arm7, arm7_rows[:600], batches=6)
     data = sink.path.read_bytes()
     stamps = set(arm7_rows["stamp_ns"][:600].tolist())
+    chunks = []  # (end offset, messages) of each chunk, from the finalized file's summary
+    for ci in mcap_reader.make_reader(io.BytesIO(data)).get_summary().chunk_indexes:
+        end = ci.chunk_start_offset + ci.chunk_length
+        k, inside = 0, StreamReader(io.BytesIO(data[ci.chunk_start_offset:end]), skip_magic=True).records
+        with pytest.raises(EndOfFile):  # the chunk record alone: read whole, then the end of the data
+            for r in inside:
+                k += type(r).__name__ == "Message"
+        chunks.append((end, k))
+    assert len(chunks) == 6 and all(k > 0 for _, k in chunks)
+    whole = set()
     for cut in np.random.default_rng(1).integers(200, len(data), 12):
         torn = data[:cut]
         dec = mcap_ros2_decoder.DecoderFactory()
         schemas, channels, n = {}, {}, 0
-        try:
+        # the reader stops only at the end of the data: no byte left for the next record (EndOfFile) or fewer
+        # than a fixed-size field needs (struct.error, a record cut inside its header or its fields)
+        with pytest.raises((EndOfFile, struct.error)):
             for r in StreamReader(io.BytesIO(torn)).records:
                 kind = type(r).__name__
                 if kind == "Schema":
                     schemas[r.id] = r
                 elif kind == "Channel":
-                    channels[r.id] = r
+                    channels[r.id] = r  # (was r.channel_id: an AttributeError the old except swallowed)
                 elif kind == "Message":
                     ch = channels[r.channel_id]
                     m = dec.decoder_for(ch.message_encoding, schemas[ch.schema_id])(r.data)
                     if hasattr(m, "header"):
                         assert _stamp_ns(m.header) in stamps
                     n += 1
-        except Exception:
-            pass
+        assert n == sum(k for end, k in chunks if end <= cut), cut
+        whole.add(sum(end <= cut for end, _ in chunks))
         p = tmp_path / "torn.mcap"
         p.write_bytes(torn)
         from teleop.info import info
         d = info(p)
         assert not d["finalized"]
         assert d["ticks"] % 100 == 0 and d["ticks"] <= 600     # whole chunks of 100 rows only
+    assert len(whole) >= 4  # the cuts keep different numbers of whole chunks
 
 
 def test_write_failure_is_reported_and_counted(tmp_path):

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import NO_RT
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
@@ -29,7 +30,7 @@ def _segments(pid):
 
 
 def _start(out, *args, preexec=None, new_group=False):
-    proc = subprocess.Popen(TELEOP + ["run", "--json", "--out", str(out), *args], stdout=subprocess.PIPE,
+    proc = subprocess.Popen(TELEOP + ["run", *NO_RT, "--json", "--out", str(out), *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, preexec_fn=preexec, start_new_session=new_group)
     seen = []
     while True:   # the recorder may report a failing sink before the first tick
@@ -51,7 +52,7 @@ def _counts(path):
 
 
 def test_every_tick_on_every_per_tick_channel_in_order(tmp_path):
-    proc = subprocess.Popen(TELEOP + ["run", "--duration", "2", "--json", "--out", str(tmp_path / "run")],
+    proc = subprocess.Popen(TELEOP + ["run", *NO_RT, "--duration", "2", "--json", "--out", str(tmp_path / "run")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stderr

@@ -34,8 +34,6 @@ def test_mapping_placo_frame_equals_our_fk(name, request):
 
 @pytest.mark.parametrize("ee", ["tool", "wrist"])
 def test_mapping_on_a_messy_urdf(ee):
-    if not MESSY.is_file():
-        pytest.skip("tests/urdf/messy.urdf is not there")
     robot = Robot.from_urdf(MESSY, ee)
     ref = PlacoReference(robot, task="position")
     assert set(ref.frozen) >= {"camera_pan", "finger_a_joint", "finger_b_joint"}

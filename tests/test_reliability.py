@@ -34,8 +34,10 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from conftest import NO_RT, NO_RT_SET
 from teleop.control.controller import HALT, HOLD, TRACK, Controller, ControllerParams, Status
 from teleop.control.pipeline import Pipeline
+from teleop.control.safety import ee_speed_excess
 from teleop.ik.methods import METHODS, Method, step_dls
 from teleop.pose import pq_from_se3
 from teleop.replay import load_log
@@ -68,7 +70,7 @@ def _free_port() -> int:
 def _start_run(port: int, duration: float, out: Path, *extra: str) -> subprocess.Popen:
     """`teleop run` on udp://127.0.0.1:port, recording MCAP only; returns once its first tick ran."""
     proc = subprocess.Popen(TELEOP + ["run", "--source", f"udp://127.0.0.1:{port}", "--duration", str(duration),
-                                      "--json", "--out", str(out), "--set", "record.rerun=false", *extra],
+                                      "--json", "--out", str(out), "--set", "record.rerun=false", *NO_RT, *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen = []
     while True:  # the recorder may print lines before the first tick
@@ -189,7 +191,19 @@ def check_every_tick(log, robot: Robot) -> dict:
         "position": int(np.sum(np.any((log.q_cmd[:, iq] < lo - 1e-9) | (log.q_cmd[:, iq] > hi + 1e-9), axis=1))),
         "measured_velocity": int(np.sum(np.any(np.abs(q_meas_v) > v_max * (1 + 1e-6), axis=1))),
     }
+    # the end-effector speed J(q) v of every command at its tick's measured q: within the limits, except where the
+    # previous command was already over them at this q (then the excess must shrink); those are counted
+    lin, ang = cfg.safety.max_ee_speed_mps, cfg.safety.max_ee_angular_speed_radps
+    ee_over = ee_not_shrinking = 0
+    for i in range(log.ticks):
+        J = robot.fk_jacobian(log.q[i])[1]
+        ex = ee_speed_excess(J @ V[i], lin, ang)
+        if ex > 1.0 + REL_TOL:
+            ee_over += 1
+            ee_not_shrinking += not ex < ee_speed_excess(J @ V_prev[i], lin, ang)
+    out["ee_speed_over"], out["ee_speed_not_shrinking"] = ee_over, ee_not_shrinking
     assert out["velocity"] == out["acceleration"] == out["position"] == out["measured_velocity"] == 0, out
+    assert ee_not_shrinking == 0 and ee_over <= log.ticks // 1000, out
     return out
 
 
@@ -303,7 +317,8 @@ def hostile_datagram(rng: np.random.Generator, i: int, t: float, newest_valid: b
                                   ("seq", str(2**64), "malformed"), ("seq", "1" + "0" * 30, "malformed"),
                                   ("q", "[1e300,0,0,0]", "bad-quaternion"),
                                   ("q", "[1e200,1e200,1e200,1e200]", "bad-quaternion"),
-                                  ("q", "[1e-300,0,0,1e-300]", "bad-quaternion")))
+                                  ("q", "[1e-300,0,0,1e-300]", "bad-quaternion"),
+                                  ("p", "[1e160,0,0]", "out-of-range"), ("p", "[0,-7,7.5]", "out-of-range")))
         return kind, _raw(base, **{key: text}), reason
     if kind == "non-finite":
         key, text = pick((("p", "[NaN,0,0]"), ("p", "[0,-Infinity,0]"), ("q", "[0,0,0,Infinity]"),
@@ -616,8 +631,9 @@ def test_stream_faults_checked_on_every_tick(tmp_path, robot):
 
 # ============================================================================ 3. bad targets
 def test_bad_targets_over_udp(tmp_path, robot):
-    """Absolute mode at 100 Hz: near the arm (resume), then held far outside the workspace (2.5 m), a
-    singular pose (the arm stretched), a 180 degree flip and back, then far away and flipped at once."""
+    """Absolute mode at 100 Hz: near the arm (resume), then held far outside the workspace (2.5 m), 50 ms of
+    absurd but finite positions (|p| ~ 1e160 m and 10.5 m: out-of-range, dropped), a singular pose (the arm
+    stretched), a 180 degree flip and back, then far away and flipped at once."""
     q0 = robot.middle()
     T0 = robot.fk(q0)
     p0, quat0 = pq_from_se3(T0)
@@ -625,8 +641,10 @@ def test_bad_targets_over_udp(tmp_path, robot):
     q_str[3] = robot.upper[3]                              # elbow as straight as its limits allow
     ps, quats = pq_from_se3(robot.fk(robot.clamp(q_str)))
     flip = pq_from_se3(T0 * pin.SE3(pin.exp3(np.array([math.pi, 0.0, 0.0])), np.zeros(3)))[1]
-    phases = [("near", p0, quat0, 0.3), ("far", p0 + [2.5, 0.0, 0.0], quat0, 1.0), ("singular", ps, quats, 0.6),
-              ("flip", p0, flip, 0.6), ("flip-back", p0, quat0, 0.6), ("far-flipped", p0 + [0.0, 0.0, 3.0], flip, 1.0)]
+    absurd = [np.array([1e160, -1e160, 1e160]), np.array([0.0, 10.5, 0.0])] * 3  # beyond source.max_position_m
+    phases = [("near", p0, quat0, 0.3), ("far", p0 + [2.5, 0.0, 0.0], quat0, 1.0), ("absurd", absurd, quat0, 0.05),
+              ("singular", ps, quats, 0.6), ("flip", p0, flip, 0.6), ("flip-back", p0, quat0, 0.6),
+              ("far-flipped", p0 + [0.0, 0.0, 3.0], flip, 1.0)]
     port = _free_port()
     out = tmp_path / "run"
     proc = _start_run(port, sum(ph[3] for ph in phases) + 0.8, out)
@@ -638,7 +656,7 @@ def test_bad_targets_over_udp(tmp_path, robot):
         for name, p, q, dur in phases:
             for i in range(int(round(dur * 100))):
                 _sleep_until(T_start + t_s)
-                tx.send(encode_target("bad", seq, t_s, p, q))
+                tx.send(encode_target("bad", seq, t_s, p[i] if name == "absurd" else p, q))
                 seq_phase[seq] = name
                 seq += 1
                 t_s += 0.01
@@ -649,8 +667,11 @@ def test_bad_targets_over_udp(tmp_path, robot):
     s = _finish(proc)
     src = s["source"]
     check_accounting(src, sent)
-    assert src["accepted"] == sent and src["kernel_drops"] == 0 and s["faults"] == 0
+    n_absurd = sum(1 for name in seq_phase.values() if name == "absurd")
+    assert n_absurd == 5 and src["rejected"] == dict.fromkeys(REJECT_REASONS, 0) | {"out-of-range": n_absurd}
+    assert src["accepted"] == sent - n_absurd and src["kernel_drops"] == 0 and s["faults"] == 0
     log = load_log(out)
+    assert all(seq_phase[tg.seq] != "absurd" for tg in log.inputs.values())
     limits = check_every_tick(log, robot)
     modes = check_modes(log)
     # no NaN anywhere once a target (and a goal) exists
@@ -802,7 +823,7 @@ def test_runner_prints_a_fault_traceback_once(raising_method, capsys):
     from teleop.runner import format_summary, run
 
     name, calls = raising_method(after=100)
-    cfg = load(None, ["run.duration_s=0.5", "record.mcap=false", "record.rerun=false", "source.jitter_s=0"])
+    cfg = load(None, ["run.duration_s=0.5", "record.mcap=false", "record.rerun=false", "source.jitter_s=0", NO_RT_SET])
     # ik.method is checked against the methods known when teleop.config was imported: select the test
     # method on the validated config
     cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, method=name))

@@ -37,8 +37,8 @@ RERUN = str(Path(sys.executable).parent / "rerun")
 
 # ----------------------------------------------------------------------------------------- fixtures
 def _run_start(out: Path, *args) -> subprocess.Popen:
-    proc = subprocess.Popen(TELEOP + ["run", "--json", "--out", str(out), *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(TELEOP + ["run", "--set", "loop.realtime=false", "--json", "--out", str(out), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = proc.stderr.readline()
     assert "first tick" in line, line + proc.stderr.read()
     proc.first_line = line
@@ -57,8 +57,8 @@ def runs(tmp_path_factory):
     duplicates and reordering (3 s run, 2 s stream)."""
     base = tmp_path_factory.mktemp("replay_logs")
     scripted = base / "scripted"
-    p = subprocess.run(TELEOP + ["run", "--duration", "2", "--json", "--out", str(scripted)], capture_output=True,
-                       text=True, timeout=120)
+    p = subprocess.run(TELEOP + ["run", "--set", "loop.realtime=false", "--duration", "2", "--json", "--out",
+                                 str(scripted)], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     s_summary = json.loads(p.stdout)
 
@@ -305,6 +305,79 @@ def test_edited_fingerprint_in_the_file_strict_cli(runs, tmp_path):
     assert "warning" in p.stderr
 
 
+def test_only_package_versions_and_the_blas_are_named_as_libraries():
+    """libraries_differ: the fingerprint differences that come from another library (each package version, the
+    BLAS build and the kernels OpenBLAS picked for the CPU); the platform, OS, machine, CPU, numpy's SIMD and
+    python are differences, not libraries."""
+    from teleop.record.fingerprint import fingerprint
+
+    cur = fingerprint(ik_kernel="numpy")
+    rec = json.loads(json.dumps(cur, default=str))
+    for k, v in (("python", "3.0"), ("platform", "Linux-other"), ("os_kernel", "Linux 1.0"), ("machine", "aarch64"),
+                 ("cpu_model", "another CPU"), ("cpu_flags", "fpu sse"), ("numpy_simd", {"found": []})):
+        rec[k] = v
+    fp = compare_fingerprints(rec, cur)
+    assert fp["differs"] == ["python", "platform", "os_kernel", "machine", "cpu_model", "cpu_flags", "numpy_simd"]
+    assert fp["libraries_differ"] == [] and not fp["match"]
+    assert fp["arithmetic_version"] == {"recorded": 2, "current": 2}
+    rec["packages"]["pin"], rec["blas"], rec["blas_core"] = "0.0", {"blas": {"name": "reference"}}, "Prescott"
+    fp = compare_fingerprints(rec, cur)
+    assert fp["libraries_differ"] == ["packages.pin", "blas", "blas_core"]
+    assert fp["differs"] == ["packages.pin", "python", "platform", "os_kernel", "machine", "cpu_model", "cpu_flags",
+                             "blas", "blas_core", "numpy_simd"]
+
+
+def test_a_log_without_the_arithmetic_version_is_controller_arithmetic_v1(logs):
+    """The fingerprint carries the controller arithmetic's version; a log without it (made before it existed)
+    counts as v1: a fingerprint difference the report states in words, and --strict fails on it."""
+    from teleop.control.safety import ARITHMETIC_VERSION
+
+    log = logs["scripted"]
+    assert log.fingerprint["arithmetic_version"] == ARITHMETIC_VERSION == 2
+    saved = json.loads(json.dumps(log.fingerprint))
+    note = "the recording was made with controller arithmetic v1, this code is v2"
+    try:
+        del log.fingerprint["arithmetic_version"]
+        r = replay(log)
+        fp = r["fingerprint"]
+        assert fp["arithmetic_version"] == {"recorded": 1, "current": 2}
+        assert not fp["match"] and fp["differs"] == ["arithmetic_version"] and fp["libraries_differ"] == []
+        assert r["bit_identical"]  # made by this very code: only the stated version differs
+        assert sum(note in w for w in r["warnings"]) == 1 and note in format_report(r)
+        assert any(note in d for d in r["differences"])
+        with pytest.raises(ReplayMismatch, match=note):
+            replay(log, strict=True)
+    finally:
+        log.fingerprint.clear()
+        log.fingerprint.update(saved)
+    r = replay(log)
+    assert r["fingerprint"]["match"] and r["fingerprint"]["arithmetic_version"] == {"recorded": 2, "current": 2}
+    assert not any("controller arithmetic" in w for w in r["warnings"])
+    assert "controller arithmetic v2)" in format_report(r)
+
+
+def test_an_unversioned_log_file_strict_cli(runs, tmp_path):
+    """The same through `teleop replay` on a file whose fingerprint has no arithmetic_version (the key renamed
+    in place, same length): the text says v1 against v2, --strict --json exits 1 and carries both numbers."""
+    data = (runs["scripted"][0] / "run.mcap").read_bytes()
+    key = b"arithmetic_version"
+    entry = struct.pack("<I", len(key)) + key + struct.pack("<I", 1) + b"2"  # a metadata map entry: "2" (JSON)
+    assert data.count(entry) == 1
+    edited = tmp_path / "unversioned.mcap"
+    edited.write_bytes(data.replace(entry, entry.replace(key, b"arithmetic_versioX")))
+    assert "arithmetic_version" not in load_log(edited).fingerprint
+    note = "the recording was made with controller arithmetic v1, this code is v2"
+    p = subprocess.run(REPLAY + [str(edited)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert note in p.stdout and "arithmetic_version (1 -> 2)" in p.stdout and "bit-identical: yes" in p.stdout
+    p = subprocess.run(REPLAY + [str(edited), "--strict", "--json"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 1, p.stderr
+    d = json.loads(p.stdout)
+    assert d["fingerprint"]["arithmetic_version"] == {"recorded": 1, "current": 2}
+    assert d["fingerprint"]["differs"] == ["arithmetic_version"] and d["bit_identical"] and d["strict_failed"]
+    assert any(note in x for x in d["differences"]) and note in p.stderr
+
+
 # ----------------------------------------------------------------------------------------- crashed logs
 def _children(pid: int) -> list[int]:
     out = []
@@ -419,7 +492,8 @@ def test_continuous_joint_robot_is_bit_identical(tmp_path):
     out = tmp_path / "messy"
     p = subprocess.run(TELEOP + ["run", "--duration", "1.5", "--json", "--out", str(out), "--set",
                                  "robot.urdf=tests/urdf/messy.urdf", "--set", "robot.ee=tool", "--set",
-                                 "source.trajectory=circle", "--set", "source.radius_m=0.02"],
+                                 "source.trajectory=circle", "--set", "source.radius_m=0.02", "--set",
+                                 "loop.realtime=false"],
                        capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
     assert p.returncode == 0, p.stderr
     log = load_log(out)
@@ -430,14 +504,7 @@ def test_continuous_joint_robot_is_bit_identical(tmp_path):
     assert np.allclose(r["per_tick"]["q"], log.q, atol=1e-12)  # log.q is rebuilt from the angles
 
 
-def test_teleop_replay_subcommand_when_wired(runs):
-    from teleop import cli
-
-    try:
-        parser = cli.build_parser()
-        parser.parse_args(["replay", str(runs["scripted"][0])])
-    except SystemExit:
-        pytest.skip("teleop.cli does not have the replay subcommand yet")
+def test_teleop_replay_subcommand(runs):
     p = subprocess.run(TELEOP + ["replay", str(runs["scripted"][0]), "--json"], capture_output=True, text=True,
                        timeout=300)
     assert p.returncode == 0, p.stderr
@@ -878,8 +945,8 @@ def test_run_args_from_the_records_are_the_target_based_ones(runs, tmp_path):
     lengths up to 64 bytes, not valid UTF-8, two decoding alike: 8 sessions, empty) and an unknown mode, in
     many small chunks."""
     from teleop.ik import kernel as K
-    if not K.available() or not hasattr(K._kernel, "Pipeline"):
-        pytest.skip("the kernel (with Pipeline) is not built")
+    if not K.available():
+        pytest.skip(f"the kernel is not built: {K.UNAVAILABLE}")
     src = runs["udp"][0] / "run.mcap"
     base = load_log(src)
     path = _rechunk(src, tmp_path / "sessions.mcap", per_chunk=9,

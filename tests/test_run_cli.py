@@ -10,6 +10,7 @@ import time
 
 import pytest
 
+from conftest import NO_RT
 from teleop.sender import UdpSender
 
 TELEOP = [sys.executable, "-m", "teleop.cli"]
@@ -22,7 +23,7 @@ def _free_port() -> int:
 
 
 def _run(port, duration, *extra, out):
-    return subprocess.Popen(TELEOP + ["run", "--source", f"udp://127.0.0.1:{port}", "--duration", str(duration),
+    return subprocess.Popen(TELEOP + ["run", *NO_RT, "--source", f"udp://127.0.0.1:{port}", "--duration", str(duration),
                                       "--json", "--out", str(out), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -75,7 +76,7 @@ def test_stream_with_faults_is_accounted_for_exactly(tmp_path):
 
 def test_every_bad_kind_is_rejected_with_its_reason(tmp_path):
     port = _free_port()
-    proc = _run(port, 2.0, out=tmp_path / "run")
+    proc = _run(port, 2.0, "--set", "source.max_position_m=2", out=tmp_path / "run")
     _wait_started(proc)
     tx = UdpSender(f"udp://127.0.0.1:{port}", session="good")
     bad = {
@@ -87,9 +88,12 @@ def test_every_bad_kind_is_rejected_with_its_reason(tmp_path):
                       b'"p":[NaN,0,0],"q":[0,0,0,1]}',
         "bad-quaternion": json.dumps({"v": 1, "session": "good", "seq": 1, "t": 0.0, "mode": "absolute",
                                       "engaged": True, "p": [0, 0, 0], "q": [0, 0, 0, 0]}).encode(),
+        "out-of-range": json.dumps({"v": 1, "session": "good", "seq": 1, "t": 0.0, "mode": "absolute",
+                                    "engaged": True, "p": [1e160, 0, 0], "q": [0, 0, 0, 1]}).encode(),
     }
     for payload in bad.values():
         tx.send(payload)
+    tx.send_target(2, 0.0, [0.0, 1.5, 2.0], [1, 0, 0, 0])  # |p| = 2.5 > source.max_position_m: out-of-range
     tx.send_target(5, 0.0, [0.3, 0, 0.5], [1, 0, 0, 0])
     tx.send_target(5, 0.0, [0.3, 0, 0.5], [1, 0, 0, 0])   # duplicate
     tx.send_target(4, 0.0, [0.3, 0, 0.5], [1, 0, 0, 0])   # stale-seq
@@ -97,8 +101,8 @@ def test_every_bad_kind_is_rejected_with_its_reason(tmp_path):
     src = s["source"]
     _identity(src)
     for reason in list(bad) + ["duplicate", "stale-seq"]:
-        assert src["rejected"][reason] == 1, reason
-    assert src["accepted"] == 1
+        assert src["rejected"][reason] == (2 if reason == "out-of-range" else 1), reason
+    assert src["accepted"] == 1 and s["faults"] == 0
 
 
 def test_a_flood_stays_within_the_per_tick_bound(tmp_path):
@@ -158,7 +162,7 @@ def test_ik_bad_input_exits_2():
 def test_signal_stops_cleanly_with_a_summary(tmp_path, sig):
     import signal as _signal
 
-    proc = subprocess.Popen(TELEOP + ["run", "--duration", "0", "--json", "--out", str(tmp_path / "run")],
+    proc = subprocess.Popen(TELEOP + ["run", *NO_RT, "--duration", "0", "--json", "--out", str(tmp_path / "run")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_started(proc)
     time.sleep(0.3)
@@ -181,7 +185,7 @@ def test_signal_stops_cleanly_with_a_summary(tmp_path, sig):
 ])
 def test_bad_run_input_exits_2_and_starts_nothing(tmp_path, args, needle):
     out = tmp_path / "run"
-    res = subprocess.run(TELEOP + ["run", "--duration", "0.2", "--out", str(out), *args], capture_output=True,
+    res = subprocess.run(TELEOP + ["run", *NO_RT, "--duration", "0.2", "--out", str(out), *args], capture_output=True,
                          text=True, timeout=60)
     assert res.returncode == 2, res.stderr
     assert res.stderr.startswith("teleop: error:") and needle in res.stderr, res.stderr

@@ -8,8 +8,10 @@
 - each runs as `teleop run --config configs/scenarios/NAME.toml --duration 1.5` (a subprocess, real time;
   lossy_30hz fed over UDP with loss) and `teleop replay --strict` of its log is bit-identical;
 - ScriptedSource's loss (the stream-with-loss feature the scripted source lacked);
-- every recording in tests/data replays bit for bit on this machine (skipped, with the fields, when the
-  environment fingerprint differs from the recording's AND the bits differ).
+- every recording in tests/data replays bit for bit on this machine (skipped, with the fields, only when the
+  bits differ AND a library differs from the recording's: a package version, the BLAS build or its runtime
+  core; any other difference of the bits fails, naming the fingerprint fields that differ, a changed
+  controller arithmetic version included).
 Counts and states only, never timing.
 """
 
@@ -288,7 +290,7 @@ def test_scenario_runs_records_and_replays_bit_identically(name, tmp_path, capsy
 # ---------------------------------------------------------------------------- the kept recordings
 @pytest.mark.parametrize("name", KEPT)
 def test_kept_recording_replays_bit_identically(name):
-    from teleop.replay import compare_fingerprints, load_log, replay
+    from teleop.replay import load_log, replay
 
     path = DATA / name
     if not (path / "run.mcap").is_file():
@@ -300,15 +302,19 @@ def test_kept_recording_replays_bit_identically(name):
     assert log.config.to_dict()["ik"] == _cfg(name).to_dict()["ik"]
     _check_log(log, name)
     rep = replay(log)
-    if not rep["bit_identical"]:
-        fp = compare_fingerprints(log.fingerprint)
-        if not fp["match"]:
-            pytest.skip(f"{name}: recorded in another environment ({', '.join(fp['differs'])} differ) and the "
-                        f"replay differs from it (max |dq| {rep['max_abs_dq']:.3g}): remake the recording with "
-                        "tests/data/make_recordings.py on this environment")
+    fp = rep["fingerprint"]
+    assert "ik_kernel" not in fp["differs"]  # compared on the recorded IK path, which the replay runs on
+    arithmetic = fp["arithmetic_version"]
+    if not rep["bit_identical"] and fp["libraries_differ"] and arithmetic["recorded"] == arithmetic["current"]:
+        # only another library (a package version, the BLAS build or the kernels it picked for this CPU) excuses
+        # a difference; the platform, OS, CPU model/flags or numpy's SIMD alone never do
+        pytest.skip(f"{name}: recorded with other libraries ({', '.join(fp['libraries_differ'])} differ) and the "
+                    f"replay differs from it (max |dq| {rep['max_abs_dq']:.3g}): remake the recording with "
+                    "tests/data/make_recordings.py on this environment")
     assert rep["bit_identical"] and rep["max_abs_dq"] == 0.0 and rep["max_abs_dq_cmd"] == 0.0, (
-        f"{name}: the replay differs from the recording on the recorded environment ({rep['differences']}); "
-        "if the controller's arithmetic changed on purpose, remake it with tests/data/make_recordings.py")
+        f"{name}: the replay differs from the recording ({rep['differences']}); fingerprint fields that differ: "
+        f"{', '.join(fp['differs']) or 'none'}; if the controller's arithmetic changed on purpose, bump "
+        "teleop.control.safety.ARITHMETIC_VERSION and remake the recordings with tests/data/make_recordings.py")
     assert rep["ticks"] == log.ticks and not rep["what_if"]
 
 

@@ -123,7 +123,8 @@ def test_sender_allowlist():
 def test_log_files_are_not_group_or_world_writable(tmp_path):
     out = tmp_path / "run"
     res = subprocess.run([sys.executable, "-c", "import os, sys; os.umask(0); from teleop.cli import main; "
-                          f"sys.exit(main(['run', '--duration', '0.5', '--json', '--out', {str(out)!r}]))"],
+                          f"sys.exit(main(['run', '--set', 'loop.realtime=false', '--duration', '0.5', '--json', "
+                          f"'--out', {str(out)!r}]))"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["record"]["written"] > 0

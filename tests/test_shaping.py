@@ -38,7 +38,11 @@ def qangle(q0, q1) -> float:
 
 
 def same_rotation(q0, q1, tol=1e-12) -> bool:
-    return qangle(np.asarray(q0) / np.linalg.norm(q0), np.asarray(q1) / np.linalg.norm(q1)) < tol
+    """q0 and q1 (either sign) are the same rotation to tol. Not by qangle: acos near 1 turns a last-bit difference
+    of the dot product into ~4e-8 rad (the dot's rounding depends on the BLAS kernels the CPU gets: on Haswell
+    kernels a tol of 1e-12 on qangle failed, on SkylakeX it passed); |q0 -+ q1| is half the angle, well-conditioned."""
+    a, b = np.asarray(q0) / np.linalg.norm(q0), np.asarray(q1) / np.linalg.norm(q1)
+    return min(float(np.linalg.norm(a - b)), float(np.linalg.norm(a + b))) < tol
 
 
 def drive(targets, ticks, config=ShapingConfig()):

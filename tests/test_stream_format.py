@@ -161,3 +161,88 @@ def test_session_gate_rules():
         pinned.admit(_target("q", 0))
     assert exc.value.reason == "wrong-session"
     assert pinned.admit(_target("p", 0)) is False
+
+
+def _at(p, session="a", seq=0, mode="absolute", engaged=True):
+    return decode_datagram(raw(session=session, seq=seq, p=list(p), mode=mode, engaged=engaged), 0.0)
+
+
+def _why(gate, target) -> str:
+    with pytest.raises(StreamReject) as exc:
+        gate.admit(target)
+    assert exc.value.reason in REJECT_REASONS
+    return exc.value.reason
+
+
+def test_absurd_positions_are_out_of_range_and_the_bound_is_inclusive():
+    gate = SessionGate()
+    assert decode_datagram(raw(p=[1e160, 0, 0]), 0.0).position_m[0] == 1e160  # finite: decode lets it through
+    for seq, p in enumerate(([1e160, 0, 0], [0, -1e300, 1e300], [10.000000000000002, 0, 0], [6, 6, 6])):
+        assert _why(gate, _at(p, seq=seq)) == "out-of-range"
+    assert gate.session is None and gate.newest_seq is None  # a rejected datagram does not take the session
+    assert gate.admit(_at([10.0, 0, 0], seq=0)) is False      # exactly at the bound
+    assert gate.admit(_at([6.0, 0, 8.0], seq=1)) is False     # |p| = 10 exactly
+    assert gate.admit(_at([5e-324, 0, 0], seq=2)) is False    # tiny
+    narrow = SessionGate(max_position_m=0.5)
+    assert _why(narrow, _at([0.4, 0.4, 0], seq=0)) == "out-of-range"
+    assert narrow.admit(_at([0.3, 0.4, 0], seq=0)) is False
+    for bad in (0, -1.0, float("nan"), float("inf"), True, "10"):
+        with pytest.raises(InputError):
+            SessionGate(max_position_m=bad)
+
+
+def test_out_of_range_changes_no_session_state():
+    gate = SessionGate()
+    gate.admit(_at([0, 0, 0], "a", 5))
+    assert _why(gate, _at([20, 0, 0], "a", 6)) == "out-of-range"
+    assert gate.newest_seq == 5 and gate.admit(_at([0, 0, 1], "a", 6)) is False  # seq 6 was not used up
+    assert _why(gate, _at([0, 0, 11], "b", 0)) == "out-of-range"               # a new id out of range
+    assert gate.session == "a"
+    assert gate.admit(_at([0, 0, 1], "b", 0)) is True                          # "b" was never replaced
+    # the rules before it still come first: a stale or duplicate seq is that, whatever the position
+    assert _why(gate, _at([1e160, 0, 0], "b", 0)) == "duplicate"
+    assert _why(gate, _at([1e160, 0, 0], "a", 9)) == "wrong-session"
+
+
+def test_relative_mode_bounds_the_offset_from_the_engage_position():
+    gate = SessionGate()
+    rel = dict(mode="relative")
+    base = np.array([3000.0, -2000.0, 50.0])  # the sender's own frame: far from the origin is fine
+    assert gate.admit(_at(base, "r", 0, **rel)) is False                      # engages here
+    assert gate.engage_p == tuple(base)
+    assert gate.admit(_at(base + [10.0, 0, 0], "r", 1, **rel)) is False         # offset exactly at the bound
+    assert _why(gate, _at(base + [0, 10.5, 0], "r", 2, **rel)) == "out-of-range"
+    assert gate.admit(_at(base + [0, -6.0, 8.0], "r", 3, **rel)) is False       # offset 10, the engage kept
+    assert gate.engage_p == tuple(base)
+    far = base + [0, 0, 500.0]
+    assert gate.admit(_at(far, "r", 4, engaged=False, **rel)) is False          # released: no offset bound
+    assert gate.engage_p is None
+    assert gate.admit(_at(far, "r", 5, **rel)) is False                        # re-engages at far
+    assert gate.engage_p == tuple(far)
+    assert _why(gate, _at(base, "r", 6, **rel)) == "out-of-range"               # 500 m from the new engage
+    assert gate.admit(_at([0.1, 0, 0], "r", 7)) is False                        # absolute ends the stretch
+    assert gate.admit(_at(base, "r", 8, **rel)) is False                        # so this one engages again
+    assert gate.engage_p == tuple(base)
+    assert gate.admit(_at([1, 2, 3], "s", 0, **rel)) is True                    # a new session engages afresh
+    assert gate.engage_p == (1.0, 2.0, 3.0)
+    # the sender's coordinates themselves: at most 1000 x the bound, engaged or not
+    for seq, (p, engaged) in enumerate((([1e4 + 1, 0, 0], True), ([0, 0, -2e4], False), ([1e160, 0, 0], True))):
+        assert _why(gate, _at(p, "t", seq, engaged=engaged, **rel)) == "out-of-range"
+    assert gate.session == "s" and gate.engage_p == (1.0, 2.0, 3.0)             # none of them changed anything
+    assert gate.admit(_at([1e4, 0, 0], "t", 0, **rel)) is True
+
+
+def test_admit_payload_counts_out_of_range_in_the_identities():
+    from teleop.stream import StreamCounters, admit_payload
+
+    gate, c, newest = SessionGate(), StreamCounters(), None
+    payloads = [raw(seq=0), raw(seq=1, p=[1e160, 0, 0]), raw(seq=1, p=[0, 0, 12]), raw(seq=1),
+                raw(seq=2, mode="relative", p=[100.0, 0, 0]), raw(seq=3, mode="relative", p=[111.0, 0, 0]),
+                raw(seq=3, mode="relative", p=[109.0, 0, 0])]
+    for data in payloads:
+        c.read += 1
+        newest = admit_payload(data, 0.0, gate, c, newest)
+    assert c.rejected == dict.fromkeys(REJECT_REASONS, 0) | {"out-of-range": 3}
+    assert c.accepted == 4 and c.read == c.accepted + c.rejected_total
+    c.returned += 1
+    assert c.consistent() and (newest.seq, newest.position_m[0]) == (3, 109.0)

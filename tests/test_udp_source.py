@@ -110,6 +110,9 @@ def test_mix_of_valid_and_every_bad_kind(src, tx):
         "non-finite": [datagram(t=float("inf")), datagram().replace(b"[0.3, ", b"[NaN, "),
                        datagram().replace(b'"t": 0.0', b'"t": 1e400')],
         "bad-quaternion": [datagram(q=[0, 0, 0, 0]), datagram(q=[0, 0, 0, 1.01])],
+        # fresh seqs: they pass the session rule and, rejected, use none of them up (the valid ones still count)
+        "out-of-range": [datagram("A", 10**6, p=[1e160, 0, 0]), datagram("A", 10**6 + 1, p=[0, 6.0, 8.5]),
+                         datagram("A", 10**6 + 2, mode="relative", p=[2e4, 0, 0])],
     }
     valid = [datagram("A", seq) for seq in range(5)]
     junk = [data for kind in bad.values() for data in kind]
@@ -125,7 +128,7 @@ def test_mix_of_valid_and_every_bad_kind(src, tx):
         sent += 1
     targets, _ = drain(src, sent)
     c = src.counters
-    only(c, oversized=2, malformed=8, version=1, non_finite=3, bad_quaternion=2,
+    only(c, oversized=2, malformed=8, version=1, non_finite=3, bad_quaternion=2, out_of_range=3,
          stale_seq=1, duplicate=1, wrong_session=1)
     assert c.read == sent == c.accepted + c.rejected_total
     assert c.accepted == 7 and c.session_changes == 1
@@ -209,6 +212,37 @@ def test_sender_restart_is_accepted_and_resets_seq(src, tx):
     drain(src, 9)
     only(src.counters, wrong_session=1)
     assert src.counters.session_changes == 1 and src.counters.accepted == 8
+
+
+def test_out_of_range_positions_are_counted_and_dropped():
+    """The position bound over a real socket: absolute |p| and, in relative mode, the offset from the
+    session's engage position; the rejected ones change nothing, the accepted ones arrive bit for bit."""
+    with UdpSource(max_position_m=0.5) as s:
+        host, port = s.address
+        with UdpSender(f"udp://{host}:{port}", session="A") as tx, UdpSender(f"udp://{host}:{port}", session="R") as r:
+            sent = [(tx, datagram("A", 0, p=[0.3, 0.0, 0.4])),                       # |p| = 0.5: accepted
+                    (tx, datagram("A", 1, p=[0.3, 0.0, 0.41])),                      # out-of-range
+                    (tx, datagram("A", 2, p=[1e160, 1e160, 0.0])),                   # out-of-range
+                    (tx, datagram("A", 1, p=[0.0, 0.1, 0.2])),                       # seq 1 still free
+                    (r, datagram("R", 0, mode="relative", p=[100.0, 40.0, -3.0])),   # a new session engages
+                    (r, datagram("R", 1, mode="relative", p=[100.3, 40.0, -2.6])),   # offset 0.5
+                    (r, datagram("R", 2, mode="relative", p=[100.0, 40.6, -3.0])),   # offset 0.6: out-of-range
+                    (r, datagram("R", 3, mode="relative", engaged=False, p=[200.0, 0.0, 0.0])),  # released
+                    (r, datagram("R", 4, mode="relative", p=[200.0, 0.0, 0.0])),     # engages again, there
+                    (r, datagram("R", 5, mode="relative", p=[100.0, 40.0, -3.0])),   # far from it: out-of-range
+                    (r, datagram("R", 6, mode="relative", p=[600.0, 0.0, 0.0])),     # |p| > 1000 x 0.5
+                    (tx, datagram("A", 9, p=[0.0, 0.0, 0.0]))]                       # the old session: wrong
+            targets = []
+            for k, (who, data) in enumerate(sent):  # one at a time: every datagram's fate is seen
+                who.send(data)
+                got, _ = drain(s, k + 1)
+                targets += got
+    only(s.counters, out_of_range=5, wrong_session=1)
+    c = s.counters
+    assert c.read == 12 == c.accepted + c.rejected_total and c.accepted == 6 == c.returned and c.consistent()
+    assert [(t.session, t.seq) for t in targets] == [("A", 0), ("A", 1), ("R", 0), ("R", 1), ("R", 3), ("R", 4)]
+    np.testing.assert_array_equal(targets[3].position_m, [100.3, 40.0, -2.6])
+    assert c.session_changes == 1 and s.session == "R"
 
 
 def test_pinned_session_rejects_others():

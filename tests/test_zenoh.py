@@ -155,6 +155,9 @@ BAD = {
     "non-finite": [payload(t=float("inf")), payload().replace(b"[0.3, ", b"[NaN, "),
                    payload().replace(b'"t": 0.0', b'"t": 1e400')],
     "bad-quaternion": [payload(q=[0, 0, 0, 0]), payload(q=[0, 0, 0, 1.01])],
+    # fresh seqs: they pass the session rule and, rejected, use none of them up
+    "out-of-range": [payload("A", 10**6, p=[1e160, 0, 0]), payload("A", 10**6 + 1, p=[0, 6.0, 8.5]),
+                     payload("A", 10**6 + 2, mode="relative", p=[2e4, 0, 0])],
 }
 
 
@@ -192,7 +195,7 @@ def test_bad_payloads_are_counted_and_dropped_exactly_as_over_udp(src, tx):
     z = src.counters.as_dict()
     want = dict.fromkeys(REJECT_REASONS, 0) | {"oversized": 2, "malformed": 8, "version": 1, "non-finite": 3,
                                                "bad-quaternion": 2, "stale-seq": 1, "duplicate": 1,
-                                               "wrong-session": 1}
+                                               "wrong-session": 1, "out-of-range": 3}
     assert z["rejected"] == udp["rejected"] == want
     for k in ("read", "accepted", "session_changes", "kernel_drops"):
         assert z[k] == udp[k], k
@@ -243,6 +246,39 @@ def test_pinned_session_and_wildcard_key_refused(net):
         send_paced(b, s, [payload("B", 0), payload("A", 3), payload("B", 4)])
         drain(s, 3)
         assert s.counters.rejected["wrong-session"] == 2 and s.counters.accepted == 1 and s.session == "A"
+
+
+def test_the_run_config_position_bound_reaches_the_zenoh_source():
+    """source.max_position_m, through the run's own source construction (runner.zenoh_source on a real node):
+    absolute |p| and the relative offset from the engage position, counted as out-of-range and dropped."""
+    from teleop.config import load
+    from teleop.runner import open_zenoh_node, zenoh_source
+
+    port = _free_port()
+    cfg = load(None, ["source.kind=zenoh", "zenoh.target_key=teleop/b/target", "source.max_position_m=0.5",
+                      f"zenoh.listen=tcp/127.0.0.1:{port}"])
+    node = open_zenoh_node(cfg)
+    try:
+        s = zenoh_source(cfg, node, time.monotonic)
+        with s, ZenohSender("zenoh:teleop/b/target", session="A",
+                            endpoints=Endpoints(connect=(f"tcp/127.0.0.1:{port}",))) as tx:
+            assert tx.matched
+            rel = dict(mode="relative")
+            data = [payload("A", 0, p=[0.3, 0.0, 0.4]),                 # |p| = 0.5: accepted
+                    payload("A", 1, p=[0.3, 0.0, 0.41]),                # out-of-range
+                    payload("A", 2, p=[-1e300, 0.0, 0.0]),              # out-of-range
+                    payload("A", 3, p=[40.0, 0.0, 0.0], **rel),         # engages at 40 m (its own frame)
+                    payload("A", 4, p=[40.4, 0.3, 0.0], **rel),         # offset 0.5: accepted
+                    payload("A", 5, p=[40.0, 0.0, -0.51], **rel),       # offset 0.51: out-of-range
+                    payload("A", 6, p=[1e160, 0.0, 0.0], **rel)]        # out-of-range
+            send_paced(tx, s, data)
+            got = drain(s, len(data))
+            c = s.counters
+            assert c.rejected == dict.fromkeys(REJECT_REASONS, 0) | {"out-of-range": 4}
+            assert c.accepted == 3 and c.consistent() and c.kernel_drops == 0
+            assert (got[-1].seq, list(got[-1].position_m)) == (4, [40.4, 0.3, 0.0])
+    finally:
+        node.close()
 
 
 def test_sender_without_a_run_warns_and_does_not_block():
@@ -338,7 +374,7 @@ def test_state_sink_decimates_carries_the_window_and_ends_with_a_final_state(tmp
 def _start_run(port, out, *extra, key="teleop/e2e/target", listen=True):
     at = ["--set", f"zenoh.listen=tcp/127.0.0.1:{port}"] if listen else []
     proc = subprocess.Popen(TELEOP + ["run", "--source", f"zenoh:{key}", *at, "--duration", "0", "--json", "--out",
-                                      str(out), "--set", "record.rerun=false", *extra],
+                                      str(out), "--set", "record.rerun=false", "--set", "loop.realtime=false", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen = []
     while True:  # the recorder may print lines before the first tick
@@ -385,7 +421,8 @@ def test_stream_watch_and_bad_payloads_end_to_end(tmp_path):
             assert tx.matched
             bad = {"oversized": b"{" + b" " * 5000 + b"}", "malformed": b"{not json",
                    "version": payload("good", 1, v=2), "non-finite": payload("good", 1).replace(b"[0.3, ", b"[NaN, "),
-                   "bad-quaternion": payload("good", 1, q=[0, 0, 0, 0])}
+                   "bad-quaternion": payload("good", 1, q=[0, 0, 0, 0]),
+                   "out-of-range": payload("good", 1, mode="relative", p=[1e160, 0.0, 0.0])}
             good = [payload("good", k, mode="relative", p=[0.0, 0.0, 0.0]) for k in (5, 5, 4)]  # ok, duplicate, stale
             for data in [*bad.values(), *good]:
                 tx.send(data)
@@ -397,6 +434,7 @@ def test_stream_watch_and_bad_payloads_end_to_end(tmp_path):
     src = s["source"]
     check_accounting(src, sent["sent"] + len(bad) + 3)  # read + queue drops == sent; both identities
     assert src["kernel_drops"] == 0 and src["accepted"] == sent["sent"] + 1 and src["session_changes"] == 1
+    assert s["faults"] == 0
     for reason in list(bad) + ["duplicate", "stale-seq"]:
         assert src["rejected"][reason] == 1, reason
     assert sum(src["rejected"].values()) == len(bad) + 2
@@ -439,7 +477,8 @@ def test_sender_restart_hold_halt_resume_as_over_udp(tmp_path, transport):
 
         port = free_udp_port()
         run = subprocess.Popen(TELEOP + ["run", "--source", f"udp://127.0.0.1:{port}", "--duration", "0", "--json",
-                                         "--out", str(out), "--set", "record.rerun=false"],
+                                         "--out", str(out), "--set", "record.rerun=false", "--set",
+                                         "loop.realtime=false"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         while "first tick" not in (line := run.stderr.readline()) and line:
             pass
@@ -546,7 +585,7 @@ def test_bench_zenoh_smoke():
     """`teleop bench zenoh`'s code path, briefly: the transport variant and one live variant (no timing asserted)."""
     from teleop.bench_zenoh import bench_zenoh, format_zenoh_table
 
-    d = bench_zenoh(duration_s=1.0, variants=("transport", "zenoh"), progress=False)
+    d = bench_zenoh(duration_s=1.0, variants=("transport", "zenoh"), progress=False, realtime=False)
     t, z = d["variants"]["transport"], d["variants"]["zenoh"]
     assert t["received"] == t["sent"] == 2000
     src = z["source"]

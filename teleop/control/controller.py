@@ -52,8 +52,8 @@ from enum import IntEnum
 import numpy as np
 import pinocchio as pin
 
-from teleop.control.safety import (ee_speed_excess, segment_fraction, singularity_scale, stopping_speed,
-                                   uniform_scale)
+from teleop.control.safety import (COND_DEADBAND, ERROR_FLOOR, STATUS_TOL, ee_speed_excess, segment_fraction,
+                                   singularity_scale, stopping_speed, uniform_scale)
 from teleop.ik import kernel as kernel_mod
 from teleop.ik.methods import StepState, check_fits, get_method
 from teleop.ik.tasks import make_task
@@ -234,6 +234,8 @@ class Controller:
                     e, J = self.task.evaluate(T_ee_k, J_local_k, st.goal)
                     if k == 0:
                         st.err[:] = e
+                    if float(e @ e) <= ERROR_FLOOR * ERROR_FLOOR:
+                        e = np.zeros(6)  # at the goal to rounding: no step (the step of noise is noise)
                     st.iterations = k + 1
                     n = math.sqrt(float(e[:3] @ e[:3]))
                     if n > p.max_error_m:
@@ -270,10 +272,10 @@ class Controller:
         k_c = min(1.0, p.max_ee_speed_mps / math.sqrt(max(lin, 1e-300)),
                   p.max_ee_angular_speed_radps / math.sqrt(max(ang, 1e-300)))
         v_des *= k_c
-        if k_v < 1.0 or k_c < 1.0:
+        if k_v < 1.0 - STATUS_TOL or k_c < 1.0 - STATUS_TOL:
             status = max(status, Status.VELOCITY_CLAMPED)
         if st.mode != HALT and st.goal is not None:
-            moving_away = cond < st.cond_prev
+            moving_away = cond < st.cond_prev * (1.0 - COND_DEADBAND)
             k_s = singularity_scale(cond, p.cond_slowdown, p.cond_halt, moving_away)
             if st.singular_halt and cond > p.cond_slowdown and not moving_away:
                 k_s = 0.0  # hysteresis: stay halted until clearly away or moving away
@@ -286,17 +288,19 @@ class Controller:
         dv = v_des - v_prev
         k_a = uniform_scale(dv, self.dv_max)
         v = v_prev + k_a * dv
-        if k_a < 1.0 and status < Status.VELOCITY_CLAMPED:
+        if k_a < 1.0 - STATUS_TOL and status < Status.VELOCITY_CLAMPED:
             status = Status.VELOCITY_CLAMPED
         if self._iq.size:
             v, hit = self._position_limits(q, v, v_prev)
             if hit:
                 status = max(status, Status.JOINT_LIMIT)
         tw = J_local @ v  # the final command's end-effector speed: blending in v_prev may have raised it
-        if ee_speed_excess(tw, p.max_ee_speed_mps, p.max_ee_angular_speed_radps) > 1.0:
+        excess = ee_speed_excess(tw, p.max_ee_speed_mps, p.max_ee_angular_speed_radps)
+        if excess > 1.0:
             v, over = self._ee_speed_pullback(J_local, q, v, v_prev, tw)
             st.ee_speed_over += over
-            status = max(status, Status.VELOCITY_CLAMPED)
+            if excess > 1.0 + STATUS_TOL:
+                status = max(status, Status.VELOCITY_CLAMPED)
         if not np.all(np.isfinite(v)):
             v = v_prev - np.clip(v_prev, -self.dv_max, self.dv_max)  # NaN guard: brake
             status = max(status, Status.REJECTED_INPUT)
@@ -344,16 +348,17 @@ class Controller:
         return lo, hi
 
     def _position_limits(self, q, v, v_prev):
-        """Each bounded joint's speed clipped to its _position_box. Returns (v, whether any joint was limited)."""
+        """Each bounded joint's speed clipped to its _position_box. Returns (v, whether any joint was limited by
+        more than STATUS_TOL of its acceleration bound: the status's)."""
         iv = self._iv
         lo, hi = self._position_box(q, v_prev)
         vi = v[iv]
         clipped = np.clip(vi, lo, hi)
-        hit = bool(np.any(clipped != vi))
-        if hit:
+        change = np.abs(clipped - vi)
+        if np.any(change):
             v = v.copy()
             v[iv] = clipped
-        return v, hit
+        return v, bool(np.any(change > STATUS_TOL * self.dv_max[iv]))
 
     def _ee_speed_pullback(self, J, q, v, v_prev, tw):
         """The final command v (within every joint limit) is over the end-effector speed limits at this q.

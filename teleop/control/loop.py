@@ -8,10 +8,21 @@ Invariant: executed_ticks + missed_deadlines == deadline_index + 1.
 
 Names follow loop-rate-limiters' RateLimiter (frequency, period, dt, slack, remaining(), sleep()).
 Times are seconds on the loop's monotonic clock unless a name ends in _us (microseconds).
+
+Real time (``realtime`` = "auto" or True; docs/RELIABILITY.md, "Real-time loop thread"): at start() the
+calling thread, which runs the loop, asks for SCHED_FIFO at ``priority`` with SCHED_RESET_ON_FORK (threads and
+processes started later are SCHED_OTHER), the process locks its memory (mlockall(MCL_CURRENT | MCL_FUTURE);
+MCL_CURRENT alone under a finite RLIMIT_MEMLOCK without CAP_IPC_LOCK, where MCL_FUTURE would make an allocation
+past the limit fail) and the thread is pinned to ``cpu`` ("auto": the last CPU it may run on). "auto" takes what
+is granted and reports the rest in ``fallback_reason``; True raises InputError when any of it is refused.
+stop() restores the previous policy, affinity and memory lock. A SCHED_FIFO loop busy-waits at most
+FIFO_SPIN_FRACTION of a period (``spin_s``), so that it sleeps through most of every period and never starves
+the threads and processes beside it.
 """
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import math
 import os
@@ -30,6 +41,77 @@ _POLICY_NAMES = {
     for n in ("SCHED_OTHER", "SCHED_BATCH", "SCHED_IDLE", "SCHED_FIFO", "SCHED_RR")
     if hasattr(os, n)
 }
+_RESET_ON_FORK = getattr(os, "SCHED_RESET_ON_FORK", 0)
+MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h>; mlockall has no os-module wrapper
+FIFO_SPIN_FRACTION = 0.25  # a SCHED_FIFO loop busy-waits at most this fraction of a period
+
+
+def policy_name(policy: int) -> str:
+    """"SCHED_FIFO" etc. of a policy number as os.sched_getscheduler returns it (SCHED_RESET_ON_FORK ignored)."""
+    policy &= ~_RESET_ON_FORK
+    return _POLICY_NAMES.get(policy, f"policy {policy}")
+
+
+def _status(field: str) -> str | None:
+    """The first word of a field of /proc/self/status, or None where there is none."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return line.split()[1]
+    except (OSError, IndexError):
+        pass
+    return None
+
+
+def _status_kb(field: str) -> int | None:
+    """A "kB" field of /proc/self/status (VmLck, VmRSS, VmSize), or None where there is none."""
+    v = _status(field)
+    return int(v) if v is not None and v.isdigit() else None
+
+
+def _lock_future_allowed() -> bool:
+    """Whether MCL_FUTURE can never make an allocation fail: CAP_IPC_LOCK (bit 14 of CapEff) or an unlimited
+    RLIMIT_MEMLOCK. Under a finite limit, every mapping made later counts against it, and one past it fails."""
+    try:
+        import resource
+
+        if resource.getrlimit(resource.RLIMIT_MEMLOCK)[0] == resource.RLIM_INFINITY:
+            return True
+    except (ImportError, AttributeError, OSError, ValueError):
+        pass
+    try:
+        return bool(int(_status("CapEff") or "0", 16) >> 14 & 1)
+    except ValueError:
+        return False
+
+
+def _limit(name: str) -> str:
+    """The soft limit `name` (e.g. "RLIMIT_RTPRIO") as text, for the reason of a refusal."""
+    try:
+        import resource
+
+        soft = resource.getrlimit(getattr(resource, name))[0]
+        return "unlimited" if soft == resource.RLIM_INFINITY else str(soft)
+    except (ImportError, AttributeError, OSError, ValueError):
+        return "unknown"
+
+
+_libc = None
+
+
+def _mlock_call(name: str, *args: int) -> int:
+    """libc's mlockall / munlockall: 0, or the errno of the refusal (ENOSYS where there is no such call)."""
+    global _libc
+    try:
+        if _libc is None:
+            _libc = ctypes.CDLL(None, use_errno=True)
+        fn = getattr(_libc, name)
+    except (OSError, AttributeError):
+        import errno
+
+        return errno.ENOSYS
+    return 0 if fn(*args) == 0 else ctypes.get_errno()
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,6 +138,8 @@ class LoopStats:
     gc_collections: int
     scheduler: str | None
     affinity: list[int] | None
+    memory_locked: bool | None = None
+    realtime_fallback: str | None = None
 
 
 class FixedRateLoop:
@@ -68,9 +152,17 @@ class FixedRateLoop:
       when more than gc_slack_s (default: half a period) is left before the deadline; at stop()
       gc.unfreeze() (unless objects were already frozen before start()) and re-enable gc if it was
       enabled before.
-    realtime: try SCHED_FIFO at `priority`; cpu: try to pin to that CPU. Failures fall back
-      quietly; `scheduler`, `affinity` and `fallback_reason` report what was obtained, and the
-      previous policy and affinity are restored at stop().
+    realtime: False (default), "auto" or True: at start(), SCHED_FIFO | SCHED_RESET_ON_FORK at
+      `priority` for the calling thread, mlockall(MCL_CURRENT | MCL_FUTURE) for the process (left
+      alone when some memory is locked already), and the pinning of `cpu`. "auto" falls back quietly
+      where refused; True raises InputError (after undoing what was obtained). `scheduler`,
+      `affinity`, `memory_locked` and `fallback_reason` report what was obtained and why not; stop()
+      restores the previous policy, affinity and memory lock (munlockall). The memory lock is the
+      process's: run one real-time loop per process at a time. probe() takes and gives back all of it
+      (the attributes then say what start() would obtain).
+    cpu: None (no pinning), a CPU number, or "auto": the last CPU the thread may run on when
+      realtime is "auto" or True, no pinning when it is False. An explicit CPU is pinned whatever
+      realtime is (a refusal is reported, or raised with realtime=True).
     clock: monotonic seconds; sleep(seconds); wall_clock: seconds since the epoch (read once).
     on_first_tick: called with no argument by run() after the first tick returns.
     """
@@ -78,7 +170,7 @@ class FixedRateLoop:
     def __init__(
         self, frequency: float = 1000.0, *, spin_margin_s: float = 2e-4, history: int = 2**17,
         manage_gc: bool = True, gc_slack_s: float | None = None,
-        realtime: bool = False, priority: int = 50, cpu: int | None = None,
+        realtime: bool | str = False, priority: int = 50, cpu: int | str | None = None,
         clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
         wall_clock: Callable[[], float] = time.time,
         on_first_tick: Callable[[], None] | None = None,
@@ -89,15 +181,18 @@ class FixedRateLoop:
             raise InputError(f"spin_margin_s must be >= 0 s, got {spin_margin_s!r}")
         if int(history) < 1:
             raise InputError(f"history must be >= 1 sample, got {history!r}")
-        if cpu is not None and int(cpu) < 0:
-            raise InputError(f"cpu must be None or a CPU number >= 0, got {cpu!r}")
+        if cpu is not None and cpu != "auto" and (isinstance(cpu, (bool, str)) or int(cpu) < 0):
+            raise InputError(f"cpu must be None, \"auto\" or a CPU number >= 0, got {cpu!r}")
+        if not (isinstance(realtime, bool) or realtime == "auto"):
+            raise InputError(f"realtime must be True, False or \"auto\", got {realtime!r}")
         self._frequency = float(frequency)
         self._period = 1.0 / self._frequency
         self.spin_margin_s = float(spin_margin_s)
         self.manage_gc = bool(manage_gc)
         self.gc_slack_s = self._period / 2 if gc_slack_s is None else float(gc_slack_s)
-        self.realtime, self.priority = bool(realtime), int(priority)
-        self.cpu = None if cpu is None else int(cpu)
+        self.realtime, self.priority = realtime, int(priority)
+        self.cpu = cpu if cpu is None or cpu == "auto" else int(cpu)
+        self.spin_s = self.spin_margin_s  # the margin in use: bounded by FIFO_SPIN_FRACTION under SCHED_FIFO
         self._clock, self._sleep, self._wall_clock = clock, sleep, wall_clock
         self._on_first_tick = on_first_tick
         self._history = int(history)
@@ -107,8 +202,10 @@ class FixedRateLoop:
         self.running = False
         self.scheduler: str | None = None  # policy obtained at the last start(), e.g. "SCHED_FIFO"
         self.affinity: list[int] | None = None  # CPUs allowed after the last start()
+        self.memory_locked: bool | None = None  # process memory locked during the last start()..stop()
         self.fallback_reason: str | None = None  # why realtime/cpu was not obtained, if it was not
         self._prev_sched = self._prev_affinity = None
+        self._munlock = False
         self._gc_active = self._gc_unfreeze = self._gc_was_enabled = False
         self._reset()
 
@@ -170,8 +267,18 @@ class FixedRateLoop:
         self.t0_monotonic_s = self._wake = t0
         self.executed_ticks = 1
 
+    def probe(self) -> None:
+        """Take and give back what start() takes of the OS (scheduling, memory lock, pinning) without starting:
+        with realtime=True, start()'s InputError when it is refused, before anything else is started."""
+        if self.running:
+            raise RuntimeError("FixedRateLoop.probe(): the loop is running")
+        try:
+            self._acquire_os()
+        finally:
+            self._release_os()
+
     def stop(self) -> None:
-        """Restore gc, scheduler and affinity. Counters and statistics are kept. Idempotent."""
+        """Restore gc, scheduler, affinity and memory lock. Counters and statistics are kept. Idempotent."""
         if not self.running:
             return
         self.running = False
@@ -181,39 +288,82 @@ class FixedRateLoop:
                 gc.unfreeze()
             if self._gc_was_enabled:
                 gc.enable()
-        if self._prev_affinity is not None:
-            with suppress(OSError):
-                os.sched_setaffinity(0, self._prev_affinity)
+        self._release_os()
+
+    def _release_os(self) -> None:
         if self._prev_sched is not None:
             with suppress(OSError):
                 os.sched_setscheduler(0, *self._prev_sched)
+        if self._prev_affinity is not None:
+            with suppress(OSError):
+                os.sched_setaffinity(0, self._prev_affinity)
+        if self._munlock:
+            _mlock_call("munlockall")
         self._prev_sched = self._prev_affinity = None
+        self._munlock = False
 
     def _acquire_os(self) -> None:
         self.scheduler = self.affinity = self.fallback_reason = None
-        reasons = []
-        if self.realtime:
+        self.memory_locked, self.spin_s = False, self.spin_margin_s
+        want = self.realtime is True or self.realtime == "auto"
+        reasons, notes = [], []
+        if want:
             try:
                 prev = (os.sched_getscheduler(0), os.sched_getparam(0))
                 fifo = os.SCHED_FIFO
                 lo, hi = os.sched_get_priority_min(fifo), os.sched_get_priority_max(fifo)
-                os.sched_setscheduler(0, fifo, os.sched_param(min(max(self.priority, lo), hi)))
-                self._prev_sched = prev
+                prio = min(max(self.priority, lo), hi)
+                try:
+                    os.sched_setscheduler(0, fifo | _RESET_ON_FORK, os.sched_param(prio))
+                except OSError as exc:
+                    reasons.append(f"SCHED_FIFO at priority {prio} refused ({exc.strerror or exc}; it needs "
+                                   f"CAP_SYS_NICE or RLIMIT_RTPRIO >= {prio}, which is {_limit('RLIMIT_RTPRIO')})")
+                else:
+                    self._prev_sched = prev
             except (OSError, AttributeError) as exc:
-                reasons.append(f"SCHED_FIFO: {exc!r}")
-        if self.cpu is not None:
+                reasons.append(f"SCHED_FIFO unavailable ({exc!r})")
+            locked_before = _status_kb("VmLck")
+            if locked_before:
+                self.memory_locked = True  # some memory is locked already: the caller's, left as it is
+            else:
+                future = _lock_future_allowed()
+                err = _mlock_call("mlockall", MCL_CURRENT | (MCL_FUTURE if future else 0))
+                if err == 0:
+                    self.memory_locked = self._munlock = True
+                    if not future:  # taken as is: not a refusal, realtime=true runs with it
+                        notes.append(f"mlockall without MCL_FUTURE (RLIMIT_MEMLOCK is finite, "
+                                     f"{_limit('RLIMIT_MEMLOCK')} B: memory mapped later is not locked)")
+                else:
+                    size = _status_kb("VmSize")
+                    reasons.append(f"mlockall refused ({os.strerror(err)}; it needs CAP_IPC_LOCK or RLIMIT_MEMLOCK "
+                                   f"above the process size, {'?' if size is None else size} kB, which is "
+                                   f"{_limit('RLIMIT_MEMLOCK')} B)")
+        cpu = self.cpu
+        if cpu == "auto":
+            cpu = None
+            if want:
+                try:
+                    cpu = max(os.sched_getaffinity(0))
+                except (OSError, AttributeError) as exc:
+                    reasons.append(f"affinity unavailable ({exc!r})")
+        if cpu is not None:
             try:
                 prev_aff = os.sched_getaffinity(0)
-                os.sched_setaffinity(0, {self.cpu})
+                os.sched_setaffinity(0, {cpu})
                 self._prev_affinity = prev_aff
             except (OSError, AttributeError) as exc:
-                reasons.append(f"affinity {{{self.cpu}}}: {exc!r}")
+                reasons.append(f"affinity {{{cpu}}} refused ({getattr(exc, 'strerror', None) or exc!r})")
         with suppress(OSError, AttributeError):
-            policy = os.sched_getscheduler(0)
-            self.scheduler = _POLICY_NAMES.get(policy, f"policy {policy}")
+            self.scheduler = policy_name(os.sched_getscheduler(0))
         with suppress(OSError, AttributeError):
             self.affinity = sorted(os.sched_getaffinity(0))
-        self.fallback_reason = "; ".join(reasons) or None
+        if self.scheduler == "SCHED_FIFO":
+            self.spin_s = min(self.spin_margin_s, FIFO_SPIN_FRACTION * self._period)
+        self.fallback_reason = "; ".join(reasons + notes) or None
+        if self.realtime is True and reasons:
+            self._release_os()
+            raise InputError(f"real-time loop required (realtime = true) but refused: {'; '.join(reasons)}. "
+                             "Grant it (README, Real-time scheduling) or use realtime = \"auto\" to run without it")
 
     def _index_after(self, t: float) -> int:
         """Smallest k >= 0 with t0 + k*period > t."""
@@ -244,7 +394,7 @@ class FixedRateLoop:
                 gc.collect(0)
                 self.gc_collections += 1
                 now = clock()
-            rest = d - now - self.spin_margin_s
+            rest = d - now - self.spin_s
             if rest > 0:
                 self._sleep(rest)
             now = clock()
@@ -334,5 +484,5 @@ class FixedRateLoop:
         return LoopStats(
             self._frequency, self.executed_ticks, self.deadline_index, self.missed_deadlines,
             *late, *comp, self.gc_collections, self.scheduler,
-            None if self.affinity is None else list(self.affinity),
+            None if self.affinity is None else list(self.affinity), self.memory_locked, self.fallback_reason,
         )

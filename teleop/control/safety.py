@@ -15,6 +15,13 @@ import numpy as np
 # whose fingerprint lacks it was made with version 1).
 ARITHMETIC_VERSION = 2
 
+# Where a decision of the tick would otherwise be taken by rounding noise (the numpy and the C++ paths agree to
+# ~1e-12, not bit for bit, so a comparison of two nearly equal numbers can go either way on the two paths). The
+# kernel exports the same values (_kernel.ERROR_FLOOR, STATUS_TOL, COND_DEADBAND; a test holds them equal).
+ERROR_FLOOR = 1e-12   # a task error |e| (m, rad) at or below this is zero: the step from it would be noise
+STATUS_TOL = 1e-9     # a limit shows in the status only when it changed the command by more than this (relative)
+COND_DEADBAND = 1e-9  # "moving away" from a singularity: cond fell by more than this fraction since the last tick
+
 
 def uniform_scale(v: np.ndarray, limit: np.ndarray) -> float:
     """The largest factor k <= 1 with |k v_i| <= limit_i for every i: one factor for all joints, so the

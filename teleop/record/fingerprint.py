@@ -11,7 +11,12 @@
                  ``cpu_count`` and ``cpu_affinity`` (os.sched_getaffinity, when available)
     blas         numpy.show_config(mode="dicts") "Build Dependencies" (BLAS/LAPACK name, version,
                  found, include/lib dirs...), or None on a numpy without it
+    blas_core    the kernels OpenBLAS chose at runtime for this CPU (its get_corename(), e.g. "Haswell",
+                 "SkylakeX"; a DYNAMIC_ARCH build picks them per CPU, and two cores can round differently
+                 with the same build), or None when numpy's BLAS is not a loaded OpenBLAS
     numpy_simd   numpy's SIMD extensions found at runtime (baseline and dispatched), when available
+    arithmetic_version   the controller arithmetic's version (teleop.control.safety.ARITHMETIC_VERSION, an
+                 integer bumped by any change that alters a tick's bits; the C++ kernel reports the same)
 Nothing here is read at import time; a missing piece is None, never an exception.
 """
 
@@ -25,7 +30,8 @@ import sys
 
 PACKAGES = ("numpy", "pin", "placo", "mcap", "mcap-ros2-support", "rerun-sdk", "teleop", "zstandard")
 KEYS = ("packages", "python", "python_implementation", "executable", "platform", "os_kernel", "machine",
-        "ik_kernel", "cpu_model", "cpu_flags", "cpu_count", "cpu_affinity", "blas", "numpy_simd")
+        "ik_kernel", "cpu_model", "cpu_flags", "cpu_count", "cpu_affinity", "blas", "blas_core", "numpy_simd",
+        "arithmetic_version")
 
 
 def _version(dist: str) -> str | None:
@@ -64,11 +70,39 @@ def _blas() -> tuple[dict | None, dict | None]:
     return cfg.get("Build Dependencies"), cfg.get("SIMD Extensions")
 
 
+def _blas_core() -> str | None:
+    """OpenBLAS's runtime core name, from the OpenBLAS library numpy loaded (found in /proc/self/maps)."""
+    try:
+        import ctypes
+
+        import numpy  # noqa: F401  (loads its BLAS)
+        with open("/proc/self/maps", encoding="utf-8", errors="replace") as f:
+            libs = sorted({line.split(None, 5)[5].strip() for line in f
+                           if "openblas" in line.lower() and len(line.split(None, 5)) == 6})
+        for path in libs:
+            lib = ctypes.CDLL(path)  # already loaded: the same handle
+            for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename",
+                         "openblas_get_corename64_", "openblas_get_corename"):
+                fn = getattr(lib, name, None)
+                if fn is not None:
+                    fn.restype = ctypes.c_char_p
+                    core = fn()
+                    return core.decode(errors="replace").strip() if core else None
+    except Exception:  # no /proc, no ctypes, an odd library: the field is None
+        return None
+    return None
+
+
 def _ik_kernel() -> str:
     try:
         return "compiled" if importlib.import_module("teleop.ik.kernel").available() else "numpy"
     except Exception:
         return "numpy"
+
+
+def _arithmetic_version() -> int:
+    from teleop.control.safety import ARITHMETIC_VERSION
+    return ARITHMETIC_VERSION
 
 
 def fingerprint(ik_kernel: str | None = None) -> dict:
@@ -94,5 +128,7 @@ def fingerprint(ik_kernel: str | None = None) -> dict:
         "cpu_count": os.cpu_count(),
         "cpu_affinity": affinity,
         "blas": blas,
+        "blas_core": _blas_core(),
         "numpy_simd": simd,
+        "arithmetic_version": _arithmetic_version(),
     }

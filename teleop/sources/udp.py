@@ -14,7 +14,7 @@ from urllib.parse import urlsplit
 
 from teleop.errors import InputError, TeleopError
 from teleop.sources.base import Target
-from teleop.stream import MAX_DATAGRAM_BYTES, SessionGate, StreamCounters, admit_payload
+from teleop.stream import MAX_DATAGRAM_BYTES, MAX_POSITION_M, SessionGate, StreamCounters, admit_payload
 
 DEFAULT_RCVBUF_BYTES = 256 * 1024  # Linux doubles it and caps it at net.core.rmem_max
 _SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
@@ -46,6 +46,8 @@ class UdpSource:
     rcvbuf_bytes: requested SO_RCVBUF.
     allow: optional allowlist of sender addresses or networks ("127.0.0.1", "10.0.0.0/24", "::1"); a
       datagram from any other address is read and rejected as "not-allowed" (None: any sender).
+    max_position_m: the position bound (teleop.stream.SessionGate): a target farther than this from the
+      origin (relative mode: from the session's engage position) is rejected as "out-of-range".
     Receive times: with the default clock (time.monotonic) on Linux, each datagram's receive_time_s is
     the kernel's receive timestamp (SO_TIMESTAMPNS) mapped onto time.monotonic, so the delay between a
     datagram's arrival and the tick that applies it is measured, not hidden by the poll; otherwise (an
@@ -54,11 +56,12 @@ class UdpSource:
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, max_per_poll: int = 64,
                  clock=time.monotonic, session: str | None = None,
-                 rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES, allow=None):
+                 rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES, allow=None, max_position_m: float = MAX_POSITION_M):
         if type(port) is not int or not 0 <= port <= 65535:
             raise InputError(f"port must be an int in 0..65535, got {port!r}")
         if type(max_per_poll) is not int or max_per_poll < 1:
             raise InputError(f"max_per_poll must be an int >= 1, got {max_per_poll!r}")
+        gate = SessionGate(pinned=session, max_position_m=max_position_m)  # checks the bound before binding
         try:
             family, _, _, _, sockaddr = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
         except socket.gaierror as exc:
@@ -99,7 +102,7 @@ class UdpSource:
             raise InputError(f"bad sender allowlist entry: {exc}") from None
         self._sender = None
         self.counters = StreamCounters()
-        self._gate = SessionGate(pinned=session)
+        self._gate = gate
         self._clock = clock
         self._bufsize = MAX_DATAGRAM_BYTES + 1  # a longer datagram arrives truncated to this: oversized
         self._closed = False

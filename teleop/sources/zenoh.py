@@ -33,7 +33,7 @@ from collections import deque
 
 from teleop.errors import InputError, TeleopError
 from teleop.sources.base import Target
-from teleop.stream import MAX_DATAGRAM_BYTES, SessionGate, StreamCounters, admit_payload
+from teleop.stream import MAX_DATAGRAM_BYTES, MAX_POSITION_M, SessionGate, StreamCounters, admit_payload
 from teleop.zenoh_net import Endpoints, check_key, open_session, parse_zenoh_url
 
 
@@ -44,11 +44,12 @@ class ZenohSource:
     session: an open zenoh.Session (the run's, teleop.zenoh_net.ZenohNode.session); close() undeclares the
       subscriber and leaves the session to its owner. ZenohSource.open(key, endpoints) opens its own.
     max_per_poll: the receive buffer (newest payloads kept) and the most read per poll().
-    clock, session_id (pin one sender session id; others are "wrong-session"): as UdpSource.
+    clock, session_id (pin one sender session id; others are "wrong-session"), max_position_m (the position
+      bound: beyond it "out-of-range"): as UdpSource.
     """
 
     def __init__(self, key: str, session, max_per_poll: int = 64, clock=time.monotonic,
-                 session_id: str | None = None):
+                 session_id: str | None = None, max_position_m: float = MAX_POSITION_M):
         import zenoh
 
         if type(max_per_poll) is not int or max_per_poll < 1:
@@ -56,7 +57,7 @@ class ZenohSource:
         self.key = check_key(key, "zenoh target key")
         self.max_per_poll = max_per_poll
         self.counters = StreamCounters()
-        self._gate = SessionGate(pinned=session_id)
+        self._gate = SessionGate(pinned=session_id, max_position_m=max_position_m)
         self._clock = clock
         self._stamp = clock is time.monotonic
         self._queue: deque = deque(maxlen=max_per_poll)

@@ -560,6 +560,11 @@ enum Status { OK = 0, INTERPOLATED, EXTRAPOLATED, VELOCITY_CLAMPED, SINGULAR_SLO
 enum Mode { TRACK = 0, HOLD = 1, HALT = 2 };
 enum Kind { K_INTERPOLATED = 0, K_EXTRAPOLATED = 1, K_HELD = 2, K_NONE = 3 };
 
+// teleop.control.safety's guards against decisions taken by rounding noise (the same values; a test holds them equal)
+constexpr double ERROR_FLOOR = 1e-12;   // a task error |e| at or below this is zero
+constexpr double STATUS_TOL = 1e-9;     // a limit shows in the status only above this relative change
+constexpr double COND_DEADBAND = 1e-9;  // moving away: cond fell by more than this fraction
+
 struct CtlParams {  // ControllerParams
   double dt = 0.001;
   int method = DLS;
@@ -805,6 +810,8 @@ struct Controller {
             st.err_rot_rad = e.tail<3>().norm();
             rot_done = true;
           }
+          // at the goal to rounding: no step (teleop.control.safety.ERROR_FLOOR)
+          if (e.squaredNorm() <= ERROR_FLOOR * ERROR_FLOOR) e.setZero();
           st.iterations = k + 1;
           const double n = e.head<3>().norm();
           if (n > p.max_error_m) e *= p.max_error_m / n;
@@ -874,9 +881,9 @@ struct Controller {
     const double k_c = std::min({1.0, p.max_ee_speed_mps / std::sqrt(std::max(lin, 1e-300)),
                                  p.max_ee_angular_speed_radps / std::sqrt(std::max(ang, 1e-300))});
     v_des *= k_c;
-    if (k_v < 1.0 || k_c < 1.0) status = std::max(status, (int)VELOCITY_CLAMPED);
+    if (k_v < 1.0 - STATUS_TOL || k_c < 1.0 - STATUS_TOL) status = std::max(status, (int)VELOCITY_CLAMPED);
     if (st.mode != HALT && st.has_goal) {
-      const bool away = cond < st.cond_prev;
+      const bool away = cond < st.cond_prev * (1.0 - COND_DEADBAND);
       double k_s = singularity_scale(cond, p.cond_slowdown, p.cond_halt, away);
       if (st.singular_halt && cond > p.cond_slowdown && !away) k_s = 0.0;
       st.singular_halt = k_s == 0.0;
@@ -890,20 +897,24 @@ struct Controller {
     v = v_des - st.v;  // dv
     const double k_a = uniform_scale(v, dv_max);
     v = st.v + k_a * v;
-    if (k_a < 1.0 && status < VELOCITY_CLAMPED) status = VELOCITY_CLAMPED;
+    if (k_a < 1.0 - STATUS_TOL && status < VELOCITY_CLAMPED) status = VELOCITY_CLAMPED;
     position_box(q, st.v);
     bool hit = false;
     for (size_t k = 0; k < iq.size(); ++k) {
       const double vi = v(iv[k]);
       const double c = std::min(std::max(vi, box_lo(k)), box_hi(k));
-      if (c != vi) { hit = true; v(iv[k]) = c; }
+      if (c != vi) {
+        if (std::abs(c - vi) > STATUS_TOL * dv_max(iv[k])) hit = true;
+        v(iv[k]) = c;
+      }
     }
     if (hit) status = std::max(status, (int)JOINT_LIMIT);
     // the final command's end-effector speed: blending in v_prev may have raised it (Controller._ee_speed_pullback)
     tw.noalias() = Jl0 * v;
-    if (ee_speed_excess(tw) > 1.0) {
+    const double excess = ee_speed_excess(tw);
+    if (excess > 1.0) {
       st.ee_speed_over += ee_speed_pullback(st.v);
-      status = std::max(status, (int)VELOCITY_CLAMPED);
+      if (excess > 1.0 + STATUS_TOL) status = std::max(status, (int)VELOCITY_CLAMPED);
     }
     if (!v.allFinite()) {
       for (Eigen::Index i = 0; i < v.size(); ++i)
@@ -1409,6 +1420,9 @@ NB_MODULE(_kernel, m) {
   // The controller arithmetic's version: bumped by any change that alters a tick's bits; equal to the numpy
   // path's (teleop.control) and recorded in every log's fingerprint (tests check the two agree).
   m.attr("ARITHMETIC_VERSION") = 2;
+  m.attr("ERROR_FLOOR") = ERROR_FLOOR;
+  m.attr("STATUS_TOL") = STATUS_TOL;
+  m.attr("COND_DEADBAND") = COND_DEADBAND;
   m.def("method_id", &method_id);
 
   nb::class_<StepParams>(m, "StepParams")
