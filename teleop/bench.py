@@ -1,7 +1,8 @@
 """Benchmarks. Each returns a plain, JSON-serialisable dict; a format_* function turns it into a table.
 
-- ``bench_ik``: offline IK, every step method that fits J's shape and placo, on the same seeded poses,
-  the same starts and the same tolerances, each result judged with the same measure.
+- ``bench_ik``: offline IK, solve()'s defaults (dls on the kernel and the numpy path, DEFAULT_RESTARTS restarts)
+  or every step method that fits J's shape, beside placo and TRAC-IK, on the same seeded poses, the same starts
+  and the same tolerances, each result judged with the same measure.
 - ``bench_tick``: the controller's per-tick time (q and target in, command out) for every method beside
   placo's per-tick QP step, on the same moving target with the same limits, interleaved tick by tick in
   one run, with the tracking error beside the time (speed is not bought with accuracy).
@@ -42,13 +43,14 @@ from teleop.control.loop import FixedRateLoop
 from teleop.control.shaping import ShapingState, shape as shape_reference
 from teleop.errors import InputError, TeleopError
 from teleop.ik import kernel as kernel_mod
-from teleop.ik.methods import METHODS, StepState, methods_for
-from teleop.ik.solve import IKResult, run_restarts, solve
+from teleop.ik.methods import METHODS, methods_for
+from teleop.ik.solve import DEFAULT_RESTARTS, IKResult, run_restarts, solve
 from teleop.ik.tasks import make_task
 from teleop.linalg import shape_kind
 from teleop.pose import pose_errors
 from teleop.record.recorder import sink_factory
 from teleop.robot import Robot
+from teleop.robots import resolve as resolve_robot
 from teleop.runner import Run, controller_params, loop_cpu, make_recorder, run as run_live, scripted_trajectory
 from teleop.sim import SimulatedArm
 from teleop.sources.scripted import ScriptedSource
@@ -57,6 +59,7 @@ DEFAULT_ROBOT = Path(__file__).resolve().parent.parent / "configs" / "robots" / 
 PLACO = "placo"
 PLACO_TASKS = ("pose", "position")
 PLACO_MAX_ITERS = 100          # as our Newton-type methods
+SOLVE_METHOD = "dls"           # solve()'s default method: bench_ik's row when no methods are named
 NEAR_RADIUS = 0.5              # rad (or m): the "near" start is the target q plus U(-r, r) per joint, clamped
 TICK_DT = 0.001                # s: the control period of bench_tick (1 kHz, as `teleop run`)
 TICK_WARMUP = 500              # untimed ticks before the timed ones
@@ -142,7 +145,7 @@ def _pct(x, p: float) -> float:
 
 
 def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=None, task: str = "pose",
-             restarts: int = 0, start: str = "middle", json: bool = False, tol_pos: float = 1e-6,
+             restarts: int | None = None, start: str = "middle", json: bool = False, tol_pos: float = 1e-6,
              tol_rot: float = 1e-5, progress: bool = True, paths=None, tracik_timeout: float | None = None) -> dict:
     """Offline IK on n seeded random reachable poses, for each method, placo and (when pytracik is
     installed: `make bench`) TRAC-IK.
@@ -155,11 +158,14 @@ def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=N
     T_world_ee = fk(q_i) (its position, m, for task "position"). Starts: "middle" (``robot.middle()``, a
     cold start) or "near" (q_i plus a seeded U(-0.5, 0.5) rad per joint, clamped: a warm start as in
     teleoperation). Every method gets the same targets, starts, tolerances (tol_pos m, tol_rot rad) and
-    restarts (solve's, with seed + i); placo (pose and position tasks only) restarts from the same random
-    starts. Time: time.perf_counter around the whole solve (target in, q out), in s.
-    `methods`: names from teleop.ik.methods.METHODS and "placo"; default every method that fits J's shape,
-    and placo when it supports the task. `json`: also keep the per-pose samples (converged, iterations,
-    time) in the result.
+    restarts (solve's, with seed + i; default solve()'s DEFAULT_RESTARTS, each solve stopping at the first
+    attempt within the tolerances) and solve()'s other defaults (its step parameters); placo (pose and position
+    tasks only) restarts from the same random starts. Time: time.perf_counter around the whole solve (target
+    in, q out), in s.
+    `methods`: names from teleop.ik.methods.METHODS, "placo" and "trac-ik", or "all" (every method that fits
+    J's shape, placo, TRAC-IK); default solve()'s method (dls) beside placo when it supports the task and
+    TRAC-IK when installed (pose task). `json`: also keep the per-pose samples (converged, iterations, time)
+    in the result.
     Per method: success rate, iterations (median, p95, over all poses), time (median, p95), errors, status
     counts, and ``median_time_vs_placo`` = its median time / placo's (> 1: slower than placo).
     """
@@ -171,9 +177,16 @@ def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=N
     if n < 1:
         raise InputError(f"n must be at least 1, got {n}")
     from teleop.ik import tracik
-    names = list(methods) if methods else ([m for m in METHODS if METHODS[m].accepts(shape)]
-                                           + ([PLACO] if task in PLACO_TASKS else [])
-                                           + ([tracik.METHOD] if task == "pose" and tracik.available() else []))
+    restarts = DEFAULT_RESTARTS if restarts is None else int(restarts)
+    if restarts < 0:
+        raise InputError(f"restarts must be >= 0, got {restarts}")
+    if isinstance(methods, str):
+        methods = [m.strip() for m in methods.split(",") if m.strip()]
+    everything = bool(methods) and list(methods) == ["all"]
+    ours = [m for m in METHODS if METHODS[m].accepts(shape)] if everything else [SOLVE_METHOD]
+    names = list(methods) if methods and not everything else (
+        ours + ([PLACO] if task in PLACO_TASKS else [])
+        + ([tracik.METHOD] if task == "pose" and tracik.available() else []))
     for name in names:
         if name == tracik.METHOD:
             if task != "pose" or not tracik.available():
@@ -221,23 +234,28 @@ def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=N
             return trac.solve(targets[i], starts[i], tol_pos, tol_rot,
                               timeout=tracik_timeout or tracik.DEFAULT_TIMEOUT)
         return solve(robot, targets[i], method=name, task=tk, q0=starts[i], restarts=restarts,
-                     seed=seed + i, tol_pos=tol_pos, tol_rot=tol_rot, state=StepState(),
+                     seed=seed + i, tol_pos=tol_pos, tol_rot=tol_rot,
                      kernel="on" if path == "compiled" else "off")
 
     rows = {}
     for label, name, path in lanes:
         run(name, path, 0)  # warm-up (first-call costs), not recorded
-        conv, iters, times, pe, re, status = [], [], [], [], [], {}
+        conv, iters, times, pe, re, status, stops = [], [], [], [], [], {}, {}
         every = max(1, n // 10)
         for i in range(n):
             t0 = time.perf_counter()
             res = run(name, path, i)
             times.append(time.perf_counter() - t0)
-            conv.append(bool(res.converged))
+            # success: within the tolerances (on a tall task "converged" also covers a least-squares optimum above
+            # them, which is no solution of a reachable pose)
+            conv.append(bool(res.converged) and res.pos_err <= tol_pos and res.rot_err <= tol_rot)
             iters.append(int(res.iterations))
             pe.append(float(res.pos_err))
             re.append(float(res.rot_err))
             status[res.status] = status.get(res.status, 0) + 1
+            stop = getattr(res, "stop_reason", "")
+            if stop:
+                stops[stop] = stops.get(stop, 0) + 1
             if progress and ((i + 1) % every == 0 or i + 1 == n):
                 print(f"bench ik: {label:<16} {i + 1}/{n}", file=sys.stderr, flush=True)
         row = {"success_rate": float(np.mean(conv)), "converged": int(np.sum(conv)),
@@ -245,7 +263,7 @@ def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=N
                "time_s": {"median": _pct(times, 50), "p95": _pct(times, 95), "mean": float(np.mean(times))},
                "pos_err_m": {"median": _pct(pe, 50), "max": float(max(pe))},
                "rot_err_rad": {"median": _pct(re, 50), "max": float(max(re))},
-               "status": status,
+               "status": status, "stop_reasons": stops,
                "max_iters": (PLACO_MAX_ITERS if name == PLACO else None if name == tracik.METHOD
                              else METHODS[name].max_iters),
                "method": name, "path": path}
@@ -288,6 +306,8 @@ def format_ik_table(d: dict) -> str:
 
     for name, r in d["methods"].items():
         st = ", ".join(f"{k} {c}" for k, c in sorted(r["status"].items()))
+        if r.get("stop_reasons") and set(r["stop_reasons"]) != {"converged"}:  # why they stopped, unless all solved
+            st += "; stopped: " + ", ".join(f"{k} {c}" for k, c in sorted(r["stop_reasons"].items()))
         lines.append(f"{name:<18} {100 * r['success_rate']:>7.1f}% {r['iterations']['median']:>9.0f} "
                      f"{r['iterations']['p95']:>6.0f} {1e3 * r['time_s']['median']:>12.3f} "
                      f"{1e3 * r['time_s']['p95']:>9.3f} {x(r.get('median_time_vs_placo')):>9} "
@@ -668,7 +688,8 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
     if record:
         goal["dropped_records"] = LOOP_GOAL_DROPS
     return {"benchmark": "loop", "rate_hz": float(rate_hz), "duration_s": float(duration_s), "method": method,
-            "robot": str(cfg.robot.urdf), "ee": cfg.robot.ee, "source": "scripted figure8", "record": bool(record),
+            "robot": str(cfg.robot.urdf), "ee": resolve_robot(cfg.robot.urdf, cfg.robot.ee or None)[1],
+            "source": "scripted figure8", "record": bool(record),
             "record_settings": {k: getattr(cfg.record, k) for k in ("mcap", "rerun", "tf_every", "ring_rows",
                                                                     "flush_s")} if record else None,
             "spin_margin_s": cfg.loop.spin_margin_s, "realtime_requested": cfg.loop.realtime,

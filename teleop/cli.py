@@ -19,10 +19,24 @@ ROBOTS_DIR = Path(__file__).resolve().parent.parent / "configs" / "robots"
 DEFAULT_ROBOT = ROBOTS_DIR / "arm7.urdf"
 
 
-def _robot(path: str | None, ee: str | None):
-    from teleop.robot import Robot
+def _robot(name_or_path: str | None, ee: str | None):
+    """The Robot of --robot NAME|PATH (a preset of teleop.robots, or a URDF; default arm7) and --ee FRAME."""
+    return _robot_preset(name_or_path, ee)[0]
 
-    return Robot.from_urdf(path or DEFAULT_ROBOT, ee or "ee")
+
+def _robot_preset(name_or_path: str | None, ee: str | None):
+    from teleop.robots import load_preset
+
+    return load_preset(name_or_path or DEFAULT_ROBOT, ee or None)
+
+
+ROBOT_HELP = "a robot preset (teleop robots: panda, ur5, so101, ...) or a URDF path (default: arm7)"
+EE_HELP = "end-effector frame (default: the preset's; 'ee' for a URDF path)"
+
+
+def _robot_flags(s, what: str = "") -> None:
+    s.add_argument("--robot", metavar="NAME|PATH", help=what + ROBOT_HELP)
+    s.add_argument("--ee", metavar="FRAME", help=what + EE_HELP)
 
 
 def _emit(args, obj: dict, text: str) -> None:
@@ -41,16 +55,30 @@ def cmd_methods(args) -> int:
     return 0
 
 
+# ------------------------------------------------------------------ teleop robots
+def cmd_robots(args) -> int:
+    from teleop.config import FIELDS
+    from teleop.robots import COND_MARGIN, format_table, table
+
+    slowdown = FIELDS["safety.cond_slowdown"].default
+    rows = table(slowdown)
+    _emit(args, {"robots": rows, "cond_slowdown": slowdown, "cond_limit": COND_MARGIN * slowdown}, format_table(rows))
+    return 0
+
+
 # ------------------------------------------------------------------ teleop ik
 def cmd_ik(args) -> int:
     from teleop.ik.methods import StepState
     from teleop.ik.solve import solve
     from teleop.pose import parse_pose, pq_from_se3
 
-    robot = _robot(args.robot, args.ee)
+    from teleop.robots import start_pose
+
+    robot, preset = _robot_preset(args.robot, args.ee)
     T = parse_pose(args.target)
     target = T if args.task == "pose" else T.translation
-    q0 = None if args.q0 is None else np.array([float(x) for x in args.q0.replace(",", " ").split()])
+    q0 = (start_pose(robot, preset).q if args.q0 is None
+          else np.array([float(x) for x in args.q0.replace(",", " ").split()]))
     res = solve(robot, target, method=args.method, task=args.task, alpha=args.alpha, max_iters=args.max_iters,
                 restarts=args.restarts, seed=args.seed, q0=q0, tol_pos=args.tol_pos, tol_rot=args.tol_rot,
                 state=StepState(damping=args.damping), kernel=args.kernel)
@@ -154,7 +182,7 @@ def _run_config(args):
 
     sets = list(args.set or [])
     for flag, key in (("rate", "loop.rate_hz"), ("duration", "run.duration_s"), ("method", "ik.method"),
-                      ("alpha", "ik.alpha")):
+                      ("alpha", "ik.alpha"), ("robot", "robot.urdf"), ("ee", "robot.ee")):
         v = getattr(args, flag, None)
         if v is not None:
             sets.append(f"{key}={v}")
@@ -209,13 +237,13 @@ def cmd_run(args) -> int:
                                              ("--serve-grpc-port", args.serve_grpc_port)))
     cfg = _run_config(args)
     built = Run.build(cfg)
+    say = sys.stderr if args.json else sys.stdout
     where = (f"udp://{built.source.address[0]}:{built.source.address[1]}" if cfg.source.kind == "udp"
              else f"scripted:{cfg.source.trajectory}")
     if cfg.source.kind == "zenoh":
         where = f"zenoh:{cfg.zenoh.target_key} ({built.net.endpoints.describe()})"
     if built.net is not None and publishes_state(cfg):
         where += f"; state on zenoh:{state_prefix(cfg.zenoh.target_key, cfg.zenoh.state_prefix)}/state"
-    say = sys.stderr if args.json else sys.stdout
     serve, live = None, ""
     if args.serve:
         from teleop.record.rerun_sink import serve_url
@@ -223,8 +251,10 @@ def cmd_run(args) -> int:
         serve = {"bind": args.serve_bind, "grpc_port": args.serve_grpc_port, "web_port": args.serve_port}
         live = (f"teleop run: live view at {serve_url(serve)}" + (f" (listening on {args.serve_bind}: open it with "
                 f"this machine's address)" if args.serve_bind != "127.0.0.1" else "") + "\n")
+    start = (f"teleop run: start pose: {built.start.reason}; q = "   # after the first-tick line, which callers wait for
+             f"[{', '.join(f'{x:.4g}' for x in built.start.q)}]")
     first = lambda: print(f"{live}teleop run: first tick done; {cfg.loop.rate_hz:g} Hz, "  # noqa: E731
-                          f"method {cfg.ik.method}, source {where}", file=say, flush=True)
+                          f"method {cfg.ik.method}, source {where}\n{start}", file=say, flush=True)
     summary = run(cfg, out_dir=_out_dir(cfg, args.out), on_first_tick=first, built=built, live_viewer=args.viewer,
                   serve=serve)
     _emit(args, summary, format_summary(summary))
@@ -324,16 +354,23 @@ def cmd_demo(args) -> int:
     from teleop.config import load
     from teleop.runner import Run, format_summary, run
 
+    from teleop.robots import demo_amplitude_m
+
     if args.offline:
         return _offline_demo(args)
-    cfg = load(None, ["source.kind=udp", "source.url=udp://127.0.0.1:0", f"run.duration_s={args.duration + 1}"])
+    sets = ["source.kind=udp", "source.url=udp://127.0.0.1:0", f"run.duration_s={args.duration + 1}"]
+    sets += [f"robot.urdf={args.robot}"] * bool(args.robot) + [f"robot.ee={args.ee}"] * bool(args.ee)
+    cfg = load(None, sets)
     built = Run.build(cfg)
     port = built.source.address[1]
+    amplitude = demo_amplitude_m(cfg.robot.urdf)
     cmd = [sys.executable, "-m", "teleop.cli", "stream", "--to", f"udp://127.0.0.1:{port}", "--trajectory",
            "figure8", "--rate", "60", "--jitter", "0.003", "--duration", str(args.duration), "--mode", "relative",
-           "--amplitude", "0.1", "--period", "5"]
+           "--amplitude", f"{amplitude!r}", "--period", "5"]
     print(f"teleop demo: live teleop of {built.robot.model.name} at {cfg.loop.rate_hz:g} Hz; a streamer process "
-          f"sends a 60 Hz figure-8 (relative mode) to udp://127.0.0.1:{port} for {args.duration:g} s", flush=True)
+          f"sends a 60 Hz figure-8 of amplitude {amplitude:g} m (relative mode) to udp://127.0.0.1:{port} for "
+          f"{args.duration:g} s", flush=True)
+    print(f"teleop demo: start pose: {built.start.reason}", flush=True)
     print(f"teleop demo: IK method {cfg.ik.method} on the {built.controller.path} path"
           + ("" if built.controller.path == "compiled" else " (the C++ kernel is not in use)"), flush=True)
     sender = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
@@ -365,21 +402,24 @@ def _process_age_s() -> float | None:
 
 
 def _offline_demo(args) -> int:
-    """Offline IK on the 7-DoF arm, every method, with a summary."""
+    """Offline IK on the 7-DoF arm (or --robot), every method, with a summary."""
     from teleop.ik.methods import METHODS
     from teleop.ik.solve import solve
+    from teleop.robots import start_pose
 
-    robot = _robot(None, None)
+    robot, preset = _robot_preset(args.robot, args.ee)
+    start = start_pose(robot, preset)
     rng = np.random.default_rng(args.seed)
     targets = [robot.fk(robot.random_q(rng)) for _ in range(args.n)]
     print(f"teleop demo --offline: IK on {robot.model.name} ({robot.nv} joints, ee frame {robot.ee_frame!r}), "
-          f"{args.n} random reachable poses, cold start at mid-range, up to 10 seeded restarts")
+          f"{args.n} random reachable poses, cold start at the start pose ({start.source}), up to 10 seeded restarts")
     print(f"{'method':<11} {'solved':>7} {'restarts':>9} {'iters med':>10} {'pos err max':>12} {'rot err max':>12}")
     for m in METHODS.values():
         if not m.accepts((6, robot.nv)):
-            print(f"{m.name:<11} {'-':>7}  (needs a {' or '.join(sorted(m.shapes))} Jacobian; this task is 6x7)")
+            print(f"{m.name:<11} {'-':>7}  (needs a {' or '.join(sorted(m.shapes))} Jacobian; this task is "
+                  f"6x{robot.nv})")
             continue
-        res = [solve(robot, T, method=m.name, restarts=10, seed=i) for i, T in enumerate(targets)]
+        res = [solve(robot, T, method=m.name, restarts=10, seed=i, q0=start.q) for i, T in enumerate(targets)]
         ok = [r for r in res if r.converged]
         print(f"{m.name:<11} {len(ok):>3}/{len(res):<3} {sum(r.restarts_used for r in res):>9} "
               f"{np.median([r.iterations for r in res]):>10.0f} {max(r.pos_err for r in res):>12.2e} "
@@ -399,22 +439,28 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleop", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
 
+    s = sub.add_parser("robots", help="list the robot presets: DoF, ee frame, home pose and its conditioning, files")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_robots)
+
     s = sub.add_parser("methods", help="list the IK methods and the Jacobian shapes they accept")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_methods)
 
     s = sub.add_parser("ik", help="solve IK offline for one target pose")
-    s.add_argument("--robot", help=f"URDF path (default {DEFAULT_ROBOT.relative_to(ROBOTS_DIR.parent.parent)})")
-    s.add_argument("--ee", help="end-effector frame (default 'ee')")
+    _robot_flags(s)
     s.add_argument("--task", choices=["pose", "position"], default="pose")
     s.add_argument("--target", required=True, help='"x y z qx qy qz qw" (m, quaternion xyzw) or "x y z"')
     s.add_argument("--method", default="dls")
     s.add_argument("--alpha", type=float, help="partial-step factor (default: the method's)")
-    s.add_argument("--damping", type=float, default=3e-3, help="dls lambda")
+    s.add_argument("--damping", type=float, default=1e-4,
+                   help="dls: the damping floor lambda (default 1e-4, solve()'s OFFLINE_DAMPING; the controller's: "
+                        "3e-3)")
     s.add_argument("--max-iters", type=int)
-    s.add_argument("--restarts", type=int, default=10)
+    s.add_argument("--restarts", type=int, help="seeded random restarts, stopping at the first attempt within the "
+                                                 "tolerances (default: solve()'s DEFAULT_RESTARTS, 30)")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--q0", help="start configuration, nq numbers (default: mid-range)")
+    s.add_argument("--q0", help="start configuration, nq numbers (default: the robot's start pose, teleop robots)")
     s.add_argument("--tol-pos", type=float, default=1e-6, help="m")
     s.add_argument("--tol-rot", type=float, default=1e-5, help="rad")
     s.add_argument("--kernel", choices=["auto", "on", "off"], default="auto",
@@ -431,8 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("what", choices=["ik", "tick", "loop", "record", "zenoh", "filters", "serve", "replay"])
     s.add_argument("--scenarios", help="filters: comma-separated scenario names (default: the noisy ones)")
     s.add_argument("--seeds", help="filters: also run each scenario's filter with these source seeds (e.g. 2,3,4)")
-    s.add_argument("--robot", help="URDF path (default configs/robots/arm7.urdf)")
-    s.add_argument("--ee", help="end-effector frame (default 'ee')")
+    _robot_flags(s, "ik, tick, loop, record: ")
     s.add_argument("--n", type=int, help="ik: number of poses (default 1000); tick: same as --ticks")
     s.add_argument("--ticks", type=int, help="tick: timed ticks per method (default 20000)")
     s.add_argument("--warmup", type=int, default=500, help="tick: untimed ticks before the timed ones")
@@ -461,12 +506,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--cpu", default="auto", help="loop: loop.cpu, the loop thread's CPU (default auto: the last one "
                                                  "with real time on; -1: no pinning)")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--methods", help="comma-separated; ik: methods and/or placo (default: every method that "
-                                     "fits, and placo); tick: methods (default: every method that fits), placo "
+    s.add_argument("--methods", help="comma-separated; ik: methods, placo and/or trac-ik, or all (default: solve()'s "
+                                     "dls, placo, and trac-ik when installed; all: every method that fits too); "
+                                     "tick: methods (default: every method that fits), placo "
                                      "always runs beside them; loop, record: one method (default dls)")
     s.add_argument("--task", choices=["pose", "position"], default="pose", help="ik")
     s.add_argument("--start", choices=["middle", "near"], default="middle", help="ik")
-    s.add_argument("--restarts", type=int, default=0, help="ik: seeded random restarts per pose (default 0)")
+    s.add_argument("--restarts", type=int, help="ik: seeded random restarts per pose (default: solve()'s, 30)")
     s.add_argument("--tracik-timeout", type=float, help="ik: TRAC-IK's time limit per solve, s (default 0.005)")
     s.add_argument("--paths", help="ik, tick: IK code paths, comma-separated: compiled (the C++ kernel), numpy "
                                    "(the reference); default both when the kernel is built")
@@ -475,6 +521,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("run", help="the live teleop loop on the simulated arm")
     s.add_argument("--config", help="TOML config (default: built-in defaults, see configs/default.toml)")
+    s.add_argument("--robot", metavar="NAME|PATH", help=ROBOT_HELP + " (robot.urdf)")
+    s.add_argument("--ee", metavar="FRAME", help=EE_HELP + " (robot.ee)")
     s.add_argument("--source", help="udp://127.0.0.1:PORT, zenoh:KEY (endpoints: [zenoh] / --set zenoh.listen=...) "
                                     "or scripted:NAME (circle, figure8, line, waypoints, hold)")
     s.add_argument("--rate", type=float, help="loop rate, Hz (loop.rate_hz)")
@@ -543,7 +591,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("demo", help="the main job: a 60 Hz figure-8 streamed over UDP to a live run")
     s.add_argument("--duration", type=float, default=10.0, help="s of streaming")
-    s.add_argument("--offline", action="store_true", help="offline IK on the 7-DoF arm instead")
+    s.add_argument("--offline", action="store_true", help="offline IK on the 7-DoF arm (or --robot) instead")
+    _robot_flags(s)
     s.add_argument("--n", type=int, default=20, help="--offline: number of poses")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(fn=cmd_demo)

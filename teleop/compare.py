@@ -89,6 +89,7 @@ from teleop.errors import InputError, TeleopError
 from teleop.ik.methods import METHODS, methods_for
 from teleop.pose import pose_errors
 from teleop.robot import Robot
+from teleop.robots import load_preset, start_pose
 from teleop.runner import TRAJ_PARAM, controller_params, scripted_trajectory
 from teleop.sim import SimulatedArm
 from teleop.sources.scripted import ScriptedSource
@@ -155,10 +156,11 @@ def _with_overrides(cfg: Config, overrides) -> Config:
     return load_config(None, {**flat, **overrides})
 
 
-def _q0_rest(robot: Robot, cfg: Config, q0=None) -> tuple[np.ndarray, np.ndarray]:
-    """q0 and q_rest as Run.build makes them (q0: given, else robot.q0 of the config, else mid-range)."""
+def _q0_rest(robot: Robot, cfg: Config, q0=None, preset=None) -> tuple[np.ndarray, np.ndarray]:
+    """q0 and q_rest as Run.build makes them (q0: given, else the start pose rule of teleop.robots: robot.q0 of the
+    config, else the preset's home, else the middle of the ranges, else the best seeded sample)."""
     if q0 is None:
-        q0 = robot.middle() if not cfg.robot.q0 else robot.clamp(robot.check_q(cfg.robot.q0))
+        q0 = start_pose(robot, preset, cfg.safety.cond_slowdown, q0=cfg.robot.q0 or None).q
     else:
         q0 = robot.clamp(robot.check_q(np.asarray(q0, float)))
     q_rest = np.asarray(cfg.ik.q_rest, float) if cfg.ik.q_rest else q0
@@ -177,15 +179,15 @@ def scripted_stream(name: str, config=None, duration_s: float | None = None, see
     if not (math.isfinite(duration) and duration > 0):
         raise InputError(f"compare needs a positive, finite duration in s, got {duration!r} "
                          "(run.duration_s = 0 means 'until Ctrl-C': give --duration)")
-    robot = Robot.from_urdf(cfg.robot.urdf_path(), cfg.robot.ee)
-    q0, q_rest = _q0_rest(robot, cfg)
+    robot, preset = load_preset(cfg.robot.urdf, cfg.robot.ee or None)
+    q0, q_rest = _q0_rest(robot, cfg, preset=preset)
     dt = 1.0 / cfg.loop.rate_hz
     n = max(1, int(round(duration / dt)))
     now = [0.0]
     sc = cfg.source
     loss = float(getattr(sc, "loss", 0.0))  # a source.loss key, once the config has one (ScriptedSource's loss)
-    src = ScriptedSource(scripted_trajectory(cfg, robot.fk(q0)), rate_hz=sc.rate_hz, jitter_s=sc.jitter_s,
-                         clock=lambda: now[0], seed=seed, loss=loss)
+    traj = scripted_trajectory(cfg, robot.fk(q0))
+    src = ScriptedSource(traj, rate_hz=sc.rate_hz, jitter_s=sc.jitter_s, clock=lambda: now[0], seed=seed, loss=loss)
     t = np.arange(n) * dt
     inputs = {}
     for k in range(n):
@@ -193,8 +195,7 @@ def scripted_stream(name: str, config=None, duration_s: float | None = None, see
         target = src.poll()
         if target is not None:
             inputs[k] = target
-    params = {p: getattr(sc, {"radius": "radius_m", "amplitude": "amplitude_m"}.get(p, p))
-              for p in TRAJ_PARAM.get(name, ())}
+    params = {p: getattr(traj, p) for p in TRAJ_PARAM.get(name, ())}  # as used (a size of 0: the robot's)
     desc = {"kind": "scripted", "trajectory": name, **params, "rate_hz": sc.rate_hz, "jitter_s": sc.jitter_s,
             "seed": seed, "duration_s": n * dt, "placed": "centred on the initial ee pose (absolute mode)",
             "targets": len(inputs), **({"loss": loss, "lost": src.counters.lost} if loss else {})}
@@ -684,7 +685,7 @@ def write_logs(out_dir, stream: Stream, lanes: list, tf_every: int, d: dict) -> 
                                                                 "posture_task_weight", "regularization")}
         meta = {"urdf_text": robot.urdf_text, "urdf_path": str(robot.urdf_path or ""),
                 "joint_names": robot.joint_names, "nq": robot.nq, "nv": robot.nv, "ee_frame": robot.ee_frame,
-                "rate_hz": cfg.loop.rate_hz, "method": lane.name, "config": cfg.to_dict(),
+                "freeze": list(robot.locked), "rate_hz": cfg.loop.rate_hz, "method": lane.name, "config": cfg.to_dict(),
                 "q0": [float(x) for x in stream.q0], "seeds": {"scripted_jitter": int(stream.source.get("seed", 0))},
                 "t0_unix_ns": int(stream.t0_unix_ns), "task": "pose", "fingerprint": fp, "extra": extra}
         sink = McapSink(folder, meta, tf_every=tf_every)
@@ -773,7 +774,7 @@ def write_rrd(path, stream: Stream, lane: _OurLane, placo: _PlacoLane, tf_every:
     path = Path(path)
     robot, cfg = stream.robot, stream.cfg
     meta = {"urdf_text": robot.urdf_text, "ee_frame": robot.ee_frame, "nq": robot.nq, "nv": robot.nv,
-            "joint_names": robot.joint_names, "urdf_path": str(robot.urdf_path or ""),
+            "joint_names": robot.joint_names, "urdf_path": str(robot.urdf_path or ""), "freeze": list(robot.locked),
             "run_id": f"compare {lane.name} vs placo ({path.stem})", "method": lane.name,
             "rate_hz": cfg.loop.rate_hz, "q0": [float(x) for x in stream.q0], "config": cfg.to_dict()}
     sink = RerunSink(path.parent, meta, filename=path.name, transform_every=tf_every)
@@ -883,6 +884,9 @@ def add_compare_parser(sub) -> argparse.ArgumentParser:
     s.add_argument("log", nargs="?", help="a run folder or its run.mcap (the recorded targets)")
     s.add_argument("--source", help="scripted:NAME (circle, figure8, line, waypoints, hold) instead of a LOG")
     s.add_argument("--methods", help="comma-separated (default: every method that fits); placo always runs")
+    s.add_argument("--robot", help="scripted: a robot preset (teleop robots) or a URDF path (robot.urdf); a LOG "
+                                   "keeps its recorded robot")
+    s.add_argument("--ee", help="scripted: end-effector frame (robot.ee; default: the preset's, 'ee' for a path)")
     s.add_argument("--config", help="TOML config (default: built-in defaults; for a LOG the recorded one)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override any config key (repeatable)")
     s.add_argument("--duration", type=float, help="scripted: simulated seconds (default run.duration_s); "
@@ -904,9 +908,14 @@ def cmd_compare(args) -> int:
         raise InputError("compare needs exactly one of LOG or --source scripted:NAME")
     if args.source and not args.source.startswith(SCRIPTED):
         raise InputError(f"--source {args.source!r}: expected scripted:NAME (a recorded run goes as LOG)")
+    sets = list(args.set or [])
+    if args.robot or args.ee:
+        if args.log:
+            raise InputError("compare LOG keeps the robot it was recorded with: --robot / --ee are for --source")
+        sets += [f"robot.urdf={args.robot}"] * bool(args.robot) + [f"robot.ee={args.ee}"] * bool(args.ee)
     cfg = load_config(args.config) if args.config else None
     d = compare(args.source or args.log, methods=args.methods, config=cfg, out_plots=args.plots,
                 rrd_path=args.rrd, duration_s=args.duration, settle_s=args.settle, rrd_method=args.rrd_method,
-                seed=args.seed, overrides=args.set, out_dir=args.out, progress=True)
+                seed=args.seed, overrides=sets or None, out_dir=args.out, progress=True)
     print(json.dumps(d) if args.json else format_table(d))
     return 0

@@ -27,7 +27,6 @@ from teleop.ik.methods import METHODS
 from teleop.sources.udp import parse_udp_url
 from teleop.stream import MAX_POSITION_M
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 TRAJECTORY_NAMES = ("circle", "figure8", "line", "waypoints", "hold")
 
 
@@ -59,17 +58,23 @@ class LoopConfig(_Section):
 
 @dataclass(frozen=True)
 class RobotConfig(_Section):
-    urdf: str = _f("configs/robots/arm7.urdf", "path", doc="URDF; a relative path is tried from the CWD, then the repo root")
-    ee: str = _f("ee", "frame", doc="end-effector frame name")
-    q0: tuple[float, ...] = _f((), "rad", doc="initial joint positions; empty = middle of the joint ranges")
+    urdf: str = _f("configs/robots/arm7.urdf", "path", doc="a robot preset's name (teleop robots: panda, ur5, ...) "
+                   "or a URDF path; a relative path is tried from the CWD, then the repo root")
+    ee: str = _f("", "frame", doc="end-effector frame name; empty = the preset's ('ee' for a URDF path)")
+    q0: tuple[float, ...] = _f((), "rad", doc="initial joint positions; empty = the start pose rule (the preset's "
+                               "home, else the middle of the ranges, else the best of seeded samples: docs/FORMATS.md)")
 
     def urdf_path(self) -> Path:
-        """The URDF path: as given if absolute or found from the CWD, else relative to the repo root."""
-        p = Path(self.urdf).expanduser()
-        for cand in (p,) if p.is_absolute() else (p, REPO_ROOT / p):
-            if cand.exists():
-                return cand
-        raise ConfigError(f"robot.urdf = {self.urdf!r}: no such file (looked in the CWD and {REPO_ROOT})")
+        """The URDF file: a preset's (teleop.robots), else the path as given if absolute or found from the CWD, else
+        relative to the repo root."""
+        from teleop.errors import TeleopError
+        from teleop.robots import resolve
+
+        try:
+            return resolve(self.urdf, self.ee or None)[0]
+        except TeleopError as exc:
+            why = str(exc).removeprefix(f"robot {self.urdf!r}: ")
+            raise ConfigError(f"robot.urdf = {self.urdf!r}: {why}") from None
 
 
 @dataclass(frozen=True)
@@ -142,9 +147,11 @@ class SourceConfig(_Section):
     burst_prob: float = _f(0.0, "", 0, 1, "probability that a scripted target starts a delivery burst", hi_open=True)
     burst_s: float = _f(0.0, "s", 0, 10, "a burst holds the targets back this long, then they arrive together")
     seed: int = _f(0, "", 0, 2**32 - 1, "seed of the scripted source's jitter, loss, noise and bursts")
-    radius_m: float = _f(0.1, "m", 0, 10, "circle radius", lo_open=True)
+    radius_m: float = _f(0.0, "m", 0, 10, "circle radius; 0 = the robot's demo amplitude (teleop robots; 0.1 m for "
+                         "a URDF path)")
     period_s: float = _f(8.0, "s", 0, 3600, "trajectory period", lo_open=True)
-    amplitude_m: float = _f(0.1, "m", 0, 10, "figure8 / line amplitude", lo_open=True)
+    amplitude_m: float = _f(0.0, "m", 0, 10, "figure8 / line amplitude; 0 = the robot's demo amplitude (teleop "
+                            "robots; 0.1 m for a URDF path)")
     wobble_rad: float = _f(0.0, "rad", 0, math.pi, "scripted orientation wobble about z: amplitude (0 = fixed orientation)")
     wobble_period_s: float = _f(8.0, "s", 0, 3600, "period of the orientation wobble", lo_open=True)
 

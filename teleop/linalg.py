@@ -11,7 +11,11 @@ For an n x m matrix A:
 
 The closed forms raise SingularJacobianError when the shape does not fit, or when A's condition number
 exceeds COND_MAX = 1e8 (computed from the Gram matrix's eigenvalues: cond(A) = sqrt(cond(A^T A));
-beyond 1e8, cond(A^T A) > 1e16 is past what float64 resolves, so the inverse would be noise).
+beyond 1e8, cond(A^T A) > 1e16 is past what float64 resolves, so the inverse would be noise). That test is at
+the edge of rounding (eigvalsh's absolute error is ~eps * lam_max, about the cutoff itself): an exactly singular Gram
+matrix can pass it, and numpy's inverse then raises LinAlgError, which is re-raised as SingularJacobianError too,
+so no numpy error leaves the closed forms (measured: a UR5 solve from its singular zero pose,
+tests/test_solve_defaults.py).
 """
 
 from __future__ import annotations
@@ -42,7 +46,12 @@ def _gram_inverse(G: np.ndarray, what: str) -> np.ndarray:
         cond = np.inf if lam[0] <= 0.0 else float(np.sqrt(lam[-1] / lam[0]))
         raise SingularJacobianError(f"{what}: condition number {cond:.3g} exceeds {COND_MAX:.0e} "
                                     "(the matrix is singular or nearly so; use pinv or dls)")
-    return np.linalg.inv(G)
+    try:
+        return np.linalg.inv(G)
+    except np.linalg.LinAlgError:  # exactly singular although eigvalsh's rounding (~eps * lam_max) passed the test
+        raise SingularJacobianError(f"{what}: the Gram matrix is singular (an exact zero pivot; its smallest "
+                                    f"eigenvalue {lam[0]:.3g} is rounding noise next to {lam[-1]:.3g}); "
+                                    "use pinv or dls") from None
 
 
 def left_pinv(A: np.ndarray) -> np.ndarray:

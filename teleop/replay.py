@@ -1237,7 +1237,9 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
     robot = Robot.from_urdf_string(log.urdf_text, log.ee_frame, freeze=tuple(log.freeze))
     # the initial q: bit for bit the recorded one, unless robot.q0 is changed (then as Run.build does)
     if "robot.q0" in changes:
-        q0 = robot.middle() if not cfg.robot.q0 else robot.clamp(robot.check_q(cfg.robot.q0))
+        from teleop.robots import PRESETS, start_pose
+
+        q0 = start_pose(robot, PRESETS.get(cfg.robot.urdf), cfg.safety.cond_slowdown, q0=cfg.robot.q0 or None).q
     else:
         q0 = log.q0.copy()
     q_rest = cfg.ik.q_rest or q0  # as Run.build

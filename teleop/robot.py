@@ -215,6 +215,32 @@ class Robot:
                 q[iq] = rng.uniform(-math.pi, math.pi)
         return q
 
+    # ---------------------------------------------------------------- conditioning (docs/METHODS.md)
+    @property
+    def length_scale(self) -> float:
+        """The arm's characteristic length L (m): the length of its kinematic chain, the sum of the offsets between
+        consecutive joints (the first joint's from the root excluded: it moves nothing) and of the end-effector
+        frame from its joint. Independent of q; an upper bound of the reach. Dividing a Jacobian's linear rows by
+        L makes its condition number unit-free (m/s over L is rad/s, like the angular rows)."""
+        if getattr(self, "_length_scale", None) is None:
+            m = self.model
+            L = sum(float(np.linalg.norm(m.jointPlacements[j].translation)) for j in range(2, m.njoints))
+            L += float(np.linalg.norm(m.frames[self.ee_frame_id].placement.translation))
+            self._length_scale = L if L > 1e-9 else 1.0  # a chain without offsets: no length to scale by
+        return self._length_scale
+
+    def scaled_jacobian(self, J: np.ndarray) -> np.ndarray:
+        """J (6 x nv, linear rows first) with its linear rows divided by length_scale: unit-free."""
+        S = J.copy()
+        S[:3] /= self.length_scale
+        return S
+
+    def conditioning(self, q) -> float:
+        """cond of the length-scaled end-effector Jacobian at q (1 = isotropic, inf = singular): the measure the
+        singularity rule and the start-pose choice use."""
+        s = np.linalg.svd(self.scaled_jacobian(self.jacobian(q)), compute_uv=False)
+        return math.inf if s[-1] <= 0.0 else float(s[0] / s[-1])
+
     def __repr__(self) -> str:
         return f"Robot({self.model.name!r}, ee={self.ee_frame!r}, nq={self.nq}, nv={self.nv})"
 

@@ -27,6 +27,7 @@ from teleop.control.loop import FixedRateLoop
 from teleop.control.pipeline import CompiledPipeline, make_pipeline
 from teleop.pose import pq_from_se3
 from teleop.robot import Robot
+from teleop.robots import demo_amplitude_m, load_preset, start_pose
 from teleop.sim import SimulatedArm
 from teleop.sources.scripted import ScriptedSource, make_trajectory
 from teleop.sources.udp import UdpSource
@@ -48,11 +49,14 @@ def controller_params(cfg: Config) -> ControllerParams:
 
 def scripted_trajectory(cfg: Config, T_world_ee0, mode: str = "absolute"):
     """The configured trajectory, placed so that it starts at the initial end-effector pose (absolute mode)
-    or at the origin with identity orientation (relative mode: only its motion matters)."""
+    or at the origin with identity orientation (relative mode: only its motion matters). A size of 0
+    (source.radius_m, source.amplitude_m) is the robot's demo amplitude (teleop.robots.demo_amplitude_m)."""
     sc = cfg.source
-    params = {"circle": {"radius": sc.radius_m, "period_s": sc.period_s},
-              "figure8": {"amplitude": sc.amplitude_m, "period_s": sc.period_s},
-              "line": {"amplitude": sc.amplitude_m, "period_s": sc.period_s}}.get(sc.trajectory, {})
+    demo = demo_amplitude_m(cfg.robot.urdf)
+    radius, amplitude = sc.radius_m or demo, sc.amplitude_m or demo
+    params = {"circle": {"radius": radius, "period_s": sc.period_s},
+              "figure8": {"amplitude": amplitude, "period_s": sc.period_s},
+              "line": {"amplitude": amplitude, "period_s": sc.period_s}}.get(sc.trajectory, {})
     if sc.wobble_rad:
         params |= {"wobble_rad": sc.wobble_rad, "wobble_period_s": sc.wobble_period_s}
     if mode == "relative":
@@ -81,11 +85,14 @@ class Run:
     source: object
     q0: np.ndarray
     net: object = None  # the run's zenoh session (teleop.zenoh_net.ZenohNode) when it uses zenoh
+    start: object = None   # teleop.robots.StartPose: q0, and how and why it was chosen
+    preset: object = None  # the teleop.robots.Preset of robot.urdf, None for a URDF path
 
     @classmethod
     def build(cls, cfg: Config, clock=time.monotonic) -> "Run":
-        robot = Robot.from_urdf(cfg.robot.urdf_path(), cfg.robot.ee)
-        q0 = robot.middle() if not cfg.robot.q0 else robot.clamp(robot.check_q(cfg.robot.q0))
+        robot, preset = load_preset(cfg.robot.urdf, cfg.robot.ee or None)
+        start = start_pose(robot, preset, cfg.safety.cond_slowdown, q0=cfg.robot.q0 or None)
+        q0 = start.q
         q_rest = cfg.ik.q_rest or q0
         ctl = Controller(robot, controller_params(cfg), q_rest=np.asarray(q_rest, float))
         sim = SimulatedArm(robot, q0, 1.0 / cfg.loop.rate_hz, cfg.sim.lag_tau_s)
@@ -101,7 +108,14 @@ class Run:
             src = ScriptedSource(scripted_trajectory(cfg, robot.fk(q0)), clock=clock, **scripted_options(cfg))
         if net is None and publishes_state(cfg):
             net = open_zenoh_node(cfg)
-        return cls(cfg, robot, ctl, sim, src, q0, net)
+        return cls(cfg, robot, ctl, sim, src, q0, net, start, preset)
+
+    def start_summary(self) -> dict | None:
+        """The summary's start_pose: the robot (preset name or URDF path), its ee frame, and StartPose.as_dict()."""
+        if self.start is None:
+            return None
+        name = self.preset.name if self.preset is not None else str(self.robot.urdf_path or "")
+        return {"robot": name, "ee": self.robot.ee_frame, **self.start.as_dict()}
 
 
 def loop_cpu(cfg: Config):
@@ -141,6 +155,7 @@ def record_meta(r: "Run") -> dict:
     return {"urdf_text": robot.urdf_text, "urdf_path": str(robot.urdf_path or ""), "joint_names": robot.joint_names,
             "nq": robot.nq, "nv": robot.nv, "ee_frame": robot.ee_frame, "rate_hz": cfg.loop.rate_hz,
             "method": cfg.ik.method, "config": cfg.to_dict(), "q0": [float(x) for x in r.q0],
+            "freeze": list(robot.locked),  # rebuilds the same reduced model (a preset's frozen gripper among them)
             "seeds": {"scripted_jitter": cfg.source.seed}, "t0_unix_ns": time.time_ns(), "task": "pose",
             "fingerprint": fingerprint(ik_kernel=r.controller.path)}
 
@@ -254,6 +269,8 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
         if r.net is not None:  # after the writer: its state publisher goes out through this session
             r.net.close()
     summary = _summary(r, stats, err_p, err_r, delays, status_counts, events, stop["signal"], rate)
+    if r.start is not None:
+        summary["start_pose"] = r.start_summary()
     summary["pipeline"] = "compiled" if isinstance(pipe, CompiledPipeline) else "python"
     summary["faults"] = int(pipe.state.faults)
     summary["fault"] = pipe.state.fault
@@ -344,6 +361,8 @@ def format_summary(s: dict) -> str:
                      f"{src.get('kernel_drops')}")
     else:
         lines.append(f"scripted targets: emitted {src.get('emitted')}  returned {src.get('returned')}")
+    if s.get("start_pose"):
+        lines.append(f"start pose: {s['start_pose']['reason']}")
     lines.append("status: " + ", ".join(f"{k} {v}" for k, v in s["status_counts"].items()))
     ev = s["events"]
     lines.append(f"events: hold {ev['hold']}  halt {ev['halt']}  resume {ev['resume']}")

@@ -241,11 +241,10 @@ def stream_scenario(url: str, cfg, duration_s: float, mode: str = "relative", se
         raise InputError(f"duration_s must be >= 0, got {duration_s!r}")
     T_ee0 = None
     if mode == "absolute":
-        from teleop.robot import Robot
+        from teleop.robots import load_preset, start_pose
 
-        robot = Robot.from_urdf(cfg.robot.urdf_path(), cfg.robot.ee)
-        q0 = robot.middle() if not cfg.robot.q0 else robot.clamp(robot.check_q(cfg.robot.q0))
-        T_ee0 = robot.fk(q0)
+        robot, preset = load_preset(cfg.robot.urdf, cfg.robot.ee or None)
+        T_ee0 = robot.fk(start_pose(robot, preset, cfg.safety.cond_slowdown, q0=cfg.robot.q0 or None).q)
     src = ScriptedSource(scripted_trajectory(cfg, T_ee0, mode), mode=mode, clock=clock, **scripted_options(cfg))
     with UdpSender(url, session=session) as tx:
         stats = StreamStats(session=tx.session)

@@ -1,4 +1,4 @@
-"""Shared fixtures: the repo's robots, and robots from example-robot-data (a [dev] dependency).
+"""Shared fixtures: the repo's robots, and robots from example-robot-data (the [robots] extra).
 
 - ``arm7``, ``planar2``: a fresh Robot (per test) of configs/robots/{arm7,planar2}.urdf, end-effector
   frame "ee".
@@ -6,9 +6,9 @@
   ``ur5``: its UR5 (ur5_robot.urdf), end-effector "tool0".
 - ``erd_urdf``: a fixture returning ``erd_urdf_path``, so a test can ask for any of its URDFs by their path
   under the robots folder, e.g. ``erd_urdf("ur_description/urdf/ur3_robot.urdf")``; the test fails when the
-  package or the file is not there (example-robot-data is pinned in the [dev] extra that `make test`
-  installs). ``erd_robots_dir()`` and ``erd_urdf_path(name)`` can also be imported from this module
-  (``from conftest import erd_urdf_path``).
+  package or the file is not there (example-robot-data is pinned in the [robots] extra that `make test`
+  installs). ``erd_robots_dir()`` (teleop.robots' lookup) and ``erd_urdf_path(name)`` can also be imported from
+  this module (``from conftest import erd_urdf_path``).
 - ``NO_RT`` (``--set loop.realtime=false``, for the argv of `teleop run`) and ``NO_RT_SET``
   (``loop.realtime=false``, for ``config.load`` overrides): every run a test starts sets loop.realtime (the
   benchmarks: ``realtime=False``, ``--realtime false``), false but in the tests of that feature
@@ -23,11 +23,7 @@ kernel fails the run at its start instead, with that reason (REQUIRE_KERNEL_MESS
 
 from __future__ import annotations
 
-import importlib.util
-import site
-import sys
 import warnings
-from functools import lru_cache
 from pathlib import Path
 
 import pytest
@@ -43,7 +39,6 @@ ROOT = Path(__file__).resolve().parents[1]
 ROBOTS = ROOT / "configs" / "robots"
 NO_RT_SET = "loop.realtime=false"
 NO_RT = ("--set", NO_RT_SET)
-_ERD_SUBDIR = Path("share") / "example-robot-data" / "robots"
 
 
 REQUIRE_KERNEL_MESSAGE = "TELEOP_REQUIRE_KERNEL=1 and the compiled C++ kernel is not available"
@@ -79,36 +74,26 @@ def pytest_terminal_summary(terminalreporter):
     terminalreporter.write_line(kernel_summary_line(skipped), yellow=True, bold=True)
 
 
-@lru_cache(maxsize=1)
 def erd_robots_dir() -> Path | None:
-    """example-robot-data's robots folder, or None. Looks where its Python module says, then in the
-    cmeel prefix of every site-packages folder, then under sys.prefix (a conda/robotpkg install)."""
-    candidates = []
-    try:  # the Python module, when installed with it
-        import example_robot_data  # type: ignore[import-not-found]
+    """example-robot-data's robots folder (teleop.robots.erd_robots_dir: found through the installed
+    distribution's file list), or None when it is not installed."""
+    from teleop.errors import RobotModelError
+    from teleop.robots import erd_robots_dir as robots_dir
 
-        candidates.append(Path(example_robot_data.getModelPath("panda_description/urdf/panda.urdf")))
-    except Exception:
-        pass
-    spec = importlib.util.find_spec("cmeel")
-    roots = [Path(p).parent for p in (spec.submodule_search_locations or [])] if spec else []
-    roots += [Path(p) for p in (*site.getsitepackages(), site.getusersitepackages(), *sys.path) if p]
-    candidates += [r / "cmeel.prefix" / _ERD_SUBDIR for r in roots]
-    candidates += [Path(sys.prefix) / _ERD_SUBDIR, Path(sys.prefix) / "cmeel.prefix" / _ERD_SUBDIR]
-    for c in candidates:
-        if c.name == "robots" and c.is_dir():
-            return c
-        if c.is_dir() and (c / "robots").is_dir():  # getModelPath gives the folder above "robots"
-            return c / "robots"
-    return None
+    try:
+        return robots_dir()
+    except RobotModelError:
+        return None
 
 
 def erd_urdf_path(name: str) -> Path:
     """Path of `name` (relative to example-robot-data's robots folder); pytest.fail when absent (it is pinned
-    in the [dev] extra: a missing one is a broken install, not a reason to test less)."""
+    in the [robots] extra that `make test` installs: a missing one is a broken install, not a reason to test less)."""
     d = erd_robots_dir()
     if d is None:
-        pytest.fail("example-robot-data is not installed (it is in the [dev] extra: pip install -e '.[dev]')")
+        from teleop.robots import missing_extra_message
+
+        pytest.fail(missing_extra_message("the tests"))
     path = d / name
     if not path.is_file():
         pytest.fail(f"example-robot-data has no {name}")

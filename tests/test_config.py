@@ -28,7 +28,7 @@ def test_defaults():
     assert cfg == Config()
     assert cfg.loop.rate_hz == 1000.0 and cfg.loop.spin_margin_s == 0.0002 and cfg.loop.realtime == "auto"
     assert cfg.loop.cpu == "auto" and cfg.loop.priority == 50
-    assert cfg.robot.urdf == "configs/robots/arm7.urdf" and cfg.robot.ee == "ee" and cfg.robot.q0 == ()
+    assert cfg.robot.urdf == "configs/robots/arm7.urdf" and cfg.robot.ee == "" and cfg.robot.q0 == ()
     assert cfg.ik.method == "dls" and cfg.ik.steps_per_tick == 1 and cfg.ik.damping == 0.003
     assert cfg.safety.hold_after_s == 0.1 and cfg.safety.halt_after_s == 0.5
     assert cfg.safety.cond_slowdown == 30.0 and cfg.safety.cond_halt == 100.0

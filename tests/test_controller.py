@@ -289,3 +289,45 @@ def test_other_methods_track_measured(arm7):
     for method in ("transpose", "gd", "gd-bb"):
         errs, _ = _track_circle(arm7, method, seconds=2.0)
         assert np.all(np.isfinite(errs)) and errs[:, 0].max() < 0.05
+
+
+@pytest.mark.parametrize("kernel", ["off", "on"])
+def test_an_exactly_singular_start_can_be_left_and_a_stretch_halts_then_backs_out(ur5, kernel):
+    """UR5 from all zeros (arm straight out: conditioning 4.5e16). Before the look-ahead rule the arm never moved
+    (status singular-halt on every tick: the rule compared cond with the previous tick's, which never changes at a
+    standstill). Now any motion from an exactly singular pose leads away: a reachable target is reached. Then the
+    target is pushed 0.8 m out along the arm: the arm slows, then halts near cond_halt; the target retracts 10 cm
+    with the arm's own orientation: the halt is left on the first retracted target and the measure falls."""
+    robot = ur5
+    assert robot.conditioning(np.zeros(6)) > 1e12
+    sim = Sim(robot, "dls", q0=np.zeros(6), kernel=kernel, resume_distance_m=10.0, resume_angle_rad=10.0)
+    q_goal = np.array([0.0, -0.6, 1.2, -0.6, 0.6, 0.0])  # conditioning 13.9
+    T_goal = robot.fk(q_goal)
+    seq, statuses = 0, []
+    for k in range(4000):  # an operator's smooth 2 s move, from the singular pose to the goal
+        p, quat = pq_from_se3(robot.fk(min(1.0, k / 2000) * q_goal))
+        _, _, s = sim.step(_target(seq := seq + 1, sim.k * DT, p, quat) if k % 16 == 0 else None)
+        statuses.append(s)
+    err = pose_errors(robot.fk(sim.q), T_goal)
+    assert err[0] <= 1e-3 and err[1] <= 1e-2, err
+    # halted (a standstill at a singular pose) while the target is still at the arm, and on a few ticks of the
+    # way out where the command would deepen the singularity; never for good
+    n_halt = statuses.count(Status.SINGULAR_HALT)
+    assert n_halt <= 200 and Status.SINGULAR_HALT not in statuses[-1000:], n_halt
+    p0, quat0 = pq_from_se3(robot.fk(sim.q))
+    out = p0 / np.linalg.norm(p0)
+    push = []
+    for i in range(3000):
+        pt = p0 + min(1.0, i / 1500) * 0.8 * out
+        push.append(sim.step(_target(seq := seq + 1, sim.k * DT, pt, quat0) if i % 16 == 0 else None)[2])
+    slow, halt = push.index(Status.SINGULAR_SLOWDOWN), push.index(Status.SINGULAR_HALT)
+    assert slow < halt and push[-500:] == [Status.SINGULAR_HALT] * 500
+    cond_halted = robot.conditioning(sim.q)
+    assert 90 <= cond_halted <= 1.1 * sim.ctl.p.cond_halt, cond_halted
+    p_h, quat_h = pq_from_se3(robot.fk(sim.q))
+    back = []
+    for i in range(1000):
+        pt = p_h - min(1.0, i / 500) * 0.1 * out
+        back.append(sim.step(_target(seq := seq + 1, sim.k * DT, pt, quat_h) if i % 16 == 0 else None)[2])
+    assert Status.SINGULAR_HALT not in back[16:], back[:40]
+    assert robot.conditioning(sim.q) < 0.5 * cond_halted

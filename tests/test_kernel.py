@@ -443,5 +443,5 @@ def test_the_noise_guards_are_the_same_number_on_both_paths():
     the two must agree, or the paths part on exactly the decisions the guards are for."""
     from teleop.control import safety
 
-    for name in ("ERROR_FLOOR", "STATUS_TOL", "COND_DEADBAND"):
+    for name in ("ERROR_FLOOR", "STATUS_TOL", "COND_DEADBAND", "COND_SINGULAR", "SINGULAR_SNAP"):
         assert getattr(K._kernel, name) == getattr(safety, name), name

@@ -309,6 +309,7 @@ def test_only_package_versions_and_the_blas_are_named_as_libraries():
     """libraries_differ: the fingerprint differences that come from another library (each package version, the
     BLAS build and the kernels OpenBLAS picked for the CPU); the platform, OS, machine, CPU, numpy's SIMD and
     python are differences, not libraries."""
+    from teleop.control.safety import ARITHMETIC_VERSION
     from teleop.record.fingerprint import fingerprint
 
     cur = fingerprint(ik_kernel="numpy")
@@ -319,7 +320,7 @@ def test_only_package_versions_and_the_blas_are_named_as_libraries():
     fp = compare_fingerprints(rec, cur)
     assert fp["differs"] == ["python", "platform", "os_kernel", "machine", "cpu_model", "cpu_flags", "numpy_simd"]
     assert fp["libraries_differ"] == [] and not fp["match"]
-    assert fp["arithmetic_version"] == {"recorded": 2, "current": 2}
+    assert fp["arithmetic_version"] == {"recorded": ARITHMETIC_VERSION, "current": ARITHMETIC_VERSION}
     rec["packages"]["pin"], rec["blas"], rec["blas_core"] = "0.0", {"blas": {"name": "reference"}}, "Prescott"
     fp = compare_fingerprints(rec, cur)
     assert fp["libraries_differ"] == ["packages.pin", "blas", "blas_core"]
@@ -333,14 +334,14 @@ def test_a_log_without_the_arithmetic_version_is_controller_arithmetic_v1(logs):
     from teleop.control.safety import ARITHMETIC_VERSION
 
     log = logs["scripted"]
-    assert log.fingerprint["arithmetic_version"] == ARITHMETIC_VERSION == 2
+    assert log.fingerprint["arithmetic_version"] == ARITHMETIC_VERSION >= 2
     saved = json.loads(json.dumps(log.fingerprint))
-    note = "the recording was made with controller arithmetic v1, this code is v2"
+    note = f"the recording was made with controller arithmetic v1, this code is v{ARITHMETIC_VERSION}"
     try:
         del log.fingerprint["arithmetic_version"]
         r = replay(log)
         fp = r["fingerprint"]
-        assert fp["arithmetic_version"] == {"recorded": 1, "current": 2}
+        assert fp["arithmetic_version"] == {"recorded": 1, "current": ARITHMETIC_VERSION}
         assert not fp["match"] and fp["differs"] == ["arithmetic_version"] and fp["libraries_differ"] == []
         assert r["bit_identical"]  # made by this very code: only the stated version differs
         assert sum(note in w for w in r["warnings"]) == 1 and note in format_report(r)
@@ -351,29 +352,32 @@ def test_a_log_without_the_arithmetic_version_is_controller_arithmetic_v1(logs):
         log.fingerprint.clear()
         log.fingerprint.update(saved)
     r = replay(log)
-    assert r["fingerprint"]["match"] and r["fingerprint"]["arithmetic_version"] == {"recorded": 2, "current": 2}
+    assert r["fingerprint"]["match"] and r["fingerprint"]["arithmetic_version"] == {"recorded": ARITHMETIC_VERSION,
+                                                                                  "current": ARITHMETIC_VERSION}
     assert not any("controller arithmetic" in w for w in r["warnings"])
-    assert "controller arithmetic v2)" in format_report(r)
+    assert f"controller arithmetic v{ARITHMETIC_VERSION})" in format_report(r)
 
 
 def test_an_unversioned_log_file_strict_cli(runs, tmp_path):
     """The same through `teleop replay` on a file whose fingerprint has no arithmetic_version (the key renamed
-    in place, same length): the text says v1 against v2, --strict --json exits 1 and carries both numbers."""
+    in place, same length): the text says v1 against this code's, --strict --json exits 1 and carries both."""
+    from teleop.control.safety import ARITHMETIC_VERSION
+
     data = (runs["scripted"][0] / "run.mcap").read_bytes()
     key = b"arithmetic_version"
-    entry = struct.pack("<I", len(key)) + key + struct.pack("<I", 1) + b"2"  # a metadata map entry: "2" (JSON)
+    entry = struct.pack("<I", len(key)) + key + struct.pack("<I", 1) + str(ARITHMETIC_VERSION).encode()  # a map entry
     assert data.count(entry) == 1
     edited = tmp_path / "unversioned.mcap"
     edited.write_bytes(data.replace(entry, entry.replace(key, b"arithmetic_versioX")))
     assert "arithmetic_version" not in load_log(edited).fingerprint
-    note = "the recording was made with controller arithmetic v1, this code is v2"
+    note = f"the recording was made with controller arithmetic v1, this code is v{ARITHMETIC_VERSION}"
     p = subprocess.run(REPLAY + [str(edited)], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
-    assert note in p.stdout and "arithmetic_version (1 -> 2)" in p.stdout and "bit-identical: yes" in p.stdout
+    assert note in p.stdout and f"arithmetic_version (1 -> {ARITHMETIC_VERSION})" in p.stdout and "bit-identical: yes" in p.stdout
     p = subprocess.run(REPLAY + [str(edited), "--strict", "--json"], capture_output=True, text=True, timeout=300)
     assert p.returncode == 1, p.stderr
     d = json.loads(p.stdout)
-    assert d["fingerprint"]["arithmetic_version"] == {"recorded": 1, "current": 2}
+    assert d["fingerprint"]["arithmetic_version"] == {"recorded": 1, "current": ARITHMETIC_VERSION}
     assert d["fingerprint"]["differs"] == ["arithmetic_version"] and d["bit_identical"] and d["strict_failed"]
     assert any(note in x for x in d["differences"]) and note in p.stderr
 

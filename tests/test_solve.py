@@ -3,6 +3,8 @@
 
 Targets: q_t uniform within the limits, target = fk(q_t). "One start": q_t perturbed uniformly by
 +-0.3 rad per joint and clamped (a warm start, as in teleoperation). Cold starts are in `teleop bench ik`.
+These are the numpy reference's one-start rates: each solve passes restarts=0 and kernel="off" where solve()'s
+defaults (the kernel, DEFAULT_RESTARTS restarts: tests/test_solve_defaults.py) would change what is measured.
 Every solve is held to the invariants: iterations within the budget, q within the limits, the reported errors
 those of fk(q), and converged only within the tolerances. The rates are the issue's goals, except the two
 gradient methods on arm7's pose task (docs/METHODS.md, "Measured convergence"): gd-bb is held to its measured
@@ -42,8 +44,9 @@ def _cases(robot, task, n=N, seed=0):
 
 
 def _rate(robot, task, method, max_iters, restarts=0):
-    res = [solve(robot, t, method=method, task=task, q0=q0, max_iters=max_iters, restarts=restarts, seed=i)
-           for i, (t, q0) in enumerate(_cases(robot, task))]
+    # the numpy reference (solve's default is the kernel where built) from one start unless restarts are asked
+    res = [solve(robot, t, method=method, task=task, q0=q0, max_iters=max_iters, restarts=restarts, seed=i,
+                 kernel="off") for i, (t, q0) in enumerate(_cases(robot, task))]
     return sum(r.converged for r in res) / len(res), res
 
 
@@ -118,7 +121,7 @@ def test_constant_alpha_gd_on_arm7_pose_converges_where_its_linearised_rate_allo
     (their counts are printed: measured 62 max-iters, 0 stalled; 138 converged, 102 predicted within half)."""
     max_iters, task = 5000, make_task("pose")
     targets = _targets(arm7, "pose")
-    res = [solve(arm7, t, method="gd", task="pose", q0=q0, max_iters=max_iters, seed=i)
+    res = [solve(arm7, t, method="gd", task="pose", q0=q0, max_iters=max_iters, seed=i, restarts=0, kernel="off")
            for i, (t, q0, _) in enumerate(targets)]
     _assert_invariants(arm7, "pose", [(t, q0) for t, q0, _ in targets], res, max_iters)
     predicted = []
@@ -152,7 +155,7 @@ def test_gd_bb_keeps_its_step_size_at_a_joint_limit(arm7):
                 if np.any(q0 <= arm7.lower) or np.any(q0 >= arm7.upper)]
     assert len(on_limit) == 50
     for t, q0 in on_limit:
-        res = solve(arm7, t, method="gd-bb", task="position", q0=q0, max_iters=500)
+        res = solve(arm7, t, method="gd-bb", task="position", q0=q0, max_iters=500, restarts=0, kernel="off")
         assert res.converged and res.iterations <= 100, res.iterations
 
 
@@ -183,7 +186,7 @@ def test_planar2_matches_the_closed_form_two_link_solution(planar2):
 @pytest.mark.parametrize("method", ["pinv", "dls", "transpose", "gd", "gd-bb", "left-pinv", "right-pinv"])
 def test_unreachable_target_stretches_the_arm_without_nan(planar2, method):
     target = np.array([1.5, 1.5])          # 2.12 m away, beyond l1 + l2 = 1.7 m
-    res = solve(planar2, target, method=method, task="planar", q0=np.array([0.2, 0.8]), max_iters=300)
+    res = solve(planar2, target, method=method, task="planar", q0=np.array([0.2, 0.8]), max_iters=300, restarts=0)
     assert not res.converged
     assert np.all(np.isfinite(res.q))
     if res.status == "singular":           # the closed forms stop rather than divide
@@ -199,24 +202,25 @@ def test_unreachable_target_stretches_the_arm_without_nan(planar2, method):
 def test_singular_start_is_handled(planar2, arm7):
     q_sing = np.array([0.3, 0.0])          # q2 = 0: J is rank 1
     for method in ("left-pinv", "right-pinv"):
-        res = solve(planar2, np.array([0.5, 0.6]), method=method, task="planar", q0=q_sing)
+        res = solve(planar2, np.array([0.5, 0.6]), method=method, task="planar", q0=q_sing, restarts=0)
         assert res.status == "singular" and not res.converged and np.all(np.isfinite(res.q))
     for method in ("pinv", "dls", "transpose", "gd-bb"):
-        res = solve(planar2, np.array([0.5, 0.6]), method=method, task="planar", q0=q_sing, max_iters=500)
+        res = solve(planar2, np.array([0.5, 0.6]), method=method, task="planar", q0=q_sing, max_iters=500,
+                    restarts=0)
         assert np.all(np.isfinite(res.q)) and res.converged
     # arm7 stretched straight up (joints 2, 4, 6 aligned) toward a target past its reach
     q = np.zeros(7)
     q[3], q[5] = -0.0698, 0.0
     far = se3_from_pq([0.0, 0.0, 1.6], [1, 0, 0, 0])
     for method in ("pinv", "dls", "transpose", "gd", "gd-bb"):
-        res = solve(arm7, far, method=method, q0=q, max_iters=200)
+        res = solve(arm7, far, method=method, q0=q, max_iters=200, restarts=0, kernel="off")
         assert not res.converged and np.all(np.isfinite(res.q)) and arm7.within_limits(res.q)
 
 
 def test_steps_are_bounded(arm7):
     q0 = arm7.middle()
     far = se3_from_pq([2.0, 0.0, 0.0], [0, 0, 0, 1])
-    res = solve(arm7, far, method="pinv", q0=q0, max_iters=1, max_step=0.1)
+    res = solve(arm7, far, method="pinv", q0=q0, max_iters=1, max_step=0.1, restarts=0, kernel="off")
     assert np.abs(arm7.difference(q0, res.q)).max() <= 0.1 + 1e-12
 
 
@@ -244,5 +248,6 @@ def test_bad_input(arm7, planar2):
 
 def test_tall_task_converges_to_the_least_squares_optimum(planar2):
     # (x, y, phi) with 2 joints: 3x2 J; a generic target has no exact solution
-    res = solve(planar2, np.array([0.9, 0.6, 2.0]), method="left-pinv", task="planar-pose", q0=np.array([0.3, 0.5]))
+    res = solve(planar2, np.array([0.9, 0.6, 2.0]), method="left-pinv", task="planar-pose", q0=np.array([0.3, 0.5]),
+                restarts=0)
     assert res.converged and res.grad_norm <= 1e-9 and res.pos_err > 1e-3

@@ -19,9 +19,13 @@ Each tick, working from the MEASURED q:
 3. IK: k = steps_per_tick partial steps q <- q + alpha dq of the configured method (posture term on
    redundant arms), the task error clipped to max_error_m; v_des = (q_ik - q) / dt.
 4. Safety, in this order: joint velocity limit (one factor for all joints, keeping direction); Cartesian
-   end-effector speed limit (one factor); singularity scaling (speed scaled down as the condition number of
-   J rises from cond_slowdown to cond_halt, halt above; twice the range when moving away, i.e. when the
-   condition number decreases; hysteresis: a singular halt is left only below cond_slowdown); joint
+   end-effector speed limit (one factor); singularity scaling (the measure: the condition number of the end-effector
+   Jacobian with its linear rows over the arm's length scale, unit-free; speed scaled down as it rises from
+   cond_slowdown to cond_halt, halting once it has cut the speed to SINGULAR_SNAP, halt above — unless the
+   command leads away from the singularity, judged one tick ahead: the measure at q + v dt below this tick's
+   (_leads_away); such a command always passes, so an arm at an exactly singular pose (any motion leads away)
+   can always leave it; hysteresis: a singular halt is left only below cond_slowdown or by a command that
+   leads away); joint
    acceleration limit (the change of velocity scaled by one factor, keeping its direction); joint position
    limits with a margin (each joint's speed limited so that it can still stop before lower + margin /
    upper - margin at its acceleration limit, and within its acceleration bound); the end-effector speed
@@ -52,7 +56,8 @@ from enum import IntEnum
 import numpy as np
 import pinocchio as pin
 
-from teleop.control.safety import (COND_DEADBAND, ERROR_FLOOR, STATUS_TOL, ee_speed_excess, segment_fraction,
+from teleop.control.safety import (COND_DEADBAND, COND_SINGULAR, ERROR_FLOOR, STATUS_TOL, ee_speed_excess,
+                                   segment_fraction,
                                    singularity_scale, stopping_speed, uniform_scale)
 from teleop.ik import kernel as kernel_mod
 from teleop.ik.methods import StepState, check_fits, get_method
@@ -154,6 +159,7 @@ class Controller:
         self.v_max = robot.velocity_limit * params.velocity_scale
         self.a_max = robot.acceleration_limit * params.acceleration_scale
         self.dv_max = self.a_max * params.dt
+        self._L = robot.length_scale  # the singularity measure's length (docs/METHODS.md)
         iq, iv = robot.limit_q_idx, robot.limit_v_idx
         self._iq, self._iv = iq, iv
         self._lo_q = robot.lower[iq] + params.position_margin_rad
@@ -240,8 +246,8 @@ class Controller:
                     n = math.sqrt(float(e[:3] @ e[:3]))
                     if n > p.max_error_m:
                         e = e * (p.max_error_m / n)
-                    if k == 0:
-                        cond = _cond(J)
+                    if k == 0:  # the singularity measure: the length-scaled Jacobian at the measured q
+                        cond = _cond(self._scaled(J_local))
                     d_post = robot.difference(q_ik, self.q_rest) if p.posture_weight > 0 else None
                     dq = self.method.step(J, e, st.step, d_post)
                     q_next = robot.integrate(q_ik, self.alpha * dq)
@@ -275,10 +281,10 @@ class Controller:
         if k_v < 1.0 - STATUS_TOL or k_c < 1.0 - STATUS_TOL:
             status = max(status, Status.VELOCITY_CLAMPED)
         if st.mode != HALT and st.goal is not None:
-            moving_away = cond < st.cond_prev * (1.0 - COND_DEADBAND)
-            k_s = singularity_scale(cond, p.cond_slowdown, p.cond_halt, moving_away)
+            moving_away = cond > p.cond_slowdown and self._leads_away(q, v_des, cond)
+            k_s = 1.0 if moving_away else singularity_scale(cond, p.cond_slowdown, p.cond_halt)
             if st.singular_halt and cond > p.cond_slowdown and not moving_away:
-                k_s = 0.0  # hysteresis: stay halted until clearly away or moving away
+                k_s = 0.0  # hysteresis: stay halted until below cond_slowdown or the command leads away
             st.singular_halt = k_s == 0.0
             if k_s < 1.0:
                 v_des *= k_s
@@ -309,6 +315,20 @@ class Controller:
         return st, q_cmd, (Status.REJECTED_INPUT if rejected else status)
 
     # ------------------------------------------------------------------ helpers
+    def _scaled(self, J: np.ndarray) -> np.ndarray:
+        """J (6 x nv, LOCAL) with its linear rows over the arm's length scale (Robot.scaled_jacobian)."""
+        S = J.copy()
+        S[:3] /= self._L
+        return S
+
+    def _leads_away(self, q, v, cond: float) -> bool:
+        """Whether the command v leads away from the singularity: the measure one tick ahead, at q + v dt, is
+        below this tick's by more than COND_DEADBAND (a standstill never leads away)."""
+        if not np.all(np.isfinite(v)) or not np.any(v):
+            return False
+        J_next = self.robot.fk_jacobian(self.robot.integrate(q, v * self.p.dt))[1]
+        return _cond(self._scaled(J_next)) < cond * (1.0 - COND_DEADBAND)
+
     def _goal(self, st: ControllerState, ref, T_ee: pin.SE3, status: Status):
         """(goal pose or None, fresh, status) from the reference, updating the clutch."""
         st.captured = False
@@ -460,6 +480,7 @@ class _KernelTick:
         for name in ("hold_after_s", "halt_after_s", "resume_distance_m", "resume_angle_rad", "max_ee_speed_mps",
                      "max_ee_angular_speed_radps", "cond_slowdown", "cond_halt", "max_error_m"):
             setattr(kp, name, getattr(p, name))
+        kp.length_scale = robot.length_scale
         kp.step = step_params(ctl._step_state())
         c = np.ascontiguousarray
         self.k = k.Controller(*robot_args(robot), kp, c(ctl.q_rest, float), c(ctl.v_max, float),
@@ -504,7 +525,10 @@ def _distance(T_a: pin.SE3, T_b: pin.SE3) -> tuple[float, float]:
 
 
 def _cond(J: np.ndarray) -> float:
-    """Condition number of J from the eigenvalues of the smaller Gram matrix (cheaper than an SVD)."""
-    G = J @ J.T if J.shape[0] <= J.shape[1] else J.T @ J
-    lam = np.linalg.eigvalsh(G)
-    return math.inf if lam[0] <= 0.0 else math.sqrt(lam[-1] / lam[0])
+    """Condition number of J from its singular values (accurate to eps cond; the Gram matrix's eigenvalues are only
+    to eps cond^2); infinite above COND_SINGULAR, where it is rounding noise (the kernel's rule too)."""
+    s = np.linalg.svd(J, compute_uv=False)
+    if s[-1] <= 0.0:
+        return math.inf
+    c = float(s[0] / s[-1])
+    return math.inf if c > COND_SINGULAR else c

@@ -13,14 +13,16 @@ import numpy as np
 # controller's or the C++ kernel's, which reports the same number as _kernel.ARITHMETIC_VERSION; a test holds
 # the two equal). Written into every log's fingerprint ("arithmetic_version"); replay compares it (a log
 # whose fingerprint lacks it was made with version 1).
-ARITHMETIC_VERSION = 2
+ARITHMETIC_VERSION = 3
 
 # Where a decision of the tick would otherwise be taken by rounding noise (the numpy and the C++ paths agree to
 # ~1e-12, not bit for bit, so a comparison of two nearly equal numbers can go either way on the two paths). The
-# kernel exports the same values (_kernel.ERROR_FLOOR, STATUS_TOL, COND_DEADBAND; a test holds them equal).
+# kernel exports the same values (_kernel.ERROR_FLOOR, STATUS_TOL, COND_DEADBAND, COND_SINGULAR, SINGULAR_SNAP;
+# a test holds them equal).
 ERROR_FLOOR = 1e-12   # a task error |e| (m, rad) at or below this is zero: the step from it would be noise
 STATUS_TOL = 1e-9     # a limit shows in the status only when it changed the command by more than this (relative)
-COND_DEADBAND = 1e-9  # "moving away" from a singularity: cond fell by more than this fraction since the last tick
+COND_DEADBAND = 1e-9  # a command leads away from a singularity: the measure one tick ahead lower by this fraction
+COND_SINGULAR = 1e12  # the singularity measure above this is rounding noise (singular values to eps sigma_max): inf
 
 
 def uniform_scale(v: np.ndarray, limit: np.ndarray) -> float:
@@ -41,16 +43,20 @@ def stopping_speed(d: np.ndarray, a: np.ndarray, dt: float) -> np.ndarray:
     return adt * (np.sqrt(2.0 * np.maximum(d, 0.0) / (adt * dt) + 0.25) - 0.5)
 
 
-def singularity_scale(cond: float, low: float, high: float, moving_away: bool) -> float:
-    """MoveIt Servo's scheme: 1 below `low`, falling linearly to 0 at `high` (halt above). Moving away
-    from the singularity (the condition number decreasing) the range is doubled."""
-    if moving_away:
-        low, high = 2.0 * low, 2.0 * high
+SINGULAR_SNAP = 0.02  # a singularity slowdown that has cut the speed to this fraction ends in a halt
+
+
+def singularity_scale(cond: float, low: float, high: float) -> float:
+    """MoveIt Servo's scheme: 1 below `low`, falling linearly toward 0 at `high` (halt above; a non-finite cond
+    halts). Applied only to a command that does not lead away from the singularity (the controller's rule). The
+    linear fall alone would approach `high` ever more slowly and never halt: once it has cut the speed to
+    SINGULAR_SNAP it halts (0), at cond = high - SINGULAR_SNAP (high - low)."""
     if not math.isfinite(cond) or cond >= high:
         return 0.0
     if cond <= low:
         return 1.0
-    return (high - cond) / (high - low)
+    k = (high - cond) / (high - low)
+    return 0.0 if k <= SINGULAR_SNAP else k
 
 
 def ee_speed_excess(tw: np.ndarray, max_lin: float, max_ang: float) -> float:

@@ -48,7 +48,8 @@ recording's name is meta["run_id"] (default: the run folder's name); the recordi
 holds urdf_sha256, ee_frame, joint_names, nq, nv and, when given, method, rate_hz, q0, config_json.
 
 ``meta`` keys: ``urdf_text`` and ``ee_frame`` (required); ``nq``, ``nv``, ``joint_names`` (checked against
-the Robot built from the URDF); optional ``urdf_path`` (an existing file is loaded instead of the text, so
+the Robot built from the URDF and ``freeze``, the joints frozen beyond those Robot freezes itself); optional
+``urdf_path`` (an existing file is loaded instead of the text, so
 relative mesh paths resolve), ``run_id``, ``method``, ``rate_hz``, ``q0``, ``config`` (a dict or a string).
 """
 
@@ -241,7 +242,7 @@ class RerunSink:
         self._status_labels = _status_labels()
 
         text = meta["urdf_text"]
-        self.robot = Robot.from_urdf_string(text, meta["ee_frame"])
+        self.robot = Robot.from_urdf_string(text, meta["ee_frame"], freeze=tuple(meta.get("freeze", ())))
         for key, have in (("nq", self.robot.nq), ("nv", self.robot.nv)):
             if key in meta and int(meta[key]) != have:
                 raise ValueError(f"meta[{key!r}] = {meta[key]} but the URDF's robot has {key} = {have}")

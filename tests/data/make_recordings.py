@@ -12,7 +12,7 @@ circle, period 4 s, relative mode, 30 Hz, 20 % loss, +-3 ms jitter, seed 1), as 
 They run on the compiled kernel (ik.kernel = "auto", the default; the fingerprint says ik_kernel "compiled"): its
 tick uses no BLAS, so the replay's bits do not depend on the kernels OpenBLAS picks for the CPU (checked: the same
 bits with OPENBLAS_CORETYPE=Haswell, SkylakeX, Sandybridge and Prescott). Re-make them after any change that
-bumps teleop.control.safety.ARITHMETIC_VERSION (made last with version 2).
+bumps teleop.control.safety.ARITHMETIC_VERSION (made last with version 3).
 """
 
 from __future__ import annotations

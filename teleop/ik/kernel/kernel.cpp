@@ -215,11 +215,6 @@ struct Stepper {
     }
   }
 
-  double cond_from_sigma() const {
-    const double smax = sigma.maxCoeff(), smin = sigma.minCoeff();
-    return smin <= 0.0 ? INF : smax / smin;
-  }
-
   // An upper bound on cond(J), cheap, from the Gram matrix G (k x k) and its Cholesky factor L (docs/METHODS.md):
   // cond(J)^2 = lam_max / lam_min of G <= trace(G) trace(G^-1), trace(G^-1) = |L^-1|_F^2 (up to k^2 cond^2, the
   // cheapest); when that is not below `below`, the tighter lam_max(G) <= |G^2|_F^(1/2) (= (sum lam^4)^(1/4))
@@ -280,23 +275,14 @@ struct Stepper {
 
   // Damped least squares on a 6-row J (the pose task of an arm with n >= 6 joints) in fixed-size 6 x 6
   // arithmetic: A = J J^T + lambda^2 I built from the columns (rank-one updates), its Cholesky factor, and
-  // dq = J^T A^-1 e (+ z - J^T A^-1 J z). The same factor bounds cond(J) for the controller: with G = J J^T,
-  // lambda_min(G) = lambda_min(A) - lambda^2 >= 1 / trace(A^-1) - lambda^2 and lambda_max(G) <= trace(G), so
-  // cond(J)^2 <= trace(G) / (1 / trace(A^-1) - lambda^2), trace(A^-1) = |L^-1|_F^2 (the cheapest); when that is
-  // not below bound_below, the tighter lambda_min(A) >= |A^-2|_F^(-1/2) and lambda_max(G) <= |G^2|_F^(1/2) with
-  // A^-1 = L^-T L^-1 (docs/METHODS.md); dls_bound holds the smaller, or infinity where the subtraction would
-  // cancel more than three digits.
-  Mat6 A6, G6;
-  double dls_bound = INF, bound_below = INF;
-  bool want_bound = false;  // dls6 computes dls_bound only when asked (the controller's first step of a tick)
+  // dq = J^T A^-1 e (+ z - J^T A^-1 J z).
+  Mat6 A6;
   void dls6(const MatX &J, const VecX &e, bool post, double lam2, Eigen::Ref<VecX> dq) {
     A6.setZero();
     for (Eigen::Index k = 0; k < n; ++k) {
       const auto c = J.col(k).head<6>();
       A6.noalias() += c * c.transpose();
     }
-    const double trG = A6.trace();
-    if (want_bound) G6 = A6;  // G = J J^T, before the damping
     A6.diagonal().array() += lam2;
     Eigen::LLT<Mat6> f(A6);
     const Vec6 e6 = e.head<6>();
@@ -308,27 +294,6 @@ struct Stepper {
       dq += z;
       dq.noalias() -= J.transpose() * x;
     }
-    if (!want_bound || f.info() != Eigen::Success) return;
-    // L^-1 by forward substitution (lower triangular, 21 entries), A^-1 = L^-T L^-1
-    const Mat6 &L = f.matrixLLT();  // L in the lower triangle
-    Mat6 Linv = Mat6::Zero();
-    double trAinv = 0.0;
-    for (int j = 0; j < 6; ++j)
-      for (int i = j; i < 6; ++i) {
-        double acc = i == j ? 1.0 : 0.0;
-        for (int k = j; k < i; ++k) acc -= L(i, k) * Linv(k, j);
-        Linv(i, j) = acc / L(i, i);
-        trAinv += Linv(i, j) * Linv(i, j);
-      }
-    const double lo_t = 1.0 / trAinv, lt = lo_t - lam2;
-    if (std::isfinite(lt) && lt >= 1e-3 * lo_t && trG > 0.0) dls_bound = std::sqrt(trG / lt) * (1.0 + 1e-9);
-    if (dls_bound < bound_below) return;
-    Mat6 Ainv;
-    Ainv.noalias() = Linv.transpose() * Linv;
-    const double g2 = (G6 * G6).norm();
-    const double lo_f = 1.0 / std::sqrt((Ainv * Ainv).norm()), lf = lo_f - lam2;
-    if (std::isfinite(lf) && lf >= 1e-3 * lo_f && g2 > 0.0)
-      dls_bound = std::min(dls_bound, std::sqrt(std::sqrt(g2) / lf) * (1.0 + 1e-9));
   }
 
   // dq for one method. Returns "" or an error text (a closed form meeting a singular J).
@@ -370,7 +335,6 @@ struct Stepper {
       }
       case DLS: {
         const double lam2 = p.damping * p.damping + p.lm_weight * 0.5 * e.squaredNorm();
-        dls_bound = INF;
         if (m == 6 && n >= 6) { dls6(J, e, post, lam2, dq); return ""; }
         if (m <= n) G.noalias() = J * J.transpose(); else G.noalias() = J.transpose() * J;
         G.diagonal().array() += lam2;
@@ -564,6 +528,7 @@ enum Kind { K_INTERPOLATED = 0, K_EXTRAPOLATED = 1, K_HELD = 2, K_NONE = 3 };
 constexpr double ERROR_FLOOR = 1e-12;   // a task error |e| at or below this is zero
 constexpr double STATUS_TOL = 1e-9;     // a limit shows in the status only above this relative change
 constexpr double COND_DEADBAND = 1e-9;  // moving away: cond fell by more than this fraction
+constexpr double COND_SINGULAR = 1e12;  // the singularity measure above this is noise: infinite
 
 struct CtlParams {  // ControllerParams
   double dt = 0.001;
@@ -573,6 +538,7 @@ struct CtlParams {  // ControllerParams
   double hold_after_s = 0.1, halt_after_s = 0.5, resume_distance_m = 0.02, resume_angle_rad = 0.2;
   double max_ee_speed_mps = 1.0, max_ee_angular_speed_radps = 3.0;
   double cond_slowdown = 30.0, cond_halt = 100.0, max_error_m = 0.5;
+  double length_scale = 1.0;  // Robot.length_scale: the singularity measure's length (m)
   StepParams step;
 };
 
@@ -627,11 +593,12 @@ static double stopping_speed(double d, double a, double dt) {
   const double adt = a * dt;
   return adt * (std::sqrt(2.0 * std::max(d, 0.0) / (adt * dt) + 0.25) - 0.5);
 }
-static double singularity_scale(double cond, double low, double high, bool away) {
-  if (away) { low *= 2.0; high *= 2.0; }
+constexpr double SINGULAR_SNAP = 0.02;  // teleop.control.safety.SINGULAR_SNAP
+static double singularity_scale(double cond, double low, double high) {  // teleop.control.safety's
   if (!std::isfinite(cond) || cond >= high) return 0.0;
   if (cond <= low) return 1.0;
-  return (high - cond) / (high - low);
+  const double k = (high - cond) / (high - low);
+  return k <= SINGULAR_SNAP ? 0.0 : k;
 }
 
 struct Controller {
@@ -641,7 +608,7 @@ struct Controller {
   std::vector<int> iq, iv;
   // buffers
   pin::SE3 T, Tk;
-  MatX Jl, Jl0, J;
+  MatX Jl, Jl0, J, Js;
   VecX e, dq, d_post, q_ik, q_next, s, v_des, v, tw, q_tmp, box_lo, box_hi, anchor, ta;
   Mat6 Jlog;
   Stepper stepper;
@@ -662,11 +629,37 @@ struct Controller {
     for (size_t k = 0; k < iq.size(); ++k) {
       lo_q(k) = lower(iq[k]) + margin; hi_q(k) = upper(iq[k]) - margin; a_lim(k) = a_max(iv[k]);
     }
-    Jl.resize(6, nv); Jl0.resize(6, nv); J.resize(6, nv);
+    Jl.resize(6, nv); Jl0.resize(6, nv); J.resize(6, nv); Js.resize(6, nv);
     e.resize(6); dq.resize(nv); d_post.resize(nv); q_ik.resize(nq); q_next.resize(nq); s.resize(nv);
     v_des.resize(nv); v.resize(nv); tw.resize(6); q_tmp.resize(nq);
     box_lo.resize(iq.size()); box_hi.resize(iq.size()); anchor.resize(nv); ta.resize(6);
     stepper.size(6, nv);
+  }
+
+  // cond of the end-effector Jacobian Jl_ (6 x nv, LOCAL) with its linear rows over the length scale
+  // (Robot.conditioning; infinite above COND_SINGULAR). Below `below` a certified upper bound stands in (counted in *bounded): there the value
+  // changes nothing the controller does (no scaling, no halt, no look-ahead; docs/METHODS.md).
+  double scaled_cond(const MatX &Jl_, double below, long *bounded) {
+    Js = Jl_;
+    Js.topRows<3>() /= p.length_scale;
+    const bool tall = Js.rows() > Js.cols();
+    if (bounded != nullptr) {
+      const double b = stepper.cond_upper_bound(Js, tall, below);
+      if (b < below) { *bounded += 1; return b; }
+    }
+    stepper.size(Js.rows(), Js.cols());
+    stepper.jacobi(Js);  // singular values to eps sigma_max: cond to eps cond (the Gram matrix's, eps cond^2)
+    const double smax = stepper.sigma.maxCoeff(), smin = stepper.sigma.minCoeff();
+    const double c = smin <= 0.0 ? INF : smax / smin;
+    return c > COND_SINGULAR ? INF : c;  // above it the value is rounding noise: singular
+  }
+  // Whether v_des leads away from the singularity: the measure at q + v_des dt is below cond by more than
+  // COND_DEADBAND (Controller._leads_away; a standstill never does).
+  bool leads_away(const Eigen::Ref<const VecX> &q, double cond) {
+    if (!v_des.allFinite() || v_des.cwiseAbs().maxCoeff() == 0.0) return false;
+    robot.integrate_scaled(q, v_des, p.dt, q_tmp);
+    robot.fk_jacobian(q_tmp, Tk, Jl);
+    return scaled_cond(Jl, 0.0, nullptr) < cond * (1.0 - COND_DEADBAND);
   }
 
   // Per bounded joint: the speeds [box_lo, box_hi] from which it can still stop before its limit (minus the
@@ -817,32 +810,10 @@ struct Controller {
           if (n > p.max_error_m) e *= p.max_error_m / n;
           const bool post = p.step.posture_weight > 0.0;
           if (post) robot.difference(q_ik, q_rest, d_post);
-          stepper.want_bound = k == 0;  // cond is read after the first step only
-          stepper.bound_below = std::min(p.cond_slowdown, p.cond_halt);
           std::string err = stepper.step(p.method, J, e, post ? &d_post : nullptr, p.step, st.mem, dq);
-          if (k == 0) {  // cond(J): pinv has the singular values already, the others ask the Gram matrix
-            // Below min(cond_slowdown, cond_halt) the value of cond changes nothing the controller does (no
-            // scaling, no halt, and the next tick's "moving away" test gives the same answer for any stored
-            // value between cond and that threshold; see docs/METHODS.md), so a certified upper bound under
-            // the threshold stands in for the eigenvalues there.
-            double c;
-            const double thr = std::min(p.cond_slowdown, p.cond_halt);
-            if (p.method == PINV) {
-              c = stepper.cond_from_sigma();
-            } else if (p.method == DLS && stepper.dls_bound < thr) {
-              c = stepper.dls_bound;
-              st.cond_bounded += 1;
-            } else if ((c = stepper.cond_upper_bound(J, J.rows() > J.cols(), thr)) < thr) {
-              st.cond_bounded += 1;
-            } else {
-              c = stepper.gram_cond(J, J.rows() > J.cols());
-              if (c < 0.0) {
-                const auto &ev = stepper.eig.eigenvalues();
-                c = std::sqrt(ev(ev.size() - 1) / ev(0));
-              }
-            }
-            cond = c;
-            st.cond = c;
+          if (k == 0) {  // the singularity measure, at the measured q (Controller._scaled, Robot.conditioning)
+            cond = scaled_cond(Jl0, std::min(p.cond_slowdown, p.cond_halt), &st.cond_bounded);
+            st.cond = cond;
           }
           if (!err.empty()) throw std::runtime_error("SingularJacobianError: " + err);
           robot.integrate_scaled(q_ik, dq, p.alpha, q_next);
@@ -883,8 +854,8 @@ struct Controller {
     v_des *= k_c;
     if (k_v < 1.0 - STATUS_TOL || k_c < 1.0 - STATUS_TOL) status = std::max(status, (int)VELOCITY_CLAMPED);
     if (st.mode != HALT && st.has_goal) {
-      const bool away = cond < st.cond_prev * (1.0 - COND_DEADBAND);
-      double k_s = singularity_scale(cond, p.cond_slowdown, p.cond_halt, away);
+      const bool away = cond > p.cond_slowdown && leads_away(q, cond);
+      double k_s = away ? 1.0 : singularity_scale(cond, p.cond_slowdown, p.cond_halt);
       if (st.singular_halt && cond > p.cond_slowdown && !away) k_s = 0.0;
       st.singular_halt = k_s == 0.0;
       if (k_s < 1.0) {
@@ -930,11 +901,16 @@ struct Controller {
 
 // ------------------------------------------------------------------ the offline solver
 // teleop.ik.solve._attempt / run_restarts, for the pose and position tasks.
+#include <chrono>
+
 struct SolveParams {
   int method = DLS, task = POSE;
   double alpha = 1.0, tol_pos = 1e-6, tol_rot = 1e-5, tol_grad = 1e-9;
   int max_iters = 100;
   double max_step = 0.5;
+  // s for one attempt (solve()'s time_budget, what is left of it): the attempt ends "time-budget" after the
+  // iteration that spends it, unless that iteration converged. Infinite: no clock is read.
+  double budget_s = INF;
   StepParams step;
 };
 
@@ -1062,6 +1038,8 @@ struct Solver {
     recent.assign(1, E);
     long it = 0;
     std::string status = "max-iters";
+    const bool timed = std::isfinite(sp.budget_s);
+    const auto t_start = std::chrono::steady_clock::now();
     while (true) {
       double pe, re;
       errors(sp.task, e, pe, re);
@@ -1091,6 +1069,15 @@ struct Solver {
       q.swap(q_new); e.swap(e_new); J.swap(J_new); E = E_new;
       recent.push_back(E);
       if (recent.size() > 10) recent.erase(recent.begin());
+      if (timed && std::chrono::duration<double>(std::chrono::steady_clock::now() - t_start).count() >= sp.budget_s) {
+        double pe2, re2;
+        errors(sp.task, e, pe2, re2);
+        g.noalias() = J.transpose() * e;
+        if (!((pe2 <= sp.tol_pos && re2 <= sp.tol_rot) || (tall && g.norm() <= sp.tol_grad))) {
+          status = "time-budget";
+          break;
+        }
+      }
     }
     double pe, re;
     errors(sp.task, e, pe, re);
@@ -1419,10 +1406,12 @@ NB_MODULE(_kernel, m) {
   m.attr("METHODS") = std::vector<std::string>(METHOD_NAMES, METHOD_NAMES + N_METHODS);
   // The controller arithmetic's version: bumped by any change that alters a tick's bits; equal to the numpy
   // path's (teleop.control) and recorded in every log's fingerprint (tests check the two agree).
-  m.attr("ARITHMETIC_VERSION") = 2;
+  m.attr("ARITHMETIC_VERSION") = 3;
   m.attr("ERROR_FLOOR") = ERROR_FLOOR;
   m.attr("STATUS_TOL") = STATUS_TOL;
   m.attr("COND_DEADBAND") = COND_DEADBAND;
+  m.attr("COND_SINGULAR") = COND_SINGULAR;
+  m.attr("SINGULAR_SNAP") = SINGULAR_SNAP;
   m.def("method_id", &method_id);
 
   nb::class_<StepParams>(m, "StepParams")
@@ -1526,7 +1515,8 @@ NB_MODULE(_kernel, m) {
       .def_rw("max_ee_speed_mps", &CtlParams::max_ee_speed_mps)
       .def_rw("max_ee_angular_speed_radps", &CtlParams::max_ee_angular_speed_radps)
       .def_rw("cond_slowdown", &CtlParams::cond_slowdown).def_rw("cond_halt", &CtlParams::cond_halt)
-      .def_rw("max_error_m", &CtlParams::max_error_m).def_rw("step", &CtlParams::step);
+      .def_rw("max_error_m", &CtlParams::max_error_m).def_rw("length_scale", &CtlParams::length_scale)
+      .def_rw("step", &CtlParams::step);
 
   nb::class_<CtlState>(m, "ControllerState")
       .def("copy", [](const CtlState &s) { return CtlState(s); })
@@ -1758,7 +1748,7 @@ NB_MODULE(_kernel, m) {
       .def_rw("alpha", &SolveParams::alpha).def_rw("tol_pos", &SolveParams::tol_pos)
       .def_rw("tol_rot", &SolveParams::tol_rot).def_rw("tol_grad", &SolveParams::tol_grad)
       .def_rw("max_iters", &SolveParams::max_iters).def_rw("max_step", &SolveParams::max_step)
-      .def_rw("step", &SolveParams::step);
+      .def_rw("budget_s", &SolveParams::budget_s).def_rw("step", &SolveParams::step);
 
   nb::class_<SolveResult>(m, "SolveResult")
       .def_ro("converged", &SolveResult::converged).def_ro("iterations", &SolveResult::iterations)
