@@ -50,7 +50,7 @@ from teleop.linalg import shape_kind
 from teleop.pose import pose_errors
 from teleop.record.recorder import sink_factory
 from teleop.robot import Robot
-from teleop.robots import resolve as resolve_robot
+from teleop.robots import resolve as resolve_robot, start_pose
 from teleop.runner import Run, controller_params, loop_cpu, make_recorder, run as run_live, scripted_trajectory
 from teleop.sim import SimulatedArm
 from teleop.sources.scripted import ScriptedSource
@@ -416,12 +416,12 @@ def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, see
     (the reference, rows "METHOD (numpy)"); default both when the kernel is built, else numpy.
 
     Target: a circle of radius 0.1 m and period 8 s in the xy plane, starting at the initial end-effector
-    pose fk(robot.middle()) with its orientation, streamed by a 60 Hz ScriptedSource (3 ms jitter, `seed`)
+    pose fk(q0) with its orientation (q0: teleop.robots.start_pose, the run's rule), streamed by a 60 Hz ScriptedSource (3 ms jitter, `seed`)
     and shaped to the tick rate exactly as in `teleop run` (``tick_references``). Every lane gets the same
     reference at t = k dt: our Controller (the `teleop run` defaults, ``ik.method`` = the method) through
     ``Controller.tick(state, q, reference, t)``; placo as ``PlacoReference(robot, dt).step(q, T_ref)`` with
     T_ref the same reference pose, its velocity limits |dq| <= v_max dt and joint limits from the same
-    robot. Each lane drives its own SimulatedArm from q0 = robot.middle(); the arm steps outside the timed
+    robot. Each lane drives its own SimulatedArm from q0; the arm steps outside the timed
     region. Time: time.perf_counter_ns around Controller.tick only, or placo's step only. Lanes run
     interleaved tick by tick (the order rotates every tick), so a change of load on a shared machine hits
     them alike; gc is collected then disabled while running. `warmup` ticks run first, untimed.
@@ -452,7 +452,7 @@ def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, see
         raise InputError(f"interleave must be 'pairs' or 'all', got {interleave!r}")
     names = methods_for(shape_j, methods, skip=(PLACO,))
 
-    q0 = robot.middle()
+    q0 = start_pose(robot).q  # the run's start rule (arm7: the middle of the ranges; a UR's middle is singular)
     total = warmup + ticks
     cfg0 = _tick_config(names[0] if names else "dls", dt)
     if progress:
