@@ -57,8 +57,7 @@ import numpy as np
 import pinocchio as pin
 
 from teleop.control.safety import (COND_DEADBAND, COND_SINGULAR, ERROR_FLOOR, STATUS_TOL, ee_speed_excess,
-                                   segment_fraction,
-                                   singularity_scale, stopping_speed, uniform_scale)
+                                   segment_fraction, singularity_scale, stopping_speed, uniform_scale)
 from teleop.ik import kernel as kernel_mod
 from teleop.ik.methods import StepState, check_fits, get_method
 from teleop.ik.tasks import make_task
@@ -159,7 +158,6 @@ class Controller:
         self.v_max = robot.velocity_limit * params.velocity_scale
         self.a_max = robot.acceleration_limit * params.acceleration_scale
         self.dv_max = self.a_max * params.dt
-        self._L = robot.length_scale  # the singularity measure's length (docs/METHODS.md)
         iq, iv = robot.limit_q_idx, robot.limit_v_idx
         self._iq, self._iv = iq, iv
         self._lo_q = robot.lower[iq] + params.position_margin_rad
@@ -247,7 +245,7 @@ class Controller:
                     if n > p.max_error_m:
                         e = e * (p.max_error_m / n)
                     if k == 0:  # the singularity measure: the length-scaled Jacobian at the measured q
-                        cond = _cond(self._scaled(J_local))
+                        cond = _cond(self.robot.scaled_jacobian(J_local))
                     d_post = robot.difference(q_ik, self.q_rest) if p.posture_weight > 0 else None
                     dq = self.method.step(J, e, st.step, d_post)
                     q_next = robot.integrate(q_ik, self.alpha * dq)
@@ -315,19 +313,13 @@ class Controller:
         return st, q_cmd, (Status.REJECTED_INPUT if rejected else status)
 
     # ------------------------------------------------------------------ helpers
-    def _scaled(self, J: np.ndarray) -> np.ndarray:
-        """J (6 x nv, LOCAL) with its linear rows over the arm's length scale (Robot.scaled_jacobian)."""
-        S = J.copy()
-        S[:3] /= self._L
-        return S
-
     def _leads_away(self, q, v, cond: float) -> bool:
         """Whether the command v leads away from the singularity: the measure one tick ahead, at q + v dt, is
         below this tick's by more than COND_DEADBAND (a standstill never leads away)."""
         if not np.all(np.isfinite(v)) or not np.any(v):
             return False
         J_next = self.robot.fk_jacobian(self.robot.integrate(q, v * self.p.dt))[1]
-        return _cond(self._scaled(J_next)) < cond * (1.0 - COND_DEADBAND)
+        return _cond(self.robot.scaled_jacobian(J_next)) < cond * (1.0 - COND_DEADBAND)
 
     def _goal(self, st: ControllerState, ref, T_ee: pin.SE3, status: Status):
         """(goal pose or None, fresh, status) from the reference, updating the clutch."""

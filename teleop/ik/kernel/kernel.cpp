@@ -811,7 +811,7 @@ struct Controller {
           const bool post = p.step.posture_weight > 0.0;
           if (post) robot.difference(q_ik, q_rest, d_post);
           std::string err = stepper.step(p.method, J, e, post ? &d_post : nullptr, p.step, st.mem, dq);
-          if (k == 0) {  // the singularity measure, at the measured q (Controller._scaled, Robot.conditioning)
+          if (k == 0) {  // the singularity measure, at the measured q (Robot.scaled_jacobian, Robot.conditioning)
             cond = scaled_cond(Jl0, std::min(p.cond_slowdown, p.cond_halt), &st.cond_bounded);
             st.cond = cond;
           }
