@@ -254,7 +254,8 @@ def cmd_run(args) -> int:
     start = (f"teleop run: start pose: {built.start.reason}; q = "   # after the first-tick line, which callers wait for
              f"[{', '.join(f'{x:.4g}' for x in built.start.q)}]")
     first = lambda: print(f"{live}teleop run: first tick done; {cfg.loop.rate_hz:g} Hz, "  # noqa: E731
-                          f"method {cfg.ik.method}, source {where}\n{start}", file=say, flush=True)
+                          f"method {cfg.ik.method}, task {built.controller.task_label}, source {where}\n{start}",
+                          file=say, flush=True)
     summary = run(cfg, out_dir=_out_dir(cfg, args.out), on_first_tick=first, built=built, live_viewer=args.viewer,
                   serve=serve)
     _emit(args, summary, format_summary(summary))
@@ -371,7 +372,8 @@ def cmd_demo(args) -> int:
           f"sends a 60 Hz figure-8 of amplitude {amplitude:g} m (relative mode) to udp://127.0.0.1:{port} for "
           f"{args.duration:g} s", flush=True)
     print(f"teleop demo: start pose: {built.start.reason}", flush=True)
-    print(f"teleop demo: IK method {cfg.ik.method} on the {built.controller.path} path"
+    print(f"teleop demo: IK method {cfg.ik.method}, task {built.controller.task_label}, on the "
+          f"{built.controller.path} path"
           + ("" if built.controller.path == "compiled" else " (the C++ kernel is not in use)"), flush=True)
     sender = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
 

@@ -82,7 +82,7 @@ import pinocchio as pin
 
 from teleop.bench import PLACO, _stats_or_none, machine_info
 from teleop.config import TRAJECTORY_NAMES, Config, load as load_config
-from teleop.control.controller import Controller, ControllerState, Status
+from teleop.control.controller import Controller, ControllerState, Status, resolve_task
 from teleop.control.pipeline import Pipeline
 from teleop.control.shaping import ShapingState, shape
 from teleop.errors import InputError, TeleopError
@@ -354,7 +354,7 @@ class _PlacoLane(_Lane):
 
         super().__init__(PLACO, stream, goal_ctl)
         cfg, robot = stream.cfg, stream.robot
-        self.placo = pr = PlacoReference(robot, task="pose", posture_weight=cfg.ik.posture_weight,
+        self.placo = pr = PlacoReference(robot, task=goal_ctl.task, posture_weight=cfg.ik.posture_weight,
                                          q_rest=stream.q_rest, dt=stream.dt, regularization=cfg.ik.damping ** 2,
                                          posture_mapping=POSTURE_MAPPING)
         self.v_max = robot.velocity_limit * cfg.safety.velocity_scale  # as our controller's
@@ -473,8 +473,8 @@ def _our_status(codes: np.ndarray) -> dict:
 
 
 # ---------------------------------------------------------------------------- compare
-def _method_names(robot: Robot, methods) -> list[str]:
-    return methods_for((6, robot.nv), methods, skip=(PLACO,))
+def _method_names(robot: Robot, methods, task: str = "pose") -> list[str]:
+    return methods_for((3 if task == "position" else 6, robot.nv), methods, skip=(PLACO,))
 
 
 def compare(source, methods=None, config=None, out_plots=None, rrd_path=None, *, duration_s: float | None = None,
@@ -502,7 +502,8 @@ def compare(source, methods=None, config=None, out_plots=None, rrd_path=None, *,
         stream = log_stream(source, config, duration_s, overrides)
         label = str(source)
     robot, cfg = stream.robot, stream.cfg
-    names = _method_names(robot, methods)
+    task = resolve_task(robot, cfg.ik.task, cfg.ik.orientation_weight)
+    names = _method_names(robot, methods, task[0])
     if rrd_path is not None:
         if rrd_method is None:
             rrd_method = "dls" if "dls" in names or not names else names[0]
@@ -569,7 +570,8 @@ def compare(source, methods=None, config=None, out_plots=None, rrd_path=None, *,
                      "us": pooled * 1e-3}
 
     ik, sf = cfg.ik, cfg.safety
-    d = {"compare": label, "source": stream.source, "robot": robot.model.name,
+    d = {"compare": label, "source": stream.source, "robot": robot.model.name, "task": task[0],
+         "orientation_weight": task[1],
          "urdf": str(robot.urdf_path or ""), "ee": robot.ee_frame, "nq": robot.nq, "nv": robot.nv,
          "rate_hz": cfg.loop.rate_hz, "dt_s": stream.dt, "ticks": stream.n, "settle_s": float(settle_s),
          "settle_ticks": settle, "q0": [float(x) for x in stream.q0],
@@ -687,7 +689,8 @@ def write_logs(out_dir, stream: Stream, lanes: list, tf_every: int, d: dict) -> 
                 "joint_names": robot.joint_names, "nq": robot.nq, "nv": robot.nv, "ee_frame": robot.ee_frame,
                 "freeze": list(robot.locked), "rate_hz": cfg.loop.rate_hz, "method": lane.name, "config": cfg.to_dict(),
                 "q0": [float(x) for x in stream.q0], "seeds": {"scripted_jitter": int(stream.source.get("seed", 0))},
-                "t0_unix_ns": int(stream.t0_unix_ns), "task": "pose", "fingerprint": fp, "extra": extra}
+                "t0_unix_ns": int(stream.t0_unix_ns), "task": d["task"], "orientation_weight": d["orientation_weight"],
+                "fingerprint": fp, "extra": extra}
         sink = McapSink(folder, meta, tf_every=tf_every)
         try:
             sink.write(lane.rows)

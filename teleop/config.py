@@ -86,6 +86,11 @@ class IkConfig(_Section):
     rcond: float = _f(1e-6, "", 0, 1, "relative singular-value cutoff of the SVD pseudo-inverse")
     posture_weight: float = _f(1e-3, "", 0, 1, "fraction of the way to q_rest taken per IK step, in the null space")
     q_rest: tuple[float, ...] = _f((), "rad", doc="rest posture; empty = robot.q0")
+    task: str = _f("auto", "", doc="the live task: pose (6-D), position (3-D, orientation free), weighted-pose (the "
+                   "rotation rows weighted by orientation_weight: position first); auto = pose on arms with 6 or "
+                   "more joints, weighted-pose on fewer", choices=("auto", "pose", "position", "weighted-pose"))
+    orientation_weight: float = _f(0.0, "m/rad", 0, 100, "weighted-pose: the weight of the rotation error; 0 = 0.05 "
+                                   "x the arm's length scale")
     kernel: str = _f("auto", "", doc="IK code path: the compiled C++ kernel (on), this package's numpy code (off), "
                      "or the kernel when it is built (auto)", choices=("auto", "on", "off"))
 

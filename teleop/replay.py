@@ -83,6 +83,7 @@ import numpy as np
 
 from teleop.errors import ConfigError, TeleopError
 from teleop.info import decompress_chunk, json_values
+from teleop.record.schema import EE_FRAME_TASKS
 from teleop.sources.base import Target
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -887,7 +888,7 @@ def _load_log(path, reader: type[_Reader]) -> Log:
                           f"(nq={meta['nq']}, nv={meta['nv']})")
     from teleop.record.mcap_sink import urdf_root_link
     root = meta.get("root_frame") or urdf_root_link(urdf_text)
-    error_frame = meta.get("error_frame") or (meta["ee_frame"] if meta.get("task", "pose") == "pose" else root)
+    error_frame = meta.get("error_frame") or (meta["ee_frame"] if meta.get("task", "pose") in EE_FRAME_TASKS else root)
 
     ticks = rd.fixed("/teleop/tick", cdr.TickCodec(root))
     if ticks is None:

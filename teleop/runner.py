@@ -40,7 +40,8 @@ def controller_params(cfg: Config) -> ControllerParams:
     s, ik = cfg.safety, cfg.ik
     return ControllerParams(
         dt=1.0 / cfg.loop.rate_hz, method=ik.method, alpha=ik.alpha, steps_per_tick=ik.steps_per_tick,
-        damping=ik.damping, rcond=ik.rcond, posture_weight=ik.posture_weight, kernel=ik.kernel,
+        damping=ik.damping, rcond=ik.rcond, posture_weight=ik.posture_weight, kernel=ik.kernel, task=ik.task,
+        orientation_weight=ik.orientation_weight,
         **{k: getattr(s, k) for k in ("hold_after_s", "halt_after_s", "resume_distance_m", "resume_angle_rad",
                                       "position_margin_rad", "velocity_scale", "acceleration_scale",
                                       "max_ee_speed_mps", "max_ee_angular_speed_radps", "cond_slowdown",
@@ -156,7 +157,8 @@ def record_meta(r: "Run") -> dict:
             "nq": robot.nq, "nv": robot.nv, "ee_frame": robot.ee_frame, "rate_hz": cfg.loop.rate_hz,
             "method": cfg.ik.method, "config": cfg.to_dict(), "q0": [float(x) for x in r.q0],
             "freeze": list(robot.locked),  # rebuilds the same reduced model (a preset's frozen gripper among them)
-            "seeds": {"scripted_jitter": cfg.source.seed}, "t0_unix_ns": time.time_ns(), "task": "pose",
+            "seeds": {"scripted_jitter": cfg.source.seed}, "t0_unix_ns": time.time_ns(),
+            "task": r.controller.task.name, "orientation_weight": getattr(r.controller.task, "weight", 0.0),
             "fingerprint": fingerprint(ik_kernel=r.controller.path)}
 
 
@@ -331,7 +333,8 @@ def _summary(r: Run, stats, err_p, err_r, delays, status_counts, events, stopped
         "receive_to_applied_ms": {k: (None if v is None else v * 1e3) for k, v in _pct(delays[:n]).items()},
         "source": {"kind": r.cfg.source.kind, **{k: v for k, v in counters.items()}},
         "status_counts": {s.label: int(status_counts[s]) for s in Status if status_counts[s]},
-        "events": events, "method": r.controller.method.name,
+        "events": events, "method": r.controller.method.name, "task": r.controller.task.name,
+        "orientation_weight": getattr(r.controller.task, "weight", 0.0),
         "scheduler": stats.scheduler, "affinity": stats.affinity, "memory_locked": stats.memory_locked,
         "realtime_fallback": stats.realtime_fallback,
     }
@@ -345,7 +348,7 @@ def format_summary(s: dict) -> str:
     src = s["source"]
     lines = [
         f"ticks {s['ticks']} of {s['deadlines']} deadlines at {s['rate_hz']:g} Hz, missed {s['missed_deadlines']}"
-        f" (stopped by {s['stopped_by']}); method {s['method']}",
+        f" (stopped by {s['stopped_by']}); method {s['method']}, task {s.get('task', 'pose')}",
         f"wake lateness us: p50 {f(lat['p50'])}  p99 {f(lat['p99'])}  p99.9 {f(lat['p99.9'])}  max {f(lat['max'])};"
         f" tick compute us: p50 {f(s['compute_us']['p50'])}  p99 {f(s['compute_us']['p99'])}",
         f"tracking error (after 1 s): mean {f(te.get('mean'), 1e3)} mm  p99 {f(te['p99'], 1e3)} mm  "

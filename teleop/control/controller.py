@@ -58,10 +58,14 @@ import pinocchio as pin
 
 from teleop.control.safety import (COND_DEADBAND, COND_SINGULAR, ERROR_FLOOR, STATUS_TOL, ee_speed_excess,
                                    segment_fraction, singularity_scale, stopping_speed, uniform_scale)
+from teleop.errors import InputError
 from teleop.ik import kernel as kernel_mod
 from teleop.ik.methods import StepState, check_fits, get_method
-from teleop.ik.tasks import make_task
+from teleop.ik.tasks import LIVE_TASKS, make_task
 from teleop.robot import Robot
+
+
+ORIENTATION_WEIGHT_FRACTION = 0.05  # weighted-pose's default weight: this fraction of the arm's length scale, m/rad
 
 
 class Status(IntEnum):
@@ -109,6 +113,8 @@ class ControllerParams:
     cond_slowdown: float = 30.0
     cond_halt: float = 100.0
     max_error_m: float = 0.5
+    task: str = "auto"               # "pose", "position", "weighted-pose", or "auto" (resolve_task)
+    orientation_weight: float = 0.0  # weighted-pose: the rotation rows' weight, m/rad; 0 = auto (resolve_task)
     kernel: str = "off"              # "off": this module (the numpy reference); "on" / "auto": teleop.ik.kernel
 
 
@@ -150,9 +156,9 @@ class Controller:
 
     def __init__(self, robot: Robot, params: ControllerParams = ControllerParams(), q_rest=None):
         self.robot, self.p = robot, params
-        self.task = make_task("pose")
+        self.task = make_task(*resolve_task(robot, params.task, params.orientation_weight))
         self.method = get_method(params.method)
-        check_fits(self.method, (6, robot.nv))
+        check_fits(self.method, (self.task.dim, robot.nv))
         self.alpha = params.alpha or self.method.alpha
         self.q_rest = robot.middle() if q_rest is None or len(q_rest) == 0 else robot.check_q(q_rest)
         self.v_max = robot.velocity_limit * params.velocity_scale
@@ -168,6 +174,12 @@ class Controller:
         if kernel_mod.resolve(params.kernel) and (params.kernel == "on" or kernel_mod.has_method(params.method)):
             self.kernel = _KernelTick(self)
             self.tick = self.kernel.tick
+
+    @property
+    def task_label(self) -> str:
+        """The task it runs, e.g. "pose" or "weighted-pose (orientation weight 0.0239 m/rad)"."""
+        w = getattr(self.task, "weight", None)
+        return self.task.name + ("" if w is None else f" (orientation weight {w:.3g} m/rad)")
 
     @property
     def path(self) -> str:
@@ -235,17 +247,18 @@ class Controller:
                         T_ee_k, J_local_k = robot.fk_jacobian(q_ik)
                     else:
                         T_ee_k = T_ee
-                    e, J = self.task.evaluate(T_ee_k, J_local_k, st.goal)
+                    e, J = self.task.evaluate_raw(T_ee_k, J_local_k, st.goal)
                     if k == 0:
-                        st.err[:] = e
+                        st.err[:e.size] = e  # unweighted; a position task's in world axes, the rest 0
                     if float(e @ e) <= ERROR_FLOOR * ERROR_FLOOR:
-                        e = np.zeros(6)  # at the goal to rounding: no step (the step of noise is noise)
+                        e = np.zeros(e.size)  # at the goal to rounding: no step (the step of noise is noise)
                     st.iterations = k + 1
                     n = math.sqrt(float(e[:3] @ e[:3]))
                     if n > p.max_error_m:
                         e = e * (p.max_error_m / n)
+                    e, J = self.task.weigh(e, J)
                     if k == 0:  # the singularity measure: the length-scaled Jacobian at the measured q
-                        cond = _cond(self.robot.scaled_jacobian(J_local))
+                        cond = self._measure(J_local)
                     d_post = robot.difference(q_ik, self.q_rest) if p.posture_weight > 0 else None
                     dq = self.method.step(J, e, st.step, d_post)
                     q_next = robot.integrate(q_ik, self.alpha * dq)
@@ -319,7 +332,13 @@ class Controller:
         if not np.all(np.isfinite(v)) or not np.any(v):
             return False
         J_next = self.robot.fk_jacobian(self.robot.integrate(q, v * self.p.dt))[1]
-        return _cond(self.robot.scaled_jacobian(J_next)) < cond * (1.0 - COND_DEADBAND)
+        return self._measure(J_next) < cond * (1.0 - COND_DEADBAND)
+
+    def _measure(self, J_local) -> float:
+        """The singularity measure at an end-effector Jacobian (LOCAL): the condition number of its length-scaled
+        rows (Robot.scaled_jacobian), the linear rows only for the position task (the rotation is free)."""
+        Js = self.robot.scaled_jacobian(J_local)
+        return _cond(Js[:3] if self.task.dim == 3 else Js)
 
     def _goal(self, st: ControllerState, ref, T_ee: pin.SE3, status: Status):
         """(goal pose or None, fresh, status) from the reference, updating the clutch."""
@@ -403,6 +422,7 @@ class Controller:
 
 
 _MODES = (TRACK, HOLD, HALT)  # the kernel's mode codes
+_TASK_IDS = {"pose": 0, "position": 1, "weighted-pose": 2}  # the kernel's task codes (LIVE_TASKS)
 _KINDS = {"interpolated": 0, "extrapolated": 1, "held": 2, "none": 3}
 _STATUSES = tuple(Status)
 
@@ -473,6 +493,8 @@ class _KernelTick:
                      "max_ee_angular_speed_radps", "cond_slowdown", "cond_halt", "max_error_m"):
             setattr(kp, name, getattr(p, name))
         kp.length_scale = robot.length_scale
+        kp.task = _TASK_IDS[ctl.task.name]
+        kp.orientation_weight = getattr(ctl.task, "weight", 0.0)
         kp.step = step_params(ctl._step_state())
         c = np.ascontiguousarray
         self.k = k.Controller(*robot_args(robot), kp, c(ctl.q_rest, float), c(ctl.v_max, float),
@@ -508,6 +530,20 @@ class _KernelTick:
                 reference = self._none
         q_cmd, code = self._step(state.c, q, reference)
         return state, q_cmd, _STATUSES[code]
+
+
+def resolve_task(robot: Robot, task: str, orientation_weight: float = 0.0) -> tuple[str, float]:
+    """(task, orientation weight m/rad) the controller runs. "auto": the pose task on an arm with 6 or more joints,
+    else weighted-pose (a 6-D target is out of a 5-joint arm's reach in general: position first, orientation as
+    far as the arm allows). A weight of 0 on weighted-pose: ORIENTATION_WEIGHT_FRACTION of the arm's length scale."""
+    if task == "auto":
+        task = "pose" if robot.nv >= 6 else "weighted-pose"
+    if task not in LIVE_TASKS:
+        raise InputError(f"the controller runs the tasks {', '.join(LIVE_TASKS)} (or auto), not {task!r}")
+    w = float(orientation_weight)
+    if task == "weighted-pose" and w == 0.0:
+        w = ORIENTATION_WEIGHT_FRACTION * robot.length_scale
+    return task, (w if task == "weighted-pose" else 0.0)
 
 
 def _distance(T_a: pin.SE3, T_b: pin.SE3) -> tuple[float, float]:

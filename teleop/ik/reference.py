@@ -99,8 +99,9 @@ def posture_task_weight(posture_weight: float, regularization: float, mapping: s
 class PlacoReference:
     """placo's KinematicsSolver for one Robot and its end-effector frame.
 
-    Parameters: `task` "pose" (target a pin.SE3, T_world_target) or "position" (a 3-vector in m, world
-    axes, or a pin.SE3 whose translation is used); `posture_weight` and `q_rest` as in our dls (with
+    Parameters: `task` "pose" (target a pin.SE3, T_world_target), "weighted-pose" (the same, the orientation's
+    weight `orientation_weight` m/rad as in teleop.ik.tasks: placo's orientation weight is its square) or
+    "position" (a 3-vector in m, world axes, or a pin.SE3 whose translation is used), or a teleop.ik.tasks.Task; `posture_weight` and `q_rest` as in our dls (with
     posture_mapping="null-space");
     `dt` the control period in s, needed by `step` (velocity limits); `regularization` the weight of |dq|^2;
     `posture_mapping` "null-space" (the joints task weight that pulls as our posture term does, see the
@@ -108,16 +109,18 @@ class PlacoReference:
     joints task weight is posture_weight itself); ``posture_task_weight`` holds the weight used.
     """
 
-    def __init__(self, robot: Robot, task: str = "pose", posture_weight: float = 0.0, q_rest=None,
+    def __init__(self, robot: Robot, task="pose", posture_weight: float = 0.0, q_rest=None,
                  dt: float | None = None, regularization: float | None = None,
-                 posture_mapping: str = "weight"):
+                 posture_mapping: str = "weight", orientation_weight: float = 0.0):
         import placo  # optional dependency: only the comparison needs it
 
-        if task not in ("pose", "position"):
-            raise InputError(f"PlacoReference supports the tasks 'pose' and 'position', not {task!r}")
+        if not isinstance(task, str):  # a Task object (teleop.ik.tasks): its name and weight
+            task, orientation_weight = task.name, getattr(task, "weight", 0.0)
+        if task not in ("pose", "position", "weighted-pose"):
+            raise InputError(f"PlacoReference supports the tasks 'pose', 'weighted-pose' and 'position', not {task!r}")
         if posture_mapping not in POSTURE_MAPPINGS:
             raise InputError(f"posture_mapping must be one of {', '.join(POSTURE_MAPPINGS)}, got {posture_mapping!r}")
-        self.robot, self.task = robot, make_task(task)
+        self.robot, self.task = robot, make_task(task, orientation_weight)
         text, rename = placo_urdf(robot.urdf_text)
         self.wrapper = w = placo.RobotWrapper("", 0, text)  # a path is needed, even unused: ""
         if robot.ee_frame not in set(w.frame_names()):
@@ -149,9 +152,9 @@ class PlacoReference:
         self._q_full = np.clip(pin.neutral(pm), pm.lowerPositionLimit, pm.upperPositionLimit)
         self._q_full[:7] = (0, 0, 0, 0, 0, 0, 1)  # the floating base at the origin: world = URDF root
 
-        if task == "pose":
+        if self.task.has_rotation:  # placo's cost weight * |e|^2 per part: our row weight w is weight w^2
             self.ee_task = s.add_frame_task(robot.ee_frame, np.eye(4))
-            self.ee_task.configure("ee", "soft", 1.0, 1.0)
+            self.ee_task.configure("ee", "soft", 1.0, getattr(self.task, "weight", 1.0) ** 2)
         else:
             self.ee_task = s.add_position_task(robot.ee_frame, np.zeros(3))
             self.ee_task.configure("ee", "soft", 1.0)
@@ -202,7 +205,7 @@ class PlacoReference:
 
     def set_target(self, target) -> None:
         """T_world_target (pin.SE3) for "pose"; a position (m, world axes) or an SE3 for "position"."""
-        if self.task.name == "pose":
+        if self.task.has_rotation:
             self.ee_task.T_world_frame = target.homogeneous
         else:
             self.ee_task.target_world = target.translation if isinstance(target, pin.SE3) else target
@@ -215,9 +218,10 @@ class PlacoReference:
     def errors(self, q: np.ndarray, target) -> tuple[float, float]:
         """(position error m, rotation error rad) at our q, our measure; rotation 0 for "position"."""
         T = self.robot.fk(q)
-        if self.task.name == "pose":
+        if self.task.has_rotation:
             return pose_errors(T, target)
-        return float(np.linalg.norm(target - T.translation)), 0.0
+        p = target.translation if isinstance(target, pin.SE3) else target
+        return float(np.linalg.norm(p - T.translation)), 0.0
 
     # ---------------------------------------------------------------- offline solve
     def solve(self, target, q0=None, tol_pos: float = 1e-6, tol_rot: float = 1e-5,

@@ -8,6 +8,13 @@ A Newton step is then dq = J+ e, applied as q <- integrate(q, alpha dq).
 | position      | p_target - p_ee, world axes (3)                       | R_ee J_local[:3]                       |
 | planar        | (x, y)_target - (x, y)_ee, world (2)                  | rows x, y of R_ee J_local[:3]          |
 | planar-pose   | (x, y, wrap(phi_target - phi_ee)) (3)                 | rows x, y of R_ee J_local[:3]; z of R_ee J_local[3:] |
+| weighted-pose | pose's, rotation rows times w (m/rad) (6)             | pose's, rotation rows times w          |
+
+weighted-pose is the pose task in least squares with the rotation error weighted by w (a length, m per rad):
+min |e_v - J_v dq|^2 + w^2 |e_w - J_w dq|^2. For an arm that cannot reach a 6-D target exactly (fewer than 6
+joints) the least-squares optimum trades w^2 of squared orientation error against squared position error:
+with w well below the arm's length, position first and orientation as far as the arm allows (docs/METHODS.md).
+`evaluate_raw` gives the unweighted (e, J) (what is logged), `weigh` applies the row weights; `evaluate` is both.
 
 The pose error is Pinocchio's convention (its inverse-kinematics example, and pink's): the SE(3) log of
 the end-effector-to-target transform, expressed in the end-effector frame, with the Jlog6 correction.
@@ -31,12 +38,22 @@ class Task:
     name = ""
     dim = 0
     has_rotation = False
+    row_weights: np.ndarray | None = None  # None: every row weighs 1
 
     def target(self, x):
         raise NotImplementedError
 
-    def evaluate(self, T: pin.SE3, J_local: np.ndarray, target) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate_raw(self, T: pin.SE3, J_local: np.ndarray, target) -> tuple[np.ndarray, np.ndarray]:
+        """The unweighted task error and Jacobian."""
         raise NotImplementedError
+
+    def weigh(self, e: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(W e, W J) for the task's row weights W (unchanged without weights)."""
+        w = self.row_weights
+        return (e, J) if w is None else (e * w, J * w[:, None])
+
+    def evaluate(self, T: pin.SE3, J_local: np.ndarray, target) -> tuple[np.ndarray, np.ndarray]:
+        return self.weigh(*self.evaluate_raw(T, J_local, target))
 
     def errors(self, e: np.ndarray) -> tuple[float, float]:
         """(position error m, rotation error rad) from the task error."""
@@ -74,7 +91,7 @@ class PoseTask(Task):
             raise InputError("pose target has non-finite entries")
         return T
 
-    def evaluate(self, T, J_local, target):
+    def evaluate_raw(self, T, J_local, target):
         M = T.actInv(target)  # T_ee^-1 T_target
         e = pin.log6(M).vector
         return e, pin.Jlog6(M.inverse()) @ J_local
@@ -91,8 +108,9 @@ class PositionTask(Task):
     def target(self, x):
         return _vector(x, 3, "position")
 
-    def evaluate(self, T, J_local, target):
-        return target - T.translation, T.rotation @ J_local[:3]
+    def evaluate_raw(self, T, J_local, target):
+        p = target.translation if isinstance(target, pin.SE3) else target  # the controller's goal is a pose
+        return p - T.translation, T.rotation @ J_local[:3]
 
     def errors(self, e):
         return float(np.linalg.norm(e)), 0.0
@@ -104,7 +122,7 @@ class PlanarTask(Task):
     def target(self, x):
         return _vector(x, 2, "planar (x, y)")
 
-    def evaluate(self, T, J_local, target):
+    def evaluate_raw(self, T, J_local, target):
         return target - T.translation[:2], (T.rotation[:2] @ J_local[:3])
 
     def errors(self, e):
@@ -120,7 +138,7 @@ class PlanarPoseTask(Task):
             x = (x.translation[0], x.translation[1], math.atan2(R[1, 0], R[0, 0]))
         return _vector(x, 3, "planar pose (x, y, phi)")
 
-    def evaluate(self, T, J_local, target):
+    def evaluate_raw(self, T, J_local, target):
         R = T.rotation
         phi = math.atan2(R[1, 0], R[0, 0])
         dphi = math.remainder(target[2] - phi, 2.0 * math.pi)
@@ -132,17 +150,39 @@ class PlanarPoseTask(Task):
         return float(math.hypot(e[0], e[1])), abs(float(e[2]))
 
 
-TASKS: dict[str, type[Task]] = {t.name: t for t in (PoseTask, PositionTask, PlanarTask, PlanarPoseTask)}
+class WeightedPoseTask(PoseTask):
+    """The pose task with its rotation rows weighted by `weight` (m/rad)."""
+
+    name = "weighted-pose"
+
+    def __init__(self, weight: float = 0.0):
+        w = float(weight)
+        if not (w > 0.0 and math.isfinite(w)):
+            raise InputError(f"the weighted-pose task needs a positive, finite orientation weight (m/rad), got {weight!r}")
+        self.weight = w
+        self.row_weights = np.array([1.0, 1.0, 1.0, w, w, w])
+
+    def errors(self, e):
+        return super().errors(e / self.row_weights)
 
 
-def make_task(task: str | Task) -> Task:
+TASKS: dict[str, type[Task]] = {t.name: t for t in (PoseTask, PositionTask, PlanarTask, PlanarPoseTask,
+                                                     WeightedPoseTask)}
+LIVE_TASKS = ("pose", "position", "weighted-pose")  # the tasks the controller (numpy and kernel) runs
+
+
+def make_task(task: str | Task, orientation_weight: float = 0.0) -> Task:
+    """A task by name; "weighted-pose" takes `orientation_weight` (m/rad)."""
     if isinstance(task, Task):
         return task
+    if task == WeightedPoseTask.name:
+        return WeightedPoseTask(orientation_weight)
     try:
         return TASKS[task]()
     except KeyError:
         raise InputError(f"unknown task {task!r}; tasks are: {', '.join(TASKS)}") from None
 
 
-__all__ = ["Task", "PoseTask", "PositionTask", "PlanarTask", "PlanarPoseTask", "TASKS", "make_task",
+__all__ = ["Task", "PoseTask", "PositionTask", "PlanarTask", "PlanarPoseTask", "WeightedPoseTask", "TASKS",
+           "LIVE_TASKS", "make_task",
            "pose_errors"]

@@ -55,7 +55,7 @@ Metadata records (MCAP Metadata, string -> string; JSON where not a plain string
     rate_hz (float), method (str), config (JSON-able dict, the resolved config), q0 (list of float),
     seeds (JSON-able dict), t0_unix_ns (int)
 and may hold: freeze (joint names frozen when the Robot was built, as Robot.from_urdf's `freeze`),
-task ("pose" (default), "position", "planar", "planar-pose": sets the frame of /ik/error),
+task ("pose" (default), "weighted-pose", "position", "planar", "planar-pose": sets the frame of /ik/error),
 fingerprint (a precomputed fingerprint() dict), extra (dict of further "teleop" metadata entries).
 
 Errors: an unwritable directory or file raises OSError from the constructor. A failed write (full disk,
@@ -82,7 +82,7 @@ import zstandard  # the chunks' default compression (a dependency of mcap)
 from mcap.writer import __version__ as MCAP_VERSION
 
 from teleop.record import cdr
-from teleop.record.schema import CTL_MODES, REF_KINDS, TARGET_MODES, row_dtype
+from teleop.record.schema import CTL_MODES, EE_FRAME_TASKS, REF_KINDS, TARGET_MODES, row_dtype
 from teleop.robot import Robot
 
 FORMAT = "teleop-mcap/1"
@@ -398,7 +398,7 @@ class McapSink:
         self.links = LinkTransforms(self.robot, urdf)
         # the pose task's error is in the end-effector frame; position/planar tasks' in world axes
         self.task = str(meta.get("task", "pose"))
-        self.error_frame = meta["ee_frame"] if self.task == "pose" else self.root
+        self.error_frame = meta["ee_frame"] if self.task in EE_FRAME_TASKS else self.root
         names = self.robot.joint_names
         m = self.robot.model
         self._pos_iq = np.array([m.joints[j].idx_q for j in range(1, m.njoints)], int)

@@ -26,7 +26,9 @@ Fields (nq, nv: the robot's configuration and tangent sizes):
     q_cmd           (nq,) f8 commanded configuration
     v_cmd           (nv,) f8 commanded joint velocity
     ee_p, ee_quat            end-effector pose at q
-    err             (6,) f8  task error e = log6(T_ee^-1 T_goal) (v, w), in the ee frame; zeros without a goal
+    err             (6,) f8  task error e = log6(T_ee^-1 T_goal) (v, w), in the ee frame (pose and weighted-pose
+                             tasks, unweighted); the position task: p_goal - p_ee in world axes, then 0, 0, 0;
+                             zeros without a goal (EE_FRAME_TASKS)
     err_pos_m, err_rot_rad   |p_goal - p_ee| and angle(R_ee^T R_goal)
     iterations      uint16   IK steps taken this tick
     method          uint8    index into teleop.ik.methods.METHODS (in registry order)
@@ -37,6 +39,8 @@ Fields (nq, nv: the robot's configuration and tangent sizes):
 from __future__ import annotations
 
 import numpy as np
+
+EE_FRAME_TASKS = ("pose", "weighted-pose")  # tasks whose logged err is in the end-effector frame (others: world)
 
 REF_KINDS = ("none", "interpolated", "extrapolated", "held")
 CTL_MODES = ("track", "hold", "halt")

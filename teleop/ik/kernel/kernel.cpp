@@ -482,7 +482,7 @@ struct Robot {
   }
 };
 
-enum Task { POSE = 0, POSITION = 1 };
+enum Task { POSE = 0, POSITION = 1, WEIGHTED_POSE = 2 };  // the controller runs all three, the Solver 0 and 1
 
 // e, J of a task at (T, J_local) (teleop.ik.tasks): pose (6) or position (3).
 static void pose_task(const pin::SE3 &T, const MatX &Jl, const pin::SE3 &target, VecX &e, MatX &J, Mat6 &Jlog) {
@@ -539,6 +539,8 @@ struct CtlParams {  // ControllerParams
   double max_ee_speed_mps = 1.0, max_ee_angular_speed_radps = 3.0;
   double cond_slowdown = 30.0, cond_halt = 100.0, max_error_m = 0.5;
   double length_scale = 1.0;  // Robot.length_scale: the singularity measure's length (m)
+  int task = POSE;                  // teleop.ik.tasks: POSE, POSITION or WEIGHTED_POSE
+  double orientation_weight = 0.0;  // WEIGHTED_POSE: the rotation rows' weight (m/rad)
   StepParams step;
 };
 
@@ -624,23 +626,26 @@ struct Controller {
         upper.size() != nq)
       throw nb::value_error("controller arrays do not match the robot's nq / nv");
     if (p.method < 0 || p.method >= N_METHODS) throw nb::value_error("unknown method id");
+    if (p.task < POSE || p.task > WEIGHTED_POSE) throw nb::value_error("unknown task id");
+    const Eigen::Index rows = p.task == POSITION ? 3 : 6;
     dv_max = a_max * p.dt;
     lo_q.resize(iq.size()); hi_q.resize(iq.size()); a_lim.resize(iq.size());
     for (size_t k = 0; k < iq.size(); ++k) {
       lo_q(k) = lower(iq[k]) + margin; hi_q(k) = upper(iq[k]) - margin; a_lim(k) = a_max(iv[k]);
     }
-    Jl.resize(6, nv); Jl0.resize(6, nv); J.resize(6, nv); Js.resize(6, nv);
-    e.resize(6); dq.resize(nv); d_post.resize(nv); q_ik.resize(nq); q_next.resize(nq); s.resize(nv);
+    Jl.resize(6, nv); Jl0.resize(6, nv); J.resize(rows, nv); Js.resize(rows, nv);
+    e.resize(rows); dq.resize(nv); d_post.resize(nv); q_ik.resize(nq); q_next.resize(nq); s.resize(nv);
     v_des.resize(nv); v.resize(nv); tw.resize(6); q_tmp.resize(nq);
     box_lo.resize(iq.size()); box_hi.resize(iq.size()); anchor.resize(nv); ta.resize(6);
-    stepper.size(6, nv);
+    stepper.size(rows, nv);
   }
 
   // cond of the end-effector Jacobian Jl_ (6 x nv, LOCAL) with its linear rows over the length scale
-  // (Robot.conditioning; infinite above COND_SINGULAR). Below `below` a certified upper bound stands in (counted in *bounded): there the value
+  // (Robot.conditioning; infinite above COND_SINGULAR); the linear rows only for the position task
+  // (Controller._measure). Below `below` a certified upper bound stands in (counted in *bounded): there the value
   // changes nothing the controller does (no scaling, no halt, no look-ahead; docs/METHODS.md).
   double scaled_cond(const MatX &Jl_, double below, long *bounded) {
-    Js = Jl_;
+    Js = Jl_.topRows(Js.rows());  // sized once (the task's rows): no allocation
     Js.topRows<3>() /= p.length_scale;
     const bool tall = Js.rows() > Js.cols();
     if (bounded != nullptr) {
@@ -795,19 +800,26 @@ struct Controller {
         q_ik = q;
         for (int k = 0; k < p.steps_per_tick; ++k) {
           if (k) robot.fk_jacobian(q_ik, Tk, Jl); else Tk = T;
-          pose_task(Tk, Jl, st.goal, e, J, Jlog);
+          if (p.task == POSITION) position_task(Tk, Jl, st.goal, e, J);
+          else pose_task(Tk, Jl, st.goal, e, J, Jlog);
           if (!e.allFinite()) throw std::runtime_error("the task error is not finite");
           if (k == 0) {
-            st.err = e;
-            // log6's rotation part is log3 of the same product R_ee^T R_goal that distance() takes
-            st.err_rot_rad = e.tail<3>().norm();
-            rot_done = true;
+            st.err.head(e.size()) = e;  // unweighted; the position task's in world axes, the rest 0
+            if (p.task != POSITION) {
+              // log6's rotation part is log3 of the same product R_ee^T R_goal that distance() takes
+              st.err_rot_rad = e.tail<3>().norm();
+              rot_done = true;
+            }
           }
           // at the goal to rounding: no step (teleop.control.safety.ERROR_FLOOR)
           if (e.squaredNorm() <= ERROR_FLOOR * ERROR_FLOOR) e.setZero();
           st.iterations = k + 1;
           const double n = e.head<3>().norm();
           if (n > p.max_error_m) e *= p.max_error_m / n;
+          if (p.task == WEIGHTED_POSE) {  // teleop.ik.tasks.Task.weigh: the rotation rows times the weight
+            e.tail<3>() *= p.orientation_weight;
+            J.bottomRows<3>() *= p.orientation_weight;
+          }
           const bool post = p.step.posture_weight > 0.0;
           if (post) robot.difference(q_ik, q_rest, d_post);
           std::string err = stepper.step(p.method, J, e, post ? &d_post : nullptr, p.step, st.mem, dq);
@@ -1516,6 +1528,7 @@ NB_MODULE(_kernel, m) {
       .def_rw("max_ee_angular_speed_radps", &CtlParams::max_ee_angular_speed_radps)
       .def_rw("cond_slowdown", &CtlParams::cond_slowdown).def_rw("cond_halt", &CtlParams::cond_halt)
       .def_rw("max_error_m", &CtlParams::max_error_m).def_rw("length_scale", &CtlParams::length_scale)
+      .def_rw("task", &CtlParams::task).def_rw("orientation_weight", &CtlParams::orientation_weight)
       .def_rw("step", &CtlParams::step);
 
   nb::class_<CtlState>(m, "ControllerState")
