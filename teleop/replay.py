@@ -682,6 +682,8 @@ def _config_from_dict(cfg: dict, extra: dict | None = None, where: str = "the lo
     flat = _flatten(cfg)
     dropped = sorted(k for k in flat if k not in FIELDS)
     values = {k: v for k, v in flat.items() if k in FIELDS}
+    if "ik" in cfg and "ik.task" not in flat:
+        values["ik.task"] = "pose"  # written before ik.task existed: every run then ran the pose task
     values.update(extra or {})
     try:
         return load(None, values), dropped

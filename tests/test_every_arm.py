@@ -176,6 +176,7 @@ def test_a_five_joint_run_records_its_task_and_replays_bit_identically(tmp_path,
         md = {m.name: m.metadata for m in make_reader(f).iter_metadata()}["teleop"]
     ee = robots.PRESETS["so101"].ee
     assert json.loads(md["task"]) == want
+    assert json.loads(md["orientation_weight"]) == s["orientation_weight"]
     assert json.loads(md["error_frame"]) == (ee if want == "weighted-pose" else json.loads(md["root_frame"]))
     rep = subprocess.run(TELEOP + ["replay", str(tmp_path / "run"), "--strict", "--json"], capture_output=True,
                          text=True, timeout=180)

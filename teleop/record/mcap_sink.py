@@ -43,7 +43,7 @@ joint (two coordinates cos, sin in Pinocchio's q) its angle atan2(sin, cos) in (
 Metadata records (MCAP Metadata, string -> string; JSON where not a plain string):
     "teleop"      written at open: format, config, urdf_sha256, q0 (JSON, repr floats) and q0_f64_hex
                   (the float64 little-endian bytes, bit-exact), seeds, method, rate_hz, nq, nv,
-                  joint_names, ee_frame, root_frame, t0_unix_ns, tf_every, task, error_frame, tf_joints,
+                  joint_names, ee_frame, root_frame, t0_unix_ns, tf_every, task, error_frame, orientation_weight, tf_joints,
                   tf_static_joints, freeze,
                   methods, status_codes, ref_kinds, ctl_modes, target_modes, and meta["extra"] entries
     "fingerprint" written at open: teleop.record.fingerprint.fingerprint(), one key per entry (JSON)
@@ -619,6 +619,7 @@ class McapSink:
             "tf_every": self.tf_every,
             "task": self.task,
             "error_frame": self.error_frame,
+            "orientation_weight": float(meta.get("orientation_weight", 0.0)),
             "tf_joints": self.links.joint_names,
             "tf_static_joints": self.links.static_joint_names,
             "freeze": list(meta.get("freeze", ())),
