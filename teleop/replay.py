@@ -84,7 +84,7 @@ import numpy as np
 from teleop.errors import ConfigError, TeleopError
 from teleop.info import decompress_chunk, json_values
 from teleop.record.schema import EE_FRAME_TASKS
-from teleop.sources.base import Target
+from teleop.target import Target
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from teleop.errors import InputError, TeleopError
-from teleop.sources.base import Target
+from teleop.target import Target
 
 FORMAT_VERSION = 1
 MAX_DATAGRAM_BYTES = 1024  # larger datagrams are rejected as "oversized" before parsing

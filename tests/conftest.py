@@ -49,6 +49,24 @@ def _env_on(name: str) -> bool:
     return os.environ.get(name, "") not in ("", "0")
 
 
+# The kind of each test module (pytest markers, declared in pyproject.toml): a module not listed is a unit test.
+KINDS = {
+    "e2e": ("test_run_cli", "test_record_run", "test_reliability", "test_zenoh", "test_live_view", "test_realtime",
+            "test_keyboard", "test_robots", "test_every_arm", "test_suite_kernel_check"),
+    "equivalence": ("test_kernel", "test_kernel_pipeline", "test_kernel_shaping", "test_lockstep_extreme",
+                    "test_mcap_frames"),
+    "soak": ("test_security_soak", "test_fuzz_stream"),
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1] if item.module is not None else ""
+        for kind, modules in KINDS.items():
+            if module in modules:
+                item.add_marker(kind)
+
+
 def pytest_sessionstart(session):
     """TELEOP_REQUIRE_KERNEL=1 (CI): no kernel, no run — its tests would be skipped without a trace."""
     if _env_on("TELEOP_REQUIRE_KERNEL") and not _kernel_mod.available():

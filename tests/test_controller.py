@@ -7,13 +7,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from helpers import circle_source
 from teleop.control.controller import HALT, HOLD, TRACK, Controller, ControllerParams, Status
 from teleop.control.pipeline import Pipeline
 from teleop.control.safety import ee_speed_excess
 from teleop.pose import pose_errors, pq_from_se3
 from teleop.sim import SimulatedArm
-from teleop.sources.base import Target
-from teleop.sources.scripted import ScriptedSource, make_trajectory
+from teleop.target import Target
 
 DT = 0.001
 
@@ -23,14 +23,6 @@ def _start(robot):
     if robot.model.name == "panda":
         q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
     return q0
-
-
-def _circle_source(robot, q0, clock, mode="absolute", radius=0.1, period=8.0, seed=0):
-    p0, quat0 = pq_from_se3(robot.fk(q0))
-    probe = make_trajectory("circle", radius=radius, period_s=period, quat_xyzw=tuple(quat0))
-    centre = p0 - probe.offset(0.0)
-    tr = make_trajectory("circle", radius=radius, period_s=period, centre=tuple(centre), quat_xyzw=tuple(quat0))
-    return ScriptedSource(tr, rate_hz=60.0, jitter_s=0.003, clock=clock, seed=seed, mode=mode)
 
 
 class Sim:
@@ -64,7 +56,7 @@ class Sim:
 
 def _track_circle(robot, method, seconds=4.0):
     sim = Sim(robot, method)
-    src = _circle_source(robot, sim.q0, sim.clock)
+    src = circle_source(robot, sim.q0, sim.clock)
     errs, statuses = [], []
     for k in range(int(seconds / DT)):
         sim.now = k * DT
@@ -272,7 +264,7 @@ def test_clutch_applies_operator_motion_since_engage_without_lurch(arm7):
 def test_replay_from_the_same_inputs_is_bit_identical(arm7):
     def once():
         sim = Sim(arm7, "gd-bb")
-        src = _circle_source(arm7, sim.q0, sim.clock)
+        src = circle_source(arm7, sim.q0, sim.clock)
         out = []
         for k in range(1500):
             sim.now = k * DT

@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from conftest import NO_RT
+from helpers import TELEOP
 from teleop import robots
 from teleop.compare import compare
 from teleop.config import load
@@ -32,7 +32,6 @@ from teleop.ik.methods import StepState, get_method
 from teleop.ik.solve import solve
 from teleop.ik.tasks import make_task
 
-TELEOP = [sys.executable, "-m", "teleop.cli"]
 DURATION_S = 6.0
 FLOOR_M = 1e-6
 
@@ -134,7 +133,7 @@ def test_the_offline_weighted_solve_ends_at_a_weighted_optimum():
 def test_every_live_task_in_lockstep_on_both_paths(task, method):
     from teleop.control.shaping import ShapingState, shape
     from teleop.sim import SimulatedArm
-    from test_controller import _circle_source
+    from helpers import circle_source
 
     robot = robots.load("so101")
     q0 = robots.start_pose(robot, robots.PRESETS["so101"]).q
@@ -143,7 +142,7 @@ def test_every_live_task_in_lockstep_on_both_paths(task, method):
     cb = Controller(robot, ControllerParams(method=method, kernel="on", task=task))
     assert (ca.path, cb.path, ca.task.name) == ("numpy", "compiled", task)
     sa, sb = ca.initial_state(), cb.initial_state()
-    arm, src = SimulatedArm(robot, q0, 0.001), _circle_source(robot, q0, lambda: now[0], radius=0.05)
+    arm, src = SimulatedArm(robot, q0, 0.001), circle_source(robot, q0, lambda: now[0], radius=0.05)
     sh = ShapingState()
     for k in range(2000):
         now[0] = t = k * 0.001

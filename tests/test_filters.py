@@ -24,7 +24,7 @@ import pytest
 from teleop.control.filters import OneEuroParams, one_euro_step
 from teleop.control.shaping import ShapingConfig, ShapingState, shape
 from teleop.errors import InputError
-from teleop.sources.base import Target
+from teleop.target import Target
 
 DT = 0.001
 VARIANTS = [OneEuroParams(), OneEuroParams(filter_order=4, filter_lead=1.0, min_cutoff_hz=2.0, min_cutoff_rot_hz=2.0,

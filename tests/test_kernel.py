@@ -231,7 +231,7 @@ def test_tick_in_lockstep_with_the_numpy_tick(arm7, method):
     from teleop.control.controller import Controller, ControllerParams
     from teleop.control.shaping import ShapingState, shape
     from teleop.sim import SimulatedArm
-    from test_controller import _circle_source
+    from helpers import circle_source
 
     now = [0.0]
     q0 = arm7.middle()
@@ -239,7 +239,7 @@ def test_tick_in_lockstep_with_the_numpy_tick(arm7, method):
     cb = Controller(arm7, ControllerParams(dt=0.001, method=method, kernel="on"))
     assert (ca.path, cb.path) == ("numpy", "compiled")
     sa, sb = ca.initial_state(), cb.initial_state()
-    arm, src = SimulatedArm(arm7, q0, 0.001), _circle_source(arm7, q0, lambda: now[0])
+    arm, src = SimulatedArm(arm7, q0, 0.001), circle_source(arm7, q0, lambda: now[0])
     sh = ShapingState()
     modes = set()
     for k in range(2500):

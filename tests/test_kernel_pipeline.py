@@ -85,7 +85,7 @@ class ClutchSource:
         return next(ph for until, ph in self.PHASES if t < until)
 
     def poll(self):
-        from teleop.sources.base import Target
+        from teleop.target import Target
         t = self.clock()
         if t + 1e-12 < self.next_t:
             return None

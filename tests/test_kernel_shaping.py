@@ -38,7 +38,7 @@ pytestmark = [pytest.mark.skipif(not K.available(), reason=f"the kernel is not b
 from teleop.control.shaping import ShapingConfig, ShapingState, shape  # noqa: E402
 from teleop.errors import InputError  # noqa: E402
 from teleop.pose import quat_mul  # noqa: E402
-from teleop.sources.base import Target  # noqa: E402
+from teleop.target import Target  # noqa: E402
 
 DT = 0.001
 NORM_FALLBACK_TOL = 1e-12  # only on a BLAS whose ddot does not use FMA (see the module docstring)

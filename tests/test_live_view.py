@@ -37,6 +37,7 @@ import numpy as np
 import pytest
 
 from conftest import NO_RT
+from helpers import free_tcp_port
 from teleop.browser import Browser, find_chromium, rerun_state
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,11 +50,6 @@ DEADLINE_S = 180.0  # for the page to load and connect on a loaded 2-core machin
 needs_chromium = pytest.mark.skipif(find_chromium() is None,
                                     reason="no chromium on PATH (.ci/run installs it: apt-get install -y chromium)")
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _listeners(port: int) -> set[str]:
@@ -117,7 +113,7 @@ def _robot_pixels(view: np.ndarray) -> np.ndarray:
 
 @needs_chromium
 def test_served_web_viewer_shows_the_live_run(tmp_path):
-    web, grpc = _free_port(), _free_port()
+    web, grpc = free_tcp_port(), free_tcp_port()
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "teleop.cli", "run", "--config", str(SCENARIO), "--duration", "0", "--out", str(out),
            "--serve", "--serve-port", str(web), "--serve-grpc-port", str(grpc), "--set", "record.mcap=false", *NO_RT]
@@ -215,7 +211,7 @@ def test_serve_refuses_bad_flags_before_starting_anything(capsys):
     assert main(["run", "--serve", "--viewer", "--duration", "0.1"]) == 2
     assert "choose one" in capsys.readouterr().err
     assert main(["run", "--serve", "--serve-port", "70000", "--duration", "0.1"]) == 2
-    port = _free_port()
+    port = free_tcp_port()
     assert main(["run", "--serve", "--serve-port", str(port), "--serve-grpc-port", str(port)]) == 2
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))

@@ -18,12 +18,12 @@ import threading
 
 import pytest
 
+from helpers import TELEOP
 from teleop.cli import main
 from teleop.config import load
 from teleop.control.loop import FixedRateLoop, policy_name
 from teleop.errors import InputError
 
-TELEOP = [sys.executable, "-m", "teleop.cli"]
 CAP_IPC_LOCK, CAP_SYS_NICE = 14, 23
 PRIORITY = 50  # loop.priority's default
 

@@ -26,7 +26,6 @@ import math
 import os
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -35,6 +34,7 @@ import pinocchio as pin
 import pytest
 
 from conftest import NO_RT, NO_RT_SET
+from helpers import TELEOP, free_udp_port
 from teleop.control.controller import HALT, HOLD, TRACK, Controller, ControllerParams, Status
 from teleop.control.pipeline import Pipeline
 from teleop.control.safety import ee_speed_excess
@@ -43,11 +43,10 @@ from teleop.pose import pq_from_se3
 from teleop.replay import load_log
 from teleop.robot import Robot
 from teleop.sim import SimulatedArm
-from teleop.sources.base import Target
+from teleop.target import Target
 from teleop.stream import REJECT_REASONS, SessionGate, StreamReject, decode_datagram, encode_target
 
 ROOT = Path(__file__).resolve().parents[1]
-TELEOP = [sys.executable, "-m", "teleop.cli"]
 SOAK_S = float(os.environ.get("TELEOP_SOAK_S", "0") or 0)
 SOAK_FLOOD_S = float(os.environ.get("TELEOP_SOAK_FLOOD_S", "0") or 0)
 MODE_CODE = {TRACK: 0, HOLD: 1, HALT: 2}
@@ -61,11 +60,6 @@ def robot() -> Robot:
 
 
 # ============================================================================ process and socket helpers
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def _start_run(port: int, duration: float, out: Path, *extra: str) -> subprocess.Popen:
     """`teleop run` on udp://127.0.0.1:port, recording MCAP only; returns once its first tick ran."""
@@ -375,7 +369,7 @@ def test_hostile_stream_never_changes_the_reference(tmp_path, robot):
     seconds = SOAK_S or 2.0
     n_valid = int(seconds * 200)                       # a valid target every 5 ms
     per_valid = 25 if not SOAK_S else 25
-    port = _free_port()
+    port = free_udp_port()
     out = tmp_path / "run"
     proc = _start_run(port, seconds + 2.5, out, "--set", "source.session=good")
     q0 = robot.middle()
@@ -490,7 +484,7 @@ def test_stream_faults_checked_on_every_tick(tmp_path, robot):
     P5 the operator moved 5 cm meanwhile: released, then re-engaged (resume by re-capture, no lurch);
     P6 a sender restart (new session id, device elsewhere); P7 a flood at 100 x the loop rate for 1 s;
     P8 0.5 s of normal stream; then silence to the end (hold, halt)."""
-    port = _free_port()
+    port = free_udp_port()
     out = tmp_path / "run"
     rate, flood_n = 100.0, 100_000
     op0, op_shift = np.array([5.0, -3.0, 2.0]), np.array([0.05, 0.0, 0.0])
@@ -645,7 +639,7 @@ def test_bad_targets_over_udp(tmp_path, robot):
     phases = [("near", p0, quat0, 0.3), ("far", p0 + [2.5, 0.0, 0.0], quat0, 1.0), ("absurd", absurd, quat0, 0.05),
               ("singular", ps, quats, 0.6), ("flip", p0, flip, 0.6), ("flip-back", p0, quat0, 0.6),
               ("far-flipped", p0 + [0.0, 0.0, 3.0], flip, 1.0)]
-    port = _free_port()
+    port = free_udp_port()
     out = tmp_path / "run"
     proc = _start_run(port, sum(ph[3] for ph in phases) + 0.8, out)
     tx = Tx(port)
@@ -889,7 +883,7 @@ def test_soak_long_flood(tmp_path, robot):
     (relative mode, device still) in every datagram; then a normal stream. Accounting exact, limits and
     the mode rules on every tick, the flood counted, the per-tick drain bounded."""
     seconds = SOAK_FLOOD_S
-    port = _free_port()
+    port = free_udp_port()
     out = tmp_path / "run"
     tmpl = encode_target("soak", 987654321, 0.0, [1.0, 2.0, 3.0], [0.0, 0.0, 0.0, 1.0], mode="relative")
     head, tail = tmpl.split(b"987654321")

@@ -853,7 +853,7 @@ def test_unfinalized_log_of_small_chunks_walks_its_last_chunk(runs, logs, tmp_pa
 # ----------------------------------------------------------------------------------------- lazy inputs
 def _eager_inputs(log) -> dict:
     """log.inputs as load_log built them before they were lazy: a Target per decoded record, in file order."""
-    from teleop.sources.base import Target
+    from teleop.target import Target
     out = {}
     for rec in log.__dict__["_input_records"]:
         p, q = np.array(rec["p"], dtype=np.float64), np.array(rec["q"], dtype=np.float64)

@@ -19,12 +19,12 @@ import pinocchio as pin
 import pytest
 
 from conftest import NO_RT, NO_RT_SET, ROBOTS, erd_urdf_path
+from helpers import TELEOP
 from teleop import robots
 from teleop.config import load
 from teleop.errors import InputError, RobotModelError
 from teleop.robot import Robot
 
-TELEOP = [sys.executable, "-m", "teleop.cli"]
 DOF = {"arm7": 7, "planar2": 2, "panda": 7, "ur3": 6, "ur5": 6, "ur10": 6, "kinova": 6, "z1": 6, "so100": 5,
        "so101": 5, "xarm7": 7}
 LIMIT = robots.cond_limit(30.0)  # the default safety.cond_slowdown

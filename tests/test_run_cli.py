@@ -3,7 +3,6 @@ in another process. Asserts counts and states only."""
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -11,15 +10,10 @@ import time
 import pytest
 
 from conftest import NO_RT
+from helpers import TELEOP, free_udp_port
 from teleop.sender import UdpSender
 
-TELEOP = [sys.executable, "-m", "teleop.cli"]
 
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _run(port, duration, *extra, out):
@@ -52,7 +46,7 @@ def _identity(src):
 
 
 def test_stream_with_faults_is_accounted_for_exactly(tmp_path):
-    port = _free_port()
+    port = free_udp_port()
     proc = _run(port, 0, out=tmp_path / "run")  # until SIGTERM: every datagram sent arrives while it runs
     _wait_started(proc)
     sent = _stream(port, "--trajectory", "circle", "--radius", "0.05", "--rate", "60", "--duration", "2",
@@ -75,7 +69,7 @@ def test_stream_with_faults_is_accounted_for_exactly(tmp_path):
 
 
 def test_every_bad_kind_is_rejected_with_its_reason(tmp_path):
-    port = _free_port()
+    port = free_udp_port()
     proc = _run(port, 2.0, "--set", "source.max_position_m=2", out=tmp_path / "run")
     _wait_started(proc)
     tx = UdpSender(f"udp://127.0.0.1:{port}", session="good")
@@ -106,7 +100,7 @@ def test_every_bad_kind_is_rejected_with_its_reason(tmp_path):
 
 
 def test_a_flood_stays_within_the_per_tick_bound(tmp_path):
-    port = _free_port()
+    port = free_udp_port()
     proc = _run(port, 3.0, "--set", "source.max_per_poll=4", out=tmp_path / "run")
     _wait_started(proc)
     tx = UdpSender(f"udp://127.0.0.1:{port}", session="flood")

@@ -16,7 +16,7 @@ from teleop.control.controller import Controller, ControllerParams, Status
 from teleop.control.pipeline import Pipeline
 from teleop.pose import pq_from_se3
 from teleop.sim import SimulatedArm
-from teleop.sources.base import Target
+from teleop.target import Target
 from teleop.sources.udp import UdpSource
 from teleop.stream import encode_target
 

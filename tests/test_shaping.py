@@ -15,7 +15,7 @@ import pytest
 
 from teleop.control.shaping import (ShapingConfig, ShapingState, quat_mul, shape, slerp)
 from teleop.errors import InputError
-from teleop.sources.base import Target
+from teleop.target import Target
 
 T0 = 1024.0
 P64 = 16 / 1024  # a 64 Hz input period, exactly representable

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from teleop.errors import InputError
-from teleop.sources.base import Target
+from teleop.target import Target
 from teleop.stream import (MAX_DATAGRAM_BYTES, REJECT_REASONS, SessionGate, StreamReject,
                            decode_datagram, encode_target)
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +19,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from test_reliability import check_accounting, check_every_tick, check_modes  # the UDP tests' own rules
+from helpers import TELEOP, free_tcp_port, free_udp_port
 from teleop.errors import InputError, TeleopError
 from teleop.record.schema import empty_row
 from teleop.record.zenoh_sink import ZenohStateSink, decode_state
@@ -32,13 +32,7 @@ from teleop.stream import MAX_DATAGRAM_BYTES, REJECT_REASONS
 from teleop.zenoh_net import (Endpoints, ZenohNode, check_key, endpoint_is_local, open_session, parse_zenoh_url,
                               split_endpoints, state_prefix)
 
-TELEOP = [sys.executable, "-m", "teleop.cli"]
 
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def payload(session="A", seq=0, **changes) -> bytes:
@@ -126,7 +120,7 @@ def test_run_config_defaults_listen_on_loopback():
 @pytest.fixture
 def net():
     """(the run-side session listening on a free loopback port, the sender-side Endpoints)."""
-    port = _free_port()
+    port = free_tcp_port()
     z = open_session(Endpoints(listen=(f"tcp/127.0.0.1:{port}",)))
     yield z, Endpoints(connect=(f"tcp/127.0.0.1:{port}",))
     z.close()
@@ -254,7 +248,7 @@ def test_the_run_config_position_bound_reaches_the_zenoh_source():
     from teleop.config import load
     from teleop.runner import open_zenoh_node, zenoh_source
 
-    port = _free_port()
+    port = free_tcp_port()
     cfg = load(None, ["source.kind=zenoh", "zenoh.target_key=teleop/b/target", "source.max_position_m=0.5",
                       f"zenoh.listen=tcp/127.0.0.1:{port}"])
     node = open_zenoh_node(cfg)
@@ -282,7 +276,7 @@ def test_the_run_config_position_bound_reaches_the_zenoh_source():
 
 
 def test_sender_without_a_run_warns_and_does_not_block():
-    port = _free_port()  # nobody listens there
+    port = free_tcp_port()  # nobody listens there
     with pytest.warns(UserWarning, match="no subscriber"):
         tx = ZenohSender("zenoh:teleop/none/target", endpoints=Endpoints(connect=(f"tcp/127.0.0.1:{port}",)),
                          wait_s=0.2)
@@ -323,7 +317,7 @@ def test_keyboard_mode_streams_over_zenoh(net, src):
 
 # ============================================================================ the state publisher, in process
 def test_state_sink_decimates_carries_the_window_and_ends_with_a_final_state(tmp_path):
-    port = _free_port()
+    port = free_tcp_port()
     node = ZenohNode(Endpoints(listen=(f"tcp/127.0.0.1:{port}",)))
     watcher = open_session(Endpoints(connect=(f"tcp/127.0.0.1:{port}",)))
     got = []
@@ -407,7 +401,7 @@ def _mcap_by_stamp(path, topic):
 
 
 def test_stream_watch_and_bad_payloads_end_to_end(tmp_path):
-    port = _free_port()
+    port = free_tcp_port()
     key = "teleop/e2e/target"
     run = _start_run(port, tmp_path / "run")
     watch = subprocess.Popen(TELEOP + ["watch", "zenoh:teleop/e2e", "--connect", f"tcp/127.0.0.1:{port}", "--raw",
@@ -468,12 +462,11 @@ def test_sender_restart_hold_halt_resume_as_over_udp(tmp_path, transport):
     rules on both transports: every tick's mode re-derived from the log (test_reliability.check_modes)."""
     out = tmp_path / "run"
     if transport == "zenoh":
-        port = _free_port()
+        port = free_tcp_port()
         key = "teleop/restart/target"
         run = _start_run(port, out, key=key)
         to, extra = f"zenoh:{key}", ["--connect", f"tcp/127.0.0.1:{port}"]
     else:
-        from test_reliability import _free_port as free_udp_port
 
         port = free_udp_port()
         run = subprocess.Popen(TELEOP + ["run", "--source", f"udp://127.0.0.1:{port}", "--duration", "0", "--json",
@@ -525,7 +518,7 @@ def test_two_arms_share_one_router(tmp_path):
     """Several arms on one zenoh network: one key prefix per arm, every run, sender and watcher connected to one
     router (here a zenoh session in router mode in this process); targets reach only their arm, one watcher
     sees both."""
-    port = _free_port()
+    port = free_tcp_port()
     router = open_session(Endpoints(listen=(f"tcp/127.0.0.1:{port}",)), mode="router")
     at = ["--set", "zenoh.listen=", "--set", f"zenoh.connect=tcp/127.0.0.1:{port}"]
     runs, watch = {}, None
@@ -562,7 +555,7 @@ def test_bad_zenoh_run_input_exits_2(tmp_path, args, needle):
 
 
 def test_a_taken_port_exits_2(tmp_path):
-    port = _free_port()
+    port = free_tcp_port()
     holder = open_session(Endpoints(listen=(f"tcp/127.0.0.1:{port}",)))
     try:
         res = subprocess.run(TELEOP + ["run", "--source", "zenoh:teleop/x/target", "--duration", "0.2", "--set",
@@ -575,7 +568,7 @@ def test_a_taken_port_exits_2(tmp_path):
 
 
 def test_watch_without_a_run_exits_1():
-    port = _free_port()
+    port = free_tcp_port()
     res = subprocess.run(TELEOP + ["watch", "zenoh:teleop/nobody", "--connect", f"tcp/127.0.0.1:{port}", "--duration",
                                    "0.5", "--json"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 1 and json.loads(res.stdout)["arms"] == []

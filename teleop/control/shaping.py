@@ -50,7 +50,7 @@ import pinocchio as pin
 from teleop.control.filters import FILTERS, OneEuroState, one_euro_step
 from teleop.errors import InputError
 from teleop.pose import quat_mul
-from teleop.sources.base import Target
+from teleop.target import Target
 
 KINDS = ("interpolated", "extrapolated", "held", "none")
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
-from teleop.sources.base import Target
+from teleop.target import Target
 
 
 @dataclass

@@ -17,7 +17,7 @@ import numpy as np
 
 from teleop.errors import InputError
 from teleop.pose import quat_mul
-from teleop.sources.base import Target
+from teleop.target import Target
 
 _AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 _PLANES = {"xy": ("x", "y"), "yz": ("y", "z"), "xz": ("x", "z"), "zx": ("z", "x"),

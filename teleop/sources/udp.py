@@ -13,7 +13,7 @@ import warnings
 from urllib.parse import urlsplit
 
 from teleop.errors import InputError, TeleopError
-from teleop.sources.base import Target
+from teleop.target import Target
 from teleop.stream import MAX_DATAGRAM_BYTES, MAX_POSITION_M, SessionGate, StreamCounters, admit_payload
 
 DEFAULT_RCVBUF_BYTES = 256 * 1024  # Linux doubles it and caps it at net.core.rmem_max

@@ -32,7 +32,7 @@ import time
 from collections import deque
 
 from teleop.errors import InputError, TeleopError
-from teleop.sources.base import Target
+from teleop.target import Target
 from teleop.stream import MAX_DATAGRAM_BYTES, MAX_POSITION_M, SessionGate, StreamCounters, admit_payload
 from teleop.zenoh_net import Endpoints, check_key, open_session, parse_zenoh_url
 

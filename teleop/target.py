@@ -1,4 +1,5 @@
-"""The Target every source hands the loop, and the Source protocol."""
+"""The Target every source hands the loop, and the Source protocol (core: the wire codec, the shaping and every
+source use it)."""
 
 from __future__ import annotations
 
