@@ -1,6 +1,8 @@
 """Run configuration: TOML (stdlib ``tomllib``) checked against a schema, written back with ``tomli_w``.
 
-The schema is the dataclasses below: every field has a type (that of its default; a tuple default means a
+The schema is the dataclasses below and the sections the code runs on too, declared once in teleop.params
+(``ik``, ``safety``: teleop.control.controller.ControllerParams is made of their fields; ``shaping``: it is
+teleop.control.shaping.ShapingConfig): every field has a type (that of its default; a tuple default means a
 list of floats; a field declared with ``kind`` takes a value of that type or one of its string ``choices``,
 e.g. ``loop.cpu``: an integer or "auto"), a unit (in its name, e.g. ``_s``, ``_hz``, ``_m``, ``_rad``), a range,
 a default and a doc.
@@ -20,26 +22,14 @@ from pathlib import Path
 
 import tomli_w
 
-from teleop.control.filters import FILTERS
-from teleop.control.shaping import ShapingConfig
 from teleop.errors import ConfigError, InputError
-from teleop.ik.methods import METHODS
+from teleop.params import IkConfig, SafetyConfig, ShapingConfig
+from teleop.params import Section as _Section
+from teleop.params import param as _f
 from teleop.sources.udp import parse_udp_url
 from teleop.stream import MAX_POSITION_M
 
 TRAJECTORY_NAMES = ("circle", "figure8", "line", "waypoints", "hold")
-
-
-def _f(default, unit="", lo=None, hi=None, doc="", *, lo_open=False, hi_open=False, choices=None, kind=None):
-    """A schema field: the default plus its unit, range [lo, hi] (open ends if asked), choices and doc. With
-    `kind` (bool or int), the value is of that type (in [lo, hi]) or one of the strings in `choices`."""
-    meta = dict(unit=unit, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, choices=choices, doc=doc, kind=kind)
-    return field(default=default, metadata=meta)
-
-
-class _Section:
-    def to_dict(self) -> dict:  # lists, not tuples: TOML and JSON
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
 
 @dataclass(frozen=True)
@@ -75,63 +65,6 @@ class RobotConfig(_Section):
         except TeleopError as exc:
             why = str(exc).removeprefix(f"robot {self.urdf!r}: ")
             raise ConfigError(f"robot.urdf = {self.urdf!r}: {why}") from None
-
-
-@dataclass(frozen=True)
-class IkConfig(_Section):
-    method: str = _f("dls", "", doc="IK step method", choices=tuple(METHODS))
-    alpha: float = _f(0.0, "", 0, 10, "step fraction; 0 = the method's default")
-    steps_per_tick: int = _f(1, "", 1, 50, "IK steps per control tick")
-    damping: float = _f(0.003, "", 0, 1, "dls damping lambda")
-    rcond: float = _f(1e-6, "", 0, 1, "relative singular-value cutoff of the SVD pseudo-inverse")
-    posture_weight: float = _f(1e-3, "", 0, 1, "fraction of the way to q_rest taken per IK step, in the null space")
-    q_rest: tuple[float, ...] = _f((), "rad", doc="rest posture; empty = robot.q0")
-    task: str = _f("auto", "", doc="the live task: pose (6-D), position (3-D, orientation free), weighted-pose (the "
-                   "rotation rows weighted by orientation_weight: position first); auto = pose on arms with 6 or "
-                   "more joints, weighted-pose on fewer", choices=("auto", "pose", "position", "weighted-pose"))
-    orientation_weight: float = _f(0.0, "m/rad", 0, 100, "weighted-pose: the weight of the rotation error; 0 = 0.05 "
-                                   "x the arm's length scale")
-    kernel: str = _f("auto", "", doc="IK code path: the compiled C++ kernel (on), this package's numpy code (off), "
-                     "or the kernel when it is built (auto)", choices=("auto", "on", "off"))
-
-
-@dataclass(frozen=True)
-class SafetyConfig(_Section):
-    hold_after_s: float = _f(0.1, "s", 0, 10, "no fresh target for this long -> hold")
-    halt_after_s: float = _f(0.5, "s", 0, 60, "no fresh target for this long -> halt (decelerate to rest); >= hold_after_s")
-    resume_distance_m: float = _f(0.02, "m", 0, 1, "resume only when the target is this close to the ee")
-    resume_angle_rad: float = _f(0.2, "rad", 0, math.pi, "... and this close in orientation")
-    position_margin_rad: float = _f(0.01, "rad", 0, 0.5, "keep this far inside the joint limits")
-    velocity_scale: float = _f(1.0, "", 0, 1, "fraction of the URDF joint velocity limits", lo_open=True)
-    acceleration_scale: float = _f(1.0, "", 0, 1, "fraction of the joint acceleration limits", lo_open=True)
-    max_ee_speed_mps: float = _f(1.0, "m/s", 0, 10, "end-effector linear speed limit", lo_open=True)
-    max_ee_angular_speed_radps: float = _f(3.0, "rad/s", 0, 50, "end-effector angular speed limit", lo_open=True)
-    cond_slowdown: float = _f(30.0, "", 1, 1e6, "Jacobian condition number where slowing down starts")
-    cond_halt: float = _f(100.0, "", 1, 1e6, "Jacobian condition number where motion halts; > cond_slowdown")
-    max_error_m: float = _f(0.5, "m", 0, 10, "bound on the reference's distance from the ee (limits lurches)", lo_open=True)
-
-
-@dataclass(frozen=True)
-class ShapingSection(_Section):
-    max_extrapolation_s: float = _f(0.05, "s", 0, 1, "how long past the newest target a late motion is continued")
-    max_extrapolation_m: float = _f(0.03, "m", 0, 1, "how far past it (position)")
-    max_extrapolation_rad: float = _f(0.2, "rad", 0, math.pi, "how far past it (rotation angle)")
-    min_period_s: float = _f(0.002, "s", 0, 10, "receive intervals are clamped to at least this", lo_open=True)
-    max_period_s: float = _f(0.2, "s", 0, 10, "longer intervals are pauses, ignored; >= min_period_s", lo_open=True)
-    default_period_s: float = _f(1.0 / 60.0, "s", 0, 10, "input period before one is measured; in [min, max]_period_s", lo_open=True)
-    period_smoothing: float = _f(0.1, "", 0, 1, "weight of each new interval in the period's running average", lo_open=True)
-    filter: str = _f("none", "", doc="input filter on the shaped reference (docs/FORMATS.md, Input filter)", choices=FILTERS)
-    min_cutoff_hz: float = _f(4.0, "Hz", 0, 1000, "one-euro: position cutoff at rest", lo_open=True)
-    min_cutoff_rot_hz: float = _f(4.0, "Hz", 0, 1000, "one-euro: orientation cutoff at rest", lo_open=True)
-    beta: float = _f(20.0, "Hz/(m/s)", 0, 1e4, "one-euro: cutoff increase per m/s of reference speed")
-    beta_rot: float = _f(2.0, "Hz/(rad/s)", 0, 1e4, "one-euro: cutoff increase per rad/s of angular speed")
-    d_cutoff_hz: float = _f(1.0, "Hz", 0, 1000, "one-euro: cutoff of the speed estimate", lo_open=True)
-    filter_order: int = _f(1, "", 1, 8, "one-euro: smoothing stages in cascade at the adaptive cutoff; 1 = the classic filter")
-    filter_lead: float = _f(0.0, "", 0, 1, "one-euro: fraction of the cascade's delay at rest cancelled by its lead term")
-    filter_lead2: float = _f(0.0, "", 0, 1, "one-euro: weight of the second-order lead term (docs/FORMATS.md, Input filter)")
-
-    def to_shaping_config(self) -> ShapingConfig:
-        return ShapingConfig(**dataclasses.asdict(self))
 
 
 @dataclass(frozen=True)
@@ -198,7 +131,7 @@ class Config:
     robot: RobotConfig = field(default_factory=RobotConfig)
     ik: IkConfig = field(default_factory=IkConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
-    shaping: ShapingSection = field(default_factory=ShapingSection)
+    shaping: ShapingConfig = field(default_factory=ShapingConfig)
     source: SourceConfig = field(default_factory=SourceConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     run: RunConfig = field(default_factory=RunConfig)

@@ -25,6 +25,7 @@ from teleop.config import Config, dump
 from teleop.control.controller import HALT, HOLD, Controller, ControllerParams, Status
 from teleop.control.loop import FixedRateLoop
 from teleop.control.pipeline import CompiledPipeline, make_pipeline
+from teleop.params import pick
 from teleop.pose import pq_from_se3
 from teleop.robot import Robot
 from teleop.robots import demo_amplitude_m, load_preset, start_pose
@@ -37,15 +38,17 @@ TRAJ_PARAM = {"circle": ("radius", "period_s"), "figure8": ("amplitude", "period
 
 
 def controller_params(cfg: Config) -> ControllerParams:
-    s, ik = cfg.safety, cfg.ik
-    return ControllerParams(
-        dt=1.0 / cfg.loop.rate_hz, method=ik.method, alpha=ik.alpha, steps_per_tick=ik.steps_per_tick,
-        damping=ik.damping, rcond=ik.rcond, posture_weight=ik.posture_weight, kernel=ik.kernel, task=ik.task,
-        orientation_weight=ik.orientation_weight,
-        **{k: getattr(s, k) for k in ("hold_after_s", "halt_after_s", "resume_distance_m", "resume_angle_rad",
-                                      "position_margin_rad", "velocity_scale", "acceleration_scale",
-                                      "max_ee_speed_mps", "max_ee_angular_speed_radps", "cond_slowdown",
-                                      "cond_halt", "max_error_m")})
+    """The controller's parameters of a run config.
+
+    Args:
+        cfg: the run's Config. ControllerParams is made of the [ik] and [safety] sections' fields (teleop.params),
+            so each is copied from there by name; ik.q_rest is the Controller's own argument.
+
+    Returns:
+        ControllerParams with dt = 1 / loop.rate_hz (s) and every other field as configured (units as declared:
+        s, m, rad, m/s, rad/s; the IK step parameters without a unit).
+    """
+    return ControllerParams(dt=1.0 / cfg.loop.rate_hz, **pick(ControllerParams, cfg.ik, cfg.safety, skip=("dt",)))
 
 
 def scripted_trajectory(cfg: Config, T_world_ee0, mode: str = "absolute"):

@@ -48,6 +48,7 @@ method that keeps raising keeps the arm halted.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import traceback
 from dataclasses import dataclass, field
@@ -62,6 +63,7 @@ from teleop.errors import InputError
 from teleop.ik import kernel as kernel_mod
 from teleop.ik.methods import StepState, check_fits, get_method
 from teleop.ik.tasks import LIVE_TASKS, make_task
+from teleop.params import ControllerParams  # declared once there: dt and the [ik] and [safety] config sections
 from teleop.robot import Robot
 
 
@@ -88,34 +90,9 @@ class Status(IntEnum):
 
 
 TRACK, HOLD, HALT = "track", "hold", "halt"
-
-
-@dataclass(frozen=True)
-class ControllerParams:
-    """Controller and safety parameters. Seconds, metres, radians."""
-
-    dt: float = 0.001
-    method: str = "dls"
-    alpha: float = 0.0               # 0: the method's default
-    steps_per_tick: int = 1
-    damping: float = 3e-3
-    rcond: float = 1e-6
-    posture_weight: float = 1e-3
-    hold_after_s: float = 0.1
-    halt_after_s: float = 0.5
-    resume_distance_m: float = 0.02
-    resume_angle_rad: float = 0.2
-    position_margin_rad: float = 0.01
-    velocity_scale: float = 1.0
-    acceleration_scale: float = 1.0
-    max_ee_speed_mps: float = 1.0
-    max_ee_angular_speed_radps: float = 3.0
-    cond_slowdown: float = 30.0
-    cond_halt: float = 100.0
-    max_error_m: float = 0.5
-    task: str = "auto"               # "pose", "position", "weighted-pose", or "auto" (resolve_task)
-    orientation_weight: float = 0.0  # weighted-pose: the rotation rows' weight, m/rad; 0 = auto (resolve_task)
-    kernel: str = "off"              # "off": this module (the numpy reference); "on" / "auto": teleop.ik.kernel
+# the step methods' parameters that ControllerParams declares (the [ik] section's damping, rcond, posture_weight)
+_STEP_PARAMS = tuple(f.name for f in dataclasses.fields(StepState)
+                     if not f.metadata.get("memory") and f.name in {g.name for g in dataclasses.fields(ControllerParams)})
 
 
 @dataclass
@@ -193,7 +170,9 @@ class Controller:
                                step=self._step_state())
 
     def _step_state(self) -> StepState:
-        return StepState(damping=self.p.damping, rcond=self.p.rcond, posture_weight=self.p.posture_weight)
+        """A fresh StepState: the step parameters ControllerParams declares (damping, rcond, posture_weight) copied
+        by name, StepState's defaults for the others."""
+        return StepState(**{name: getattr(self.p, name) for name in _STEP_PARAMS})
 
     # ------------------------------------------------------------------ the tick
     def tick(self, state: ControllerState, q, reference, t: float):
@@ -481,20 +460,44 @@ class KernelState:
         return getattr(self.c, name)
 
 
+# ControllerParams fields that the kernel's ControllerParams does not hold: each reaches the kernel another way.
+# Every other field is copied by name (_KernelTick), so a new one that the kernel lacks fails at once.
+KERNEL_PARAMS_ELSEWHERE = {
+    "damping": "step",  # the step methods' parameters: kp.step, a StepParams (step_params of the StepState)
+    "rcond": "step",
+    "posture_weight": "step",
+    "position_margin_rad": "constructor",  # the position limits' margin: a Controller constructor argument
+    "velocity_scale": "constructor",  # applied in Controller.v_max, passed to the kernel's constructor
+    "acceleration_scale": "constructor",  # applied in Controller.a_max, likewise
+    "kernel": "choice",  # the choice of this code path itself
+}
+
+
 class _KernelTick:
     """Controller.tick on the C++ kernel: the same contract, one call into C++ per tick."""
 
     def __init__(self, ctl: "Controller"):
+        """Build the kernel's Controller for `ctl`: its ControllerParams filled field by field from ctl.p (the
+        values the kernel holds in its own form: the method and task as ids, alpha and the orientation weight
+        resolved; the rest by name, units as declared in teleop.params), plus the robot's length scale (m)
+        and the step parameters.
+
+        Args:
+            ctl: the Controller whose tick this runs (its robot, params, resolved task and limits).
+        """
         from teleop.ik.kernel import _kernel as k, robot_args, step_params
         robot, p = ctl.robot, ctl.p
         kp = k.ControllerParams()
-        kp.dt, kp.method, kp.alpha, kp.steps_per_tick = p.dt, k.method_id(p.method), ctl.alpha, p.steps_per_tick
-        for name in ("hold_after_s", "halt_after_s", "resume_distance_m", "resume_angle_rad", "max_ee_speed_mps",
-                     "max_ee_angular_speed_radps", "cond_slowdown", "cond_halt", "max_error_m"):
-            setattr(kp, name, getattr(p, name))
-        kp.length_scale = robot.length_scale
-        kp.task = _TASK_IDS[ctl.task.name]
-        kp.orientation_weight = getattr(ctl.task, "weight", 0.0)
+        resolved = {"method": k.method_id(p.method), "alpha": ctl.alpha, "task": _TASK_IDS[ctl.task.name],
+                    "orientation_weight": getattr(ctl.task, "weight", 0.0)}
+        for f in dataclasses.fields(p):
+            if f.name in KERNEL_PARAMS_ELSEWHERE:
+                continue
+            if not hasattr(kp, f.name):
+                raise TypeError(f"ControllerParams.{f.name} has no counterpart in the kernel's ControllerParams "
+                                 "(teleop/ik/kernel/kernel.cpp): add it there, or to KERNEL_PARAMS_ELSEWHERE")
+            setattr(kp, f.name, resolved.get(f.name, getattr(p, f.name)))
+        kp.length_scale = robot.length_scale  # the kernel's own fields: the robot's, and the step parameters
         kp.step = step_params(ctl._step_state())
         c = np.ascontiguousarray
         self.k = k.Controller(*robot_args(robot), kp, c(ctl.q_rest, float), c(ctl.v_max, float),

@@ -55,24 +55,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-FILTERS = ("none", "one-euro")
+# declared once in teleop.params: OneEuroParams is made of ShapingConfig's One Euro fields
+from teleop.params import FILTERS, OneEuroParams
+
 TWO_PI = 2.0 * math.pi
-
-
-@dataclass(frozen=True, slots=True)
-class OneEuroParams:
-    """Cutoffs in Hz; beta in Hz per m/s (position), beta_rot in Hz per rad/s (orientation); filter_order
-    >= 1 stages; filter_lead, filter_lead2 in [0, 1] (see the module docstring). Order 1, lead 0: the classic One Euro
-    filter. The names are ShapingConfig's, which can be passed instead."""
-
-    min_cutoff_hz: float = 4.0
-    min_cutoff_rot_hz: float = 4.0
-    beta: float = 20.0
-    beta_rot: float = 2.0
-    d_cutoff_hz: float = 1.0
-    filter_order: int = 1
-    filter_lead: float = 0.0
-    filter_lead2: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)

@@ -47,63 +47,13 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from teleop.control.filters import FILTERS, OneEuroState, one_euro_step
+from teleop.control.filters import OneEuroState, one_euro_step
 from teleop.errors import InputError
+from teleop.params import ShapingConfig  # declared once there: it is also the [shaping] config section
 from teleop.pose import quat_mul
 from teleop.sources.base import Target
 
 KINDS = ("interpolated", "extrapolated", "held", "none")
-
-
-@dataclass(frozen=True, slots=True)
-class ShapingConfig:
-    """Shaping parameters. Seconds, metres, radians."""
-
-    max_extrapolation_s: float = 0.05  # how long past B a late target's motion is continued
-    max_extrapolation_m: float = 0.03  # how far past B (position)
-    max_extrapolation_rad: float = 0.2  # how far past B (rotation angle)
-    min_period_s: float = 0.002  # receive intervals are clamped to at least this (no division by ~0)
-    max_period_s: float = 0.2  # intervals longer than this are pauses, not a rate: ignored
-    default_period_s: float = 1.0 / 60.0  # T before any interval was measured
-    period_smoothing: float = 0.1  # weight of each new interval in the exponential average of T
-    filter: str = "none"  # input filter: "none" or "one-euro" (teleop.control.filters)
-    min_cutoff_hz: float = 4.0  # One Euro: the position cutoff at rest (Hz)
-    min_cutoff_rot_hz: float = 4.0  # One Euro: the orientation cutoff at rest (Hz)
-    beta: float = 20.0  # One Euro: cutoff increase per m/s of reference speed (Hz per m/s)
-    beta_rot: float = 2.0  # One Euro: cutoff increase per rad/s of angular speed (Hz per rad/s)
-    d_cutoff_hz: float = 1.0  # One Euro: cutoff of the speed estimate (Hz)
-    filter_order: int = 1  # One Euro: smoothing stages in cascade at the adaptive cutoff (1: the classic filter)
-    filter_lead: float = 0.0  # One Euro: fraction of the cascade's delay at rest cancelled by its lead term
-    filter_lead2: float = 0.0  # One Euro: weight of the second-order lead term (1: the transfer function 1 + O(s³))
-
-    def __post_init__(self):
-        for name in ("max_extrapolation_s", "max_extrapolation_m", "max_extrapolation_rad"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise InputError(f"ShapingConfig.{name} must be a finite number >= 0, got {v!r}")
-        lo, hi, d = self.min_period_s, self.max_period_s, self.default_period_s
-        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
-            raise InputError(f"ShapingConfig needs 0 < min_period_s <= max_period_s, got {lo!r}, {hi!r}")
-        if not (lo <= d <= hi):
-            raise InputError(f"ShapingConfig.default_period_s must be in [{lo}, {hi}] s, got {d!r}")
-        if not (0 < self.period_smoothing <= 1):
-            raise InputError(f"ShapingConfig.period_smoothing must be in (0, 1], got {self.period_smoothing!r}")
-        if self.filter not in FILTERS:
-            raise InputError(f"ShapingConfig.filter must be one of {', '.join(FILTERS)}, got {self.filter!r}")
-        for name in ("min_cutoff_hz", "min_cutoff_rot_hz", "d_cutoff_hz"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise InputError(f"ShapingConfig.{name} must be a finite number > 0, got {v!r}")
-        if not (isinstance(self.filter_order, int) and 1 <= self.filter_order <= 8):
-            raise InputError(f"ShapingConfig.filter_order must be an integer in [1, 8], got {self.filter_order!r}")
-        if not (math.isfinite(self.filter_lead) and 0 <= self.filter_lead <= 1):
-            raise InputError(f"ShapingConfig.filter_lead must be in [0, 1], got {self.filter_lead!r}")
-        if not (math.isfinite(self.filter_lead2) and 0 <= self.filter_lead2 <= 1):
-            raise InputError(f"ShapingConfig.filter_lead2 must be in [0, 1], got {self.filter_lead2!r}")
-        for name in ("beta", "beta_rot"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise InputError(f"ShapingConfig.{name} must be a finite number >= 0, got {v!r}")
 
 
 DEFAULT_CONFIG = ShapingConfig()

@@ -16,28 +16,38 @@ from teleop.control.shaping import KINDS, Reference, ShapingConfig
 from teleop.errors import InputError
 from teleop.ik.kernel import _need
 
-# ShapingConfig fields the kernel implements; any other field (an option added in Python only) must be at
-# its default, or params_of refuses the config.
-FIELDS = ("max_extrapolation_s", "max_extrapolation_m", "max_extrapolation_rad", "min_period_s", "max_period_s",
-          "default_period_s", "period_smoothing", "min_cutoff_hz", "min_cutoff_rot_hz", "beta", "beta_rot",
-          "d_cutoff_hz", "filter_order", "filter_lead", "filter_lead2")
+# ShapingConfig fields implemented in Python only: each must be at its default, or params_of refuses the config
+# (none today). "filter" is handed over as its index in the kernel's SHAPING_FILTERS.
+PYTHON_ONLY: tuple = ()
+# the ShapingConfig fields the kernel's ShapingParams holds by name: all the others
+FIELDS = tuple(f.name for f in dataclasses.fields(ShapingConfig) if f.name not in PYTHON_ONLY + ("filter",))
 MODES = {"absolute": 0, "relative": 1}
 
 
 def params_of(cfg: ShapingConfig):
-    """The kernel's ShapingParams of cfg; an InputError for a filter or an option the kernel lacks."""
+    """The kernel's ShapingParams of a ShapingConfig.
+
+    Args:
+        cfg: the shaping parameters (seconds, metres, radians, Hz: as declared in teleop.params).
+
+    Returns:
+        A ``_kernel.ShapingParams`` holding every field of cfg by name (FIELDS), its filter as an index into
+        the kernel's SHAPING_FILTERS. An InputError for a filter the kernel lacks or a PYTHON_ONLY option off its
+        default; a TypeError for a field the kernel's ShapingParams lacks (to be added in C++ or to PYTHON_ONLY).
+    """
     k = _need()
     filters = tuple(k.SHAPING_FILTERS)
     if cfg.filter not in filters:
         raise InputError(f"the compiled shaping has no filter {cfg.filter!r} (it has {', '.join(filters)})")
     for f in dataclasses.fields(ShapingConfig):
-        if f.name in FIELDS or f.name == "filter":
-            continue
-        if getattr(cfg, f.name) != f.default:
+        if f.name in PYTHON_ONLY and getattr(cfg, f.name) != f.default:
             raise InputError(f"the compiled shaping does not implement ShapingConfig.{f.name} "
                              f"(set to {getattr(cfg, f.name)!r}; only its default {f.default!r} is supported)")
     p = k.ShapingParams()
     for name in FIELDS:
+        if not hasattr(p, name):
+            raise TypeError(f"ShapingConfig.{name} has no counterpart in the kernel's ShapingParams "
+                            "(teleop/ik/kernel/shaping.hpp): add it there, or to PYTHON_ONLY")
         setattr(p, name, getattr(cfg, name))
     p.filter = filters.index(cfg.filter)
     return p

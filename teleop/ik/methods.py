@@ -44,6 +44,9 @@ from teleop import linalg
 from teleop.errors import InputError
 
 
+MEMORY = {"memory": True}  # the metadata of a StepState field that is memory, not a parameter
+
+
 @dataclass
 class StepState:
     """Parameters of the step methods and the memory gd-bb keeps between steps (explicit, copyable)."""
@@ -59,12 +62,12 @@ class StepState:
     bb_memory: int = 3             # gd-bb: a_k = min of the last bb_memory values of s^T y / y^T y ...
     bb_tau0: float = 0.5           # ... while cos^2(s, y) < tau (tau starts at bb_tau0)
     bb_nonconvex_max: bool = False  # s^T y <= 0: bb_alpha_max (needs a line search) instead of the last a_k
-    # gd-bb's memory
-    g_prev: np.ndarray | None = field(default=None, repr=False)
-    s_prev: np.ndarray | None = field(default=None, repr=False)
-    bb_alpha: float | None = None
-    bb_short: tuple = ()           # the last values of s^T y / y^T y, oldest first
-    bb_tau: float | None = None
+    # gd-bb's memory, not parameters (MEMORY: the kernel keeps it in its StepMemory, not its StepParams)
+    g_prev: np.ndarray | None = field(default=None, repr=False, metadata=MEMORY)
+    s_prev: np.ndarray | None = field(default=None, repr=False, metadata=MEMORY)
+    bb_alpha: float | None = field(default=None, metadata=MEMORY)
+    bb_short: tuple = field(default=(), metadata=MEMORY)  # the last values of s^T y / y^T y, oldest first
+    bb_tau: float | None = field(default=None, metadata=MEMORY)
 
     def reset(self) -> None:
         """Forget the step history (on a new target)."""

@@ -22,12 +22,14 @@ says once, on stderr, that the numpy path is used; "on" insists (a clear error w
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 
 import numpy as np
 
 from teleop.errors import InputError
+from teleop.ik.methods import StepState
 
 if os.environ.get("TELEOP_NO_KERNEL", "") not in ("", "0"):  # hide it, as a failed build would
     _kernel = None
@@ -41,8 +43,9 @@ else:
         UNAVAILABLE = f"{type(exc).__name__}: {exc}"
 
 CHOICES = ("auto", "on", "off")
-STEP_FIELDS = ("rcond", "damping", "lm_weight", "posture_weight", "buss", "bb_alpha0", "bb_alpha_min",
-               "bb_alpha_max", "bb_memory", "bb_tau0", "bb_nonconvex_max")
+# the step parameters: StepState's fields but its memory (gd-bb's, kept in the kernel's StepMemory); the kernel's
+# StepParams holds each by name (tests/test_params_declared_once.py)
+STEP_FIELDS = tuple(f.name for f in dataclasses.fields(StepState) if not f.metadata.get("memory"))
 _said = False
 
 
@@ -101,7 +104,15 @@ def _need():
 
 
 def step_params(state) -> "object":
-    """A kernel StepParams from a teleop.ik.methods.StepState."""
+    """The kernel's step parameters of a StepState.
+
+    Args:
+        state: a teleop.ik.methods.StepState (its parameters are read; its gd-bb memory is not).
+
+    Returns:
+        A ``_kernel.StepParams`` holding every STEP_FIELDS value by name (rcond and the bb_ bounds unit-free,
+        damping in the task's units, m and rad).
+    """
     k = _need()
     p = k.StepParams()
     for name in STEP_FIELDS:
@@ -141,7 +152,6 @@ class Solver:
             p.method, p.task = k.method_id(method), self.TASKS[task]
             p.alpha, p.tol_pos, p.tol_rot, p.tol_grad = alpha, tol_pos, tol_rot, tol_grad
             p.max_iters, p.max_step = int(max_iters), float(max_step)
-            from teleop.ik.methods import StepState
             # as solve(): gd-bb jumps to bb_alpha_max on s^T y <= 0 and the line search cuts it back
             sp = step_params(state or StepState())
             sp.bb_nonconvex_max = True
