@@ -24,7 +24,7 @@ __getattr__, __dir__, __all__ = lazy_exports(__name__, {
     "teleop.control.pipeline": ("Pipeline",),
     "teleop.control.loop": ("FixedRateLoop",),
     "teleop.sim": ("SimulatedArm",),
-    "teleop.sources.base": ("Target",),
+    "teleop.target": ("Target",),
     "teleop.config": ("Config",),
     "teleop.runner": ("run",),
     "teleop.record.recorder": ("Recorder",),

@@ -6,7 +6,7 @@ The public names (``__all__``) are imported on first use (PEP 562): a UDP run do
 from teleop._exports import lazy_exports
 
 __getattr__, __dir__, __all__ = lazy_exports(__name__, {
-    "teleop.sources.base": ("Target", "Source"),
+    "teleop.target": ("Target", "Source"),
     "teleop.sources.scripted": ("ScriptedSource", "make_trajectory"),
     "teleop.sources.udp": ("UdpSource", "parse_udp_url"),
     "teleop.sources.zenoh": ("ZenohSource",),
