@@ -54,6 +54,7 @@ from teleop.robots import resolve as resolve_robot, start_pose
 from teleop.runner import Run, controller_params, loop_cpu, make_recorder, run as run_live, scripted_trajectory
 from teleop.sim import SimulatedArm
 from teleop.sources.scripted import ScriptedSource
+from teleop.stats import percentile as _pct, summary
 
 DEFAULT_ROBOT = Path(__file__).resolve().parent.parent / "configs" / "robots" / "arm7.urdf"
 PLACO = "placo"
@@ -138,10 +139,6 @@ def _say(prefix: str, progress: bool):
         if progress:
             print(f"{prefix}: {msg}", file=sys.stderr, flush=True)
     return say
-
-
-def _pct(x, p: float) -> float:
-    return float(np.percentile(np.asarray(x, float), p)) if len(x) else float("nan")
 
 
 def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=None, task: str = "pose",
@@ -323,11 +320,8 @@ def format_ik_table(d: dict) -> str:
 # ---------------------------------------------------------------------------- bench_tick
 def _stats_or_none(x, scale: float = 1.0) -> dict:
     """median, p99, mean, max of x (times scale); None values when x is empty (JSON has no NaN)."""
-    a = np.asarray(x, float) * scale
-    if a.size == 0:
-        return {"median": None, "p99": None, "mean": None, "max": None}
-    p50, p99 = np.percentile(a, (50, 99))
-    return {"median": float(p50), "p99": float(p99), "mean": float(a.mean()), "max": float(a.max())}
+    s = summary(x, scale)
+    return {"median": s["p50"], "p99": s["p99"], "mean": s["mean"], "max": s["max"]}
 
 
 def _tick_config(method: str, dt: float, kernel: str = "auto"):
@@ -837,9 +831,8 @@ def record_rows(robot: Robot, n: int, rate_hz: float = 1000.0, method: str = "dl
 
 
 def _put_stats(ns: np.ndarray) -> dict:
-    us = ns * 1e-3
-    p50, p99, p999 = (float(x) for x in np.percentile(us, (50, 99, 99.9)))
-    return {"median": p50, "p99": p99, "p99.9": p999, "mean": float(us.mean()), "max": float(us.max())}
+    s = summary(ns, 1e-3, (50, 99, 99.9))  # (ns: never empty, bench_record checks puts >= 1)
+    return {"median": s["p50"], "p99": s["p99"], "p99.9": s["p99.9"], "mean": s["mean"], "max": s["max"]}
 
 
 def _bench_put(dtype, run_dir: Path, sinks, meta: dict, data: np.ndarray, puts: int, paced_puts: int,
@@ -1149,7 +1142,7 @@ REPLAY_TIMEOUT_S = 600.0       # per `teleop replay` process (and beyond its dur
 TELEOP_CLI = (sys.executable, "-m", "teleop.cli")  # the `teleop` command (pyproject: teleop = "teleop.cli:main")
 # bench_replay's variants, in their order: (key, label, with --out, environment added). The first two are
 # what users run; the last two are the references, measured in the same run: the numpy MCAP encoder and
-# the tick-by-tick Python chain (teleop.replay._compiled_pipeline and teleop.record.mcap_sink read the switches)
+# the tick-by-tick Python chain (teleop.replay_compiled.compiled_pipeline and teleop.record.mcap_sink read the switches)
 REPLAY_VARIANTS = (
     ("out", "--out (MCAP + Rerun)", True, {}),
     ("no_out", "no --out", False, {}),
@@ -1261,7 +1254,7 @@ def bench_replay(log: str | Path | None = None, duration_s: float = 60.0, repeat
 
     The log: `log` (a run folder or its run.mcap), else a live `teleop run --duration duration_s` with the
     project's defaults (and loop.realtime = `realtime`), recorded into a temporary folder first (and removed
-    at the end). It is read once here (teleop.replay.load_log) for its ticks and duration, which also puts it in the OS page cache, as
+    at the end). It is read once here (teleop.record.log.load_log) for its ticks and duration, which also puts it in the OS page cache, as
     it is right after a run; `warmup` untimed replays (the "--out" variant) warm the rest (libraries,
     .pyc files) so the first repetition is not an outlier; their identity is checked all the same.
     Variants (REPLAY_VARIANTS), each repetition running them once, interleaved, the order rotating every
@@ -1281,7 +1274,7 @@ def bench_replay(log: str | Path | None = None, duration_s: float = 60.0, repeat
     the same run (REPLAY_RATIOS). Identity: every replay (warm-ups included) bit-identical with matching
     fingerprints, every --out run wrote every row with no drop, and the same run.mcap bytes (both encoders).
     """
-    from teleop.replay import load_log
+    from teleop.record.log import load_log
 
     if repeat < 1:
         raise InputError(f"repeat must be at least 1, got {repeat}")

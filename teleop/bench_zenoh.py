@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from teleop.stats import summary
+
 GOAL_EXTRA_US = 200.0     # send -> applied p99 <= 1 tick + this
 TRANSPORT_MESSAGES = 2000
 TRANSPORT_PERIOD_S = 0.002
@@ -51,11 +53,8 @@ def _free_tcp_port() -> int:
 
 
 def _pct(a, scale=1e6) -> dict:
-    a = np.asarray(a, float) * scale
-    if a.size == 0:
-        return {"n": 0, "p50": None, "p99": None, "max": None, "mean": None}
-    p50, p99 = np.percentile(a, (50, 99))
-    return {"n": int(a.size), "p50": float(p50), "p99": float(p99), "max": float(a.max()), "mean": float(a.mean())}
+    s = summary(a, scale)
+    return {k: s[k] for k in ("n", "p50", "p99", "max", "mean")}
 
 
 class _Probe:

@@ -7,7 +7,7 @@ The stream. ``scripted:NAME``: the configured trajectory NAME (``cfg.source``: r
 rate, jitter), centred on the initial end-effector pose as in ``teleop run`` (runner.scripted_trajectory),
 polled by a ScriptedSource through a simulated clock at every tick t = n dt for ``duration_s`` (default
 ``cfg.run.duration_s``): the targets it hands each tick. A LOG (a run folder or its run.mcap, read with
-``teleop.replay.load_log``): the targets the run accepted, at the ticks it accepted them, with the
+``teleop.record.log.load_log``): the targets the run accepted, at the ticks it accepted them, with the
 recorded tick times, q0, config and URDF (a ``config`` given here replaces the recorded one: a what-if).
 
 Each method. Our whole chain, as live (teleop.control.pipeline.Pipeline: shaping -> Controller.tick ->
@@ -46,7 +46,7 @@ Outputs: ``out_dir`` (``--out DIR``, a folder): every lane's ticks as a run fold
 written by teleop.record.mcap_sink.McapSink from teleop.record.rows rows, exactly as ``teleop run`` records,
 plus config.toml), for each method and for placo (the first pass's), and DIR/compare.json (the result
 dict, with ``logs``: {name: folder}) and DIR/compare.txt (the table); ``teleop info`` and
-teleop.replay.load_log read them. A method's log holds its Pipeline's rows (targets, shaped reference,
+teleop.record.log.load_log read them. A method's log holds its Pipeline's rows (targets, shaped reference,
 goal, measured q, q_cmd, status, iterations; deadline_s = the stream's t, lateness NaN, compute_s = the
 previous tick's Controller.tick time); its err_pos_m / err_rot_rad are the Controller's own, the same
 formula on the same measured q and goal as compare's measure (bit for bit, absolute mode), and ``teleop
@@ -203,13 +203,13 @@ def scripted_stream(name: str, config=None, duration_s: float | None = None, see
 
 
 def log_stream(path, config=None, duration_s: float | None = None, overrides=None) -> Stream:
-    """The recorded stream of a run (folder or run.mcap), via teleop.replay.load_log: per recorded executed
+    """The recorded stream of a run (folder or run.mcap), via teleop.record.log.load_log: per recorded executed
     tick n, its time deadline_s[n] and the target accepted at it (inputs[tick[n]]), as replay feeds them;
     the robot (URDF text, frozen joints), q0 and config as recorded (config / overrides: a what-if)."""
     try:
-        from teleop.replay import load_log
+        from teleop.record.log import load_log
     except ImportError as exc:
-        raise TeleopError(f"compare LOG needs teleop.replay.load_log, which is not available ({exc}); "
+        raise TeleopError(f"compare LOG needs teleop.record.log.load_log, which is not available ({exc}); "
                           f"use --source scripted:NAME meanwhile") from None
     log = load_log(path)
     cfg = _with_overrides(_as_config(config if config is not None else log.config), overrides)

@@ -19,3 +19,7 @@ class SingularJacobianError(TeleopError, ArithmeticError):
 
 class ConfigError(TeleopError, ValueError):
     """A configuration file or flag with an unknown key or a bad value (CLI exit code 2)."""
+
+
+class ReplayError(TeleopError):
+    """A log that cannot be replayed (not an MCAP, not teleop's layout, no ticks, bad overrides)."""

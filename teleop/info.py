@@ -20,81 +20,16 @@ recorder, teleop (the "teleop" metadata, JSON values decoded), fingerprint.
 
 from __future__ import annotations
 
-import json
-import mmap
 import struct
 from pathlib import Path
 
 import numpy as np
 
 from teleop.record import cdr
-from teleop.record.mcap_sink import crc32
-
-MAGIC = b"\x89MCAP0\r\n"
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-OP_MESSAGE_INDEX, OP_METADATA, OP_DATA_END = 0x07, 0x0C, 0x0F
-TICK_TOPIC = "/teleop/tick"
-
-
-class _Buf:
-    """Little-endian reads from a bytes-like object."""
-
-    def __init__(self, mv, pos: int = 0):
-        self.mv, self.pos = mv, pos
-
-    def u16(self):
-        (v,) = struct.unpack_from("<H", self.mv, self.pos)
-        self.pos += 2
-        return v
-
-    def u32(self):
-        (v,) = struct.unpack_from("<I", self.mv, self.pos)
-        self.pos += 4
-        return v
-
-    def u64(self):
-        (v,) = struct.unpack_from("<Q", self.mv, self.pos)
-        self.pos += 8
-        return v
-
-    def raw(self, n):
-        b = bytes(self.mv[self.pos:self.pos + n])
-        self.pos += n
-        return b
-
-    def str(self):
-        return self.raw(self.u32()).decode("utf-8", "replace")
-
-    def map_ss(self):
-        end = self.pos + 4 + self.u32()
-        out = {}
-        while self.pos < end:
-            k = self.str()
-            out[k] = self.str()
-        return out
-
-
-def decompress_chunk(compression: str, data: bytes, usize: int) -> bytes:
-    if compression == "":
-        return data
-    if compression == "zstd":
-        import zstandard
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
-    if compression == "lz4":
-        import lz4.frame
-        return lz4.frame.decompress(data)
-    raise ValueError(f"unsupported chunk compression {compression!r}")
-
-
-def json_values(d: dict[str, str]) -> dict:
-    """Metadata values are JSON texts (teleop.record.mcap_sink); a value that is not stays a string."""
-    out = {}
-    for k, v in d.items():
-        try:
-            out[k] = json.loads(v)
-        except ValueError:
-            out[k] = v
-    return out
+from teleop.record.mcap_format import (MSG_HEADER, OP_CHANNEL, OP_MESSAGE, OP_METADATA, OP_SCHEMA, TICK_TOPIC, crc32,
+                                       json_values, parse_channel, parse_chunk, parse_header, parse_metadata,
+                                       parse_schema, parse_str)
+from teleop.record.mcap_reader import RecordVisitor, decompress_chunk, read_records
 
 
 def _stats(x: np.ndarray, scale: float = 1.0) -> dict | None:
@@ -107,7 +42,7 @@ def _stats(x: np.ndarray, scale: float = 1.0) -> dict | None:
             "max": float(x.max() * scale)}
 
 
-class _Scan:
+class _Scan(RecordVisitor):
     def __init__(self):
         self.schemas: dict[int, tuple[str, str, bytes]] = {}
         self.channels: dict[int, tuple[str, int, str]] = {}
@@ -133,33 +68,36 @@ class _Scan:
         self.t_start = lo if self.t_start is None else min(self.t_start, lo)
         self.t_end = hi if self.t_end is None else max(self.t_end, hi)
 
+    # read_records' hooks (teleop.record.mcap_reader.RecordVisitor)
+    def _header(self, body) -> None:
+        self.header = parse_header(body)
+
+    def _last_chunk(self, body, indexes) -> None:
+        # its message indexes may be cut short when the file is: walk the chunk instead
+        self._chunk(body, [] if self.truncated else indexes)
+
     # records inside a chunk, or in the data section
-    def record(self, op: int, body: memoryview) -> None:
-        b = _Buf(body)
+    def _record(self, op: int, body: memoryview) -> None:
         if op == OP_SCHEMA:
-            sid = b.u16()
-            name, enc = b.str(), b.str()
-            self.schemas[sid] = (name, enc, b.raw(b.u32()))
+            sid, name, enc, data = parse_schema(body)
+            self.schemas[sid] = (name, enc, data)
         elif op == OP_CHANNEL:
-            cid, sid = b.u16(), b.u16()
-            topic, enc = b.str(), b.str()
+            cid, sid, topic, p = parse_channel(body)
+            enc, _ = parse_str(body, p)
             self.channels[cid] = (topic, sid, enc)
         elif op == OP_MESSAGE:
             cid, _seq, log, _pub = struct.unpack_from("<HIQQ", body, 0)
             self.counts[cid] = self.counts.get(cid, 0) + 1
             self.see_time(log, log)
             if cid == self.tick_cid():
-                self.tick_list.append(bytes(body[22:]))
+                self.tick_list.append(bytes(body[MSG_HEADER - 9:]))
         elif op == OP_METADATA:
-            name = b.str()
-            self.metadata[name] = b.map_ss()
+            name, d = parse_metadata(body)
+            self.metadata[name] = d
 
-    def chunk(self, body: memoryview, indexes: list[tuple[int, np.ndarray]]) -> None:
-        b = _Buf(body)
-        t0, t1, usize, crc = b.u64(), b.u64(), b.u64(), b.u32()
-        compression = b.str()
-        n = b.u64()
-        data = decompress_chunk(compression, bytes(body[b.pos:b.pos + n]), usize)
+    def _chunk(self, body: memoryview, indexes: list[tuple[int, np.ndarray]] | None) -> None:
+        _, _, usize, crc, compression, raw = parse_chunk(body)
+        data = decompress_chunk(compression, bytes(raw), usize)
         if len(data) != usize or (crc and crc32(data) != crc):
             self.bad_chunks += 1
             return
@@ -168,7 +106,7 @@ class _Scan:
             mv, pos = memoryview(data), 0
             while pos + 9 <= len(mv):
                 op, ln = struct.unpack_from("<BQ", mv, pos)
-                self.record(op, mv[pos + 9:pos + 9 + ln])
+                self._record(op, mv[pos + 9:pos + 9 + ln])
                 pos += 9 + ln
             return
         arr = np.frombuffer(data, np.uint8)
@@ -180,66 +118,16 @@ class _Scan:
             self.see_time(int(entries[:, 0].min()), int(entries[:, 0].max()))
             if cid == tick_cid:
                 offs = entries[:, 1].astype(np.int64)
-                lens = arr[offs[:, None] + 1 + np.arange(8)].copy().view("<u8")[:, 0].astype(np.int64) - 22
+                lens = arr[offs[:, None] + 1 + np.arange(8)].copy().view("<u8")[:, 0].astype(np.int64) - (MSG_HEADER - 9)
                 if np.all(lens == lens[0]):
-                    self.tick_payloads.append(arr[offs[:, None] + 31 + np.arange(lens[0])])
+                    self.tick_payloads.append(arr[offs[:, None] + MSG_HEADER + np.arange(lens[0])])
                 else:
-                    self.tick_list.extend(data[o + 31:o + 31 + L] for o, L in zip(offs, lens))
+                    self.tick_list.extend(data[o + MSG_HEADER:o + MSG_HEADER + L] for o, L in zip(offs, lens))
 
 
 def _scan(path: Path) -> _Scan:
     sc = _Scan()
-    with open(path, "rb") as f:
-        if f.read(len(MAGIC)) != MAGIC:
-            raise ValueError(f"{path}: not an MCAP file")
-        size = f.seek(0, 2)
-        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-    try:
-        mv = memoryview(mm)
-        pos = len(MAGIC)
-        pending_chunk = None
-        pending_idx: list[tuple[int, np.ndarray]] = []
-
-        def flush_chunk():
-            nonlocal pending_chunk, pending_idx
-            if pending_chunk is not None:
-                sc.chunk(pending_chunk, pending_idx)
-            pending_chunk, pending_idx = None, []
-
-        while True:
-            if pos + 9 > size or pos + 9 + struct.unpack_from("<BQ", mv, pos)[1] > size:
-                sc.truncated = pos != size
-                if sc.truncated:
-                    pending_idx = []  # its message indexes may be cut short: walk the chunk instead
-                break
-            op, ln = struct.unpack_from("<BQ", mv, pos)
-            body = mv[pos + 9:pos + 9 + ln]
-            pos += 9 + ln
-            if op == OP_MESSAGE_INDEX and pending_chunk is not None:
-                cid, nbytes = struct.unpack_from("<HI", body, 0)
-                ent = np.frombuffer(body[6:6 + nbytes], "<u8").reshape(-1, 2)
-                pending_idx.append((cid, ent))
-                continue
-            flush_chunk()
-            if op == OP_CHUNK:
-                pending_chunk = body
-            elif op == OP_HEADER:
-                b = _Buf(body)
-                sc.header = (b.str(), b.str())
-            elif op == OP_DATA_END:
-                pass
-            elif op == OP_FOOTER:
-                sc.finalized = bytes(mv[pos:pos + len(MAGIC)]) == MAGIC
-                break
-            else:
-                sc.record(op, body)
-        flush_chunk()
-        pending_idx = body = mv = None
-    finally:
-        try:
-            mm.close()
-        except BufferError:
-            pass
+    read_records(path, sc, error=ValueError)
     return sc
 
 

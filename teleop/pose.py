@@ -30,7 +30,15 @@ def check_quat(quat_xyzw) -> np.ndarray:
 
 
 def quat_mul(a, b) -> np.ndarray:
-    """Hamilton product a ⊗ b of quaternions (x, y, z, w)."""
+    """Hamilton product a ⊗ b of quaternions (x, y, z, w): two 4-sequences, or numpy arrays (..., 4) broadcast
+    over their leading axes (the same arithmetic, element for element)."""
+    if getattr(a, "ndim", 1) > 1 or getattr(b, "ndim", 1) > 1:  # batches (the logs' transforms)
+        ax, ay, az, aw = np.moveaxis(np.asarray(a, float), -1, 0)
+        bx, by, bz, bw = np.moveaxis(np.asarray(b, float), -1, 0)
+        return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                         aw * by - ax * bz + ay * bw + az * bx,
+                         aw * bz + ax * by - ay * bx + az * bw,
+                         aw * bw - ax * bx - ay * by - az * bz], axis=-1)
     ax, ay, az, aw = a
     bx, by, bz, bw = b
     return np.array([aw * bx + ax * bw + ay * bz - az * by,

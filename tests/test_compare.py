@@ -160,7 +160,7 @@ def test_a_missing_log_is_a_clear_error(tmp_path):
 
 
 def test_a_recorded_run_is_compared_on_its_own_targets(tmp_path):
-    from teleop.replay import load_log
+    from teleop.record.log import load_log
     from teleop.runner import run
 
     cfg = load(None, {"source.trajectory": "circle", "run.duration_s": 0.6, "record.rerun": False,
@@ -235,7 +235,7 @@ def _recomputed(e: np.ndarray) -> dict:
 def test_slow_circle_table_equals_its_written_logs(slow_circle):
     """Every number of the error and joint-distance columns, recomputed from the MCAP logs compare wrote
     (one run folder per method and placo), is the table's, bit for bit; so are the status counts."""
-    from teleop.replay import load_log
+    from teleop.record.log import load_log
     from teleop.robot import Robot
 
     d, out = slow_circle
@@ -280,7 +280,7 @@ def test_slow_circle_lane_logs_replay_bit_identically(slow_circle):
 
 
 def test_compare_cli_writes_logs(tmp_path, capsys):
-    from teleop.replay import load_log
+    from teleop.record.log import load_log
 
     args = _cli("--source", "scripted:circle", "--methods", "dls", "--duration", "0.3", "--settle", "0.1",
                 "--json", "--out", str(tmp_path / "cmp"))

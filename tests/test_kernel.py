@@ -412,7 +412,8 @@ def test_a_kernel_run_records_its_path_and_replays_bit_identically(tmp_path):
     """The run's fingerprint names the compiled path; the replay takes that path and is bit-identical; a
     replay forced onto the numpy path is a what-if (a changed config key), never silently the same."""
     from teleop.config import load
-    from teleop.replay import load_log, replay
+    from teleop.record.log import load_log
+    from teleop.replay import replay
     from teleop.runner import run
 
     cfg = load(None, {"source.trajectory": "circle", "run.duration_s": 0.5, "record.rerun": False,

@@ -120,7 +120,7 @@ def make_log(folder: Path, overrides: dict, seconds: float, scenario: str | None
     from teleop.control.pipeline import Pipeline
     from teleop.record.rows import RowFiller
     from teleop.record.schema import row_dtype
-    from teleop.replay import load_log
+    from teleop.record.log import load_log
     from teleop.runner import Run, make_recorder
 
     values = {"record.rerun": False, **overrides}
@@ -227,7 +227,7 @@ def _both(log, tmp_path, monkeypatch):
 # ================================================================================= 1. rows, end to end
 @pytest.mark.parametrize("name", list(CASES))
 def test_compiled_replay_is_the_python_replay_bit_for_bit(name, logs, tmp_path, monkeypatch):
-    from teleop.replay import load_log
+    from teleop.record.log import load_log
     log = logs(name)
     rc, rp = _both(log, tmp_path, monkeypatch)
     n = log.ticks
@@ -281,8 +281,8 @@ def _parts(log):
 
 
 def compiled_rows(log, ctl, sim, cfg, robot) -> np.ndarray:
-    from teleop.replay import _compiled_pipeline
-    prepare = _compiled_pipeline(ctl, sim, cfg, log, robot)
+    from teleop.replay_compiled import compiled_pipeline
+    prepare = compiled_pipeline(ctl, sim, cfg, log, robot)
     assert prepare is not None
     rows, produce = prepare(log)
     produce(0, len(rows))
@@ -292,12 +292,12 @@ def compiled_rows(log, ctl, sim, cfg, robot) -> np.ndarray:
 def test_blocks_give_the_rows_of_one_run(logs):
     """The replay in blocks (run_range, the pipeline's state carried over), in shared memory, as replay --out
     runs it while the sinks write: the rows of one call, byte for byte."""
-    from teleop.replay import _compiled_pipeline
+    from teleop.replay_compiled import compiled_pipeline
     log = logs("clutch")
     cfg, robot, ctl, sim = _parts(log)
     whole = compiled_rows(log, ctl, sim, cfg, robot)
     cfg, robot, ctl, sim = _parts(log)
-    rows, produce = _compiled_pipeline(ctl, sim, cfg, log, robot)(log, shared=True)
+    rows, produce = compiled_pipeline(ctl, sim, cfg, log, robot)(log, shared=True)
     n = len(rows)
     for begin in range(0, n, 777):
         produce(begin, min(n, begin + 777))
@@ -432,7 +432,7 @@ def test_the_cases_reach_what_they_are_there_for(logs):
 
 
 # ================================================================================= 2. the simulated arm
-from teleop.replay import _run_args as run_args  # noqa: E402  (the replay's own set-up)
+from teleop.replay_compiled import run_args  # noqa: E402  (the replay's own set-up)
 from teleop.control.pipeline import kernel_pipeline as _kernel_pipeline  # noqa: E402
 
 

@@ -40,7 +40,7 @@ from teleop.control.pipeline import Pipeline
 from teleop.control.safety import ee_speed_excess
 from teleop.ik.methods import METHODS, Method, step_dls
 from teleop.pose import pq_from_se3
-from teleop.replay import load_log
+from teleop.record.log import load_log
 from teleop.robot import Robot
 from teleop.sim import SimulatedArm
 from teleop.sources.base import Target

@@ -26,8 +26,13 @@ import zstandard
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from teleop.replay import (ReplayError, ReplayMismatch, _FastReader, _input_records, _load_log, _NotFast, _Reader,
-                           _run_args, compare_fingerprints, format_report, load_log, replay, report_json)
+from teleop.errors import ReplayError
+from teleop.record.fingerprint import compare_fingerprints
+from teleop.record.log import _load_log, input_records, load_log
+from teleop.record.mcap_reader import FastReader, NotFast, Reader
+from teleop.replay import ReplayMismatch, replay
+from teleop.replay_compiled import run_args
+from teleop.replay_report import format_report, report_json
 from teleop.sources.replay import ReplaySource
 
 TELEOP = [sys.executable, "-m", "teleop.cli"]
@@ -132,6 +137,15 @@ def test_udp_log_saw_loss_duplicates_and_reordering(runs, logs):
     seqs = [log.inputs[k].seq for k in sorted(log.inputs)]
     assert len(seqs) < stream["generated"]  # losses (and duplicates/stale datagrams rejected by the source)
     assert len({log.inputs[k].session for k in log.inputs}) == 1
+
+
+def test_teleop_replay_re_exports_the_log_api():
+    """The log's API lives in teleop.record.log (and teleop.errors, teleop.replay_report); teleop.replay re-exports it."""
+    import teleop.replay as R
+    from teleop.record import log as L
+
+    assert R.load_log is L.load_log and R.Log is L.Log and R.ReplayError is ReplayError
+    assert R.format_report is format_report and R.report_json is report_json and R.replay is replay
 
 
 # ----------------------------------------------------------------------------------------- ReplaySource
@@ -554,8 +568,8 @@ def test_inhibit_recorded_in_summary_json_is_replayed(runs, tmp_path):
 
 
 # ----------------------------------------------------------------------------------------- the log reader
-# load_log reads with _FastReader (chunks decompressed in threads into windows, one gather per field span)
-# and falls back to the reference reader (_Reader, chunk by chunk) for anything it does not read as that
+# load_log reads with FastReader (chunks decompressed in threads into windows, one gather per field span)
+# and falls back to the reference reader (Reader, chunk by chunk) for anything it does not read as that
 # one does: the logs below are real logs rewritten with other chunkings, cut short and damaged; both
 # readers must give the same Log, or the same error.
 MAGIC = b"\x89MCAP0\r\n"
@@ -724,7 +738,7 @@ def _outcome(fn):
 
 def _assert_same_outcome(path: Path):
     """load_log(path) and the reference reader: the same Log, or the same error."""
-    a, b = _outcome(lambda: load_log(path)), _outcome(lambda: _load_log(path, _Reader))
+    a, b = _outcome(lambda: load_log(path)), _outcome(lambda: _load_log(path, Reader))
     assert a[0] == b[0], (a, b)
     if a[0] == "log":
         _assert_same_log(a[1], b[1], ignore=("path", "read_s"))
@@ -744,7 +758,7 @@ def test_other_chunkings_read_the_same_rows(runs, logs, tmp_path, variant):
           "none-1000": dict(per_chunk=1000, compression=""), "zstd-no-indexes": dict(per_chunk=40, indexes=False),
           "outside-chunks": dict(outside=True), "zstd-no-crc-3": dict(per_chunk=3, crc=False)}[variant]
     path = _rechunk(src, tmp_path / "re.mcap", **kw)
-    fast, ref = _load_log(path, _FastReader), _load_log(path, _Reader)
+    fast, ref = _load_log(path, FastReader), _load_log(path, Reader)
     _assert_same_log(fast, ref, ignore=("path", "read_s"))
     _assert_same_log(fast, logs["udp"])
     assert fast.finalized and fast.bad_chunks == 0 and fast.warnings == []
@@ -827,14 +841,14 @@ def test_damaged_chunks_both_readers_agree(runs, tmp_path, name):
         _rechunk(src, path, per_chunk=500, damage=_damage(name))
     outcome = _assert_same_outcome(path)
     if name in ("bad-crc", "corrupt-frame"):
-        ref, fast = _Reader(path).read(), _FastReader(path).read()
+        ref, fast = Reader(path).read(), FastReader(path).read()
         assert (fast.chunks, fast.bad_chunks) == (ref.chunks, ref.bad_chunks) and ref.chunks > 5
         assert ref.bad_chunks == 1
     if name in ("index-outside", "length-past-end", "length-huge"):
         assert outcome[0] == "error" and outcome[1] is ReplayError
         assert "outside its chunk" in outcome[2] or "past the end of its chunk" in outcome[2]
-        with pytest.raises(_NotFast):
-            _FastReader(path).read()
+        with pytest.raises(NotFast):
+            FastReader(path).read()
 
 
 def test_unfinalized_log_of_small_chunks_walks_its_last_chunk(runs, logs, tmp_path):
@@ -844,7 +858,7 @@ def test_unfinalized_log_of_small_chunks_walks_its_last_chunk(runs, logs, tmp_pa
     index = _record_positions(data, OP_MESSAGE_INDEX)
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[:index[len(index) // 2] + 5])
-    fast, ref = _load_log(cut, _FastReader), _load_log(cut, _Reader)
+    fast, ref = _load_log(cut, FastReader), _load_log(cut, Reader)
     _assert_same_log(fast, ref, ignore=("path", "read_s"))
     assert not fast.finalized and fast.truncated and fast.ticks > 0
     assert _bits_of(fast.q_joint) == _bits_of(logs["udp"].q_joint[:fast.ticks])
@@ -894,7 +908,7 @@ def _edited_inputs(root: str, cid: int):
     not valid UTF-8, two byte strings decoding to the same text, empty, 32 bytes, two of 48 alike in their first
     32, 64: the stream's limit) and modes (1, and 7: unknown, read as absolute), in turn."""
     from teleop.record.cdr import InputCodec
-    from teleop.replay import _session_offset
+    from teleop.record.log import _session_offset
     codec, soff = InputCodec(root), _session_offset(root)
     sessions = [b"op", b"second-op", b"\xff\xfe", b"op", b"\xfe\xff", b"", b"s" * 32, b"second-op",
                 b"s" * 32 + b"-a" * 8, b"s" * 32 + b"-b" * 8, b"x" * 64]
@@ -936,7 +950,7 @@ def _rows_and_args(log):
     cfg, robot, ctl, sim = _kernel_parts(log)
     pl, offsets, template, dt = kernel_pipeline(ctl, sim, cfg.shaping.to_shaping_config())
     pl.set_rows(offsets, template, float(log.deadline_s[0]), int(log.stamp_ns[0]))
-    args = _run_args(pl, log)
+    args = run_args(pl, log)
     rows = np.empty(log.ticks, dt)
     assert pl.run(*args, rows) == log.ticks
     return rows, args
@@ -963,10 +977,10 @@ def test_run_args_from_the_records_are_the_target_based_ones(runs, tmp_path):
     assert {t.mode for t in built.inputs.values()} == {"absolute", "relative"}
     assert set(built.__dict__["_input_records"]["mode"].tolist()) == {0, 1, 7}
     for log in (unbuilt, built, base):
-        assert _input_records(log) is not None
+        assert input_records(log) is not None
         rows_r, args_r = _rows_and_args(log)
         own = dataclasses.replace(log, inputs=dict(log.inputs))  # the Targets' path
-        assert _input_records(own) is None
+        assert input_records(own) is None
         rows_t, args_t = _rows_and_args(own)
         assert len(args_r) == len(args_t) == 12
         for a, b in zip(args_r, args_t):
@@ -985,6 +999,6 @@ def test_run_args_from_the_records_are_the_target_based_ones(runs, tmp_path):
     # inputs changed once built: the Targets' path, which sees the change
     gone = int(built.input_ticks[3])
     built.inputs.pop(gone)
-    assert _input_records(built) is None
+    assert input_records(built) is None
     rows, args = _rows_and_args(built)
     assert len(args[0]) == len(built.input_ticks) - 1 and args[7][gone] == -1

@@ -260,7 +260,7 @@ def _replay_cli(path, capsys) -> tuple[int, dict]:
 
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_scenario_runs_records_and_replays_bit_identically(name, tmp_path, capsys):
-    from teleop.replay import load_log
+    from teleop.record.log import load_log
 
     res = _make_recordings().record(name, tmp_path / name, duration_s=RUN_S)
     assert res.returncode == 0, res.stdout + res.stderr
@@ -290,7 +290,8 @@ def test_scenario_runs_records_and_replays_bit_identically(name, tmp_path, capsy
 # ---------------------------------------------------------------------------- the kept recordings
 @pytest.mark.parametrize("name", KEPT)
 def test_kept_recording_replays_bit_identically(name):
-    from teleop.replay import load_log, replay
+    from teleop.record.log import load_log
+    from teleop.replay import replay
 
     path = DATA / name
     if not (path / "run.mcap").is_file():

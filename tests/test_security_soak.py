@@ -39,7 +39,7 @@ def test_soak_at_replay_speed(arm7, tmp_path):
     from teleop.record.recorder import Recorder
     from teleop.record.rows import RowFiller
     from teleop.record.schema import row_dtype
-    from teleop.replay import load_log
+    from teleop.record.log import load_log
 
     dt = 0.001
     pipe = Pipeline(Controller(arm7, ControllerParams(dt=dt, resume_distance_m=10.0, resume_angle_rad=10.0)),

@@ -23,7 +23,7 @@ from test_reliability import check_accounting, check_every_tick, check_modes  # 
 from teleop.errors import InputError, TeleopError
 from teleop.record.schema import empty_row
 from teleop.record.zenoh_sink import ZenohStateSink, decode_state
-from teleop.replay import load_log
+from teleop.record.log import load_log
 from teleop.robot import Robot
 from teleop.sender import UdpSender, ZenohSender
 from teleop.sources.udp import UdpSource

@@ -51,6 +51,7 @@ from teleop.ik.solve import IKResult
 from teleop.ik.tasks import make_task
 from teleop.pose import pose_errors
 from teleop.robot import Robot, strip_urdf
+from teleop.stats import percentile as _pct
 
 TOL_POS, TOL_ROT = 1e-6, 1e-5  # m, rad: the tolerances of teleop.ik.solve and bench_ik
 DEFAULT_TIMEOUT = 0.005        # s per solve: TRAC-IK's own default
@@ -285,10 +286,6 @@ class TracIkReference:
         return TracIkResult(q=q, converged=status == "converged", iterations=calls, pos_err=pe, rot_err=re,
                             grad_norm=float(np.linalg.norm(J.T @ e)), restarts_used=0, status=status,
                             method=METHOD, task=self.task.name, time_s=dt)
-
-
-def _pct(x, p: float) -> float:
-    return float(np.percentile(np.asarray(x, float), p)) if len(x) else float("nan")
 
 
 def bench_tracik(robot: Robot, targets, starts, tol=(TOL_POS, TOL_ROT), timeout: float = DEFAULT_TIMEOUT,

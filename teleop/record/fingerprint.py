@@ -18,12 +18,17 @@
     arithmetic_version   the controller arithmetic's version (teleop.control.safety.ARITHMETIC_VERSION, an
                  integer bumped by any change that alters a tick's bits; the C++ kernel reports the same)
 Nothing here is read at import time; a missing piece is None, never an exception.
+
+``compare_fingerprints(recorded, current)``: which of the fields a bit-identical replay depends on
+(FINGERPRINT_FIELDS) differ between a log's fingerprint and this process's; ``arithmetic_note`` the sentence
+saying the log's controller arithmetic is not this code's.
 """
 
 from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import json
 import os
 import platform
 import sys
@@ -32,6 +37,17 @@ PACKAGES = ("numpy", "pin", "placo", "mcap", "mcap-ros2-support", "rerun-sdk", "
 KEYS = ("packages", "python", "python_implementation", "executable", "platform", "os_kernel", "machine",
         "ik_kernel", "cpu_model", "cpu_flags", "cpu_count", "cpu_affinity", "blas", "blas_core", "numpy_simd",
         "arithmetic_version")
+# fingerprint fields a bit-identical replay depends on; the others (paths, CPU count / affinity) do not
+FINGERPRINT_FIELDS = ("packages", "python", "python_implementation", "platform", "os_kernel", "machine",
+                      "ik_kernel", "cpu_model", "cpu_flags", "blas", "blas_core", "numpy_simd",
+                      "arithmetic_version")
+# the fields naming the libraries the arithmetic runs on: a difference there can change the bits without any
+# change of ours (each package version, "packages.NAME", and the BLAS build and its runtime kernels)
+LIBRARY_FIELDS = ("blas", "blas_core")
+# a log whose fingerprint has no "arithmetic_version" was made before it existed: controller arithmetic v1
+UNVERSIONED_ARITHMETIC = 1
+FINGERPRINT_IGNORED = ("executable", "cpu_count", "cpu_affinity")
+_BLAS_KEYS = ("name", "version", "found", "openblas configuration")  # not the include / lib directories
 
 
 def _version(dist: str) -> str | None:
@@ -132,3 +148,49 @@ def fingerprint(ik_kernel: str | None = None) -> dict:
         "numpy_simd": simd,
         "arithmetic_version": _arithmetic_version(),
     }
+
+
+# ------------------------------------------------------------------------------------- comparing
+def _fp_norm(name: str, v):
+    if name == "blas" and isinstance(v, dict):
+        return {lib: ({k: d.get(k) for k in _BLAS_KEYS} if isinstance(d, dict) else d) for lib, d in v.items()}
+    return v
+
+
+def compare_fingerprints(recorded: dict, current: dict | None = None) -> dict:
+    """Which fields that matter for a bit-identical replay differ between the log's fingerprint and this
+    process's (teleop.record.fingerprint.fingerprint()). Package versions are compared one by one
+    ("packages.numpy"); BLAS by name, version and configuration (not its paths)."""
+    if current is None:
+        current = fingerprint()
+    current = json.loads(json.dumps(current, sort_keys=True, default=str))  # as the log stores it
+    recorded = recorded or {}
+    if recorded and "arithmetic_version" not in recorded:
+        recorded = {**recorded, "arithmetic_version": UNVERSIONED_ARITHMETIC}
+    differs, details = [], {}
+    for name in FINGERPRINT_FIELDS:
+        a, b = _fp_norm(name, recorded.get(name)), _fp_norm(name, current.get(name))
+        if name == "packages" and isinstance(a, dict) and isinstance(b, dict):
+            for pkg in sorted(set(a) | set(b)):
+                if a.get(pkg) != b.get(pkg):
+                    differs.append(f"packages.{pkg}")
+                    details[f"packages.{pkg}"] = {"recorded": a.get(pkg), "current": b.get(pkg)}
+        elif a != b:
+            differs.append(name)
+            details[name] = {"recorded": a, "current": b}
+    ignored = [k for k in FINGERPRINT_IGNORED if recorded.get(k) != current.get(k)]
+    return {"match": not differs and bool(recorded), "recorded": bool(recorded), "differs": differs,
+            "details": details, "ignored_differences": ignored,
+            "libraries_differ": [k for k in differs if k.startswith("packages.") or k in LIBRARY_FIELDS],
+            "arithmetic_version": {"recorded": recorded.get("arithmetic_version"),
+                                   "current": current.get("arithmetic_version")}}
+
+
+def arithmetic_note(fp: dict) -> str | None:
+    """The sentence saying the log's controller arithmetic is not this code's (None when they are the same or
+    the log has no fingerprint); fp: compare_fingerprints' result."""
+    v = fp.get("arithmetic_version") or {}
+    if not fp.get("recorded") or v.get("recorded") == v.get("current"):
+        return None
+    return (f"the recording was made with controller arithmetic v{v.get('recorded')}, this code is "
+            f"v{v.get('current')}: the replay is not expected to be bit-identical (remake the recording)")

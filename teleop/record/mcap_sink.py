@@ -17,7 +17,9 @@ CDR layout into a byte template and copy operations from the row's fields, and b
 (tests/test_mcap_frames.py); a chunk with a session that is not valid UTF-8 goes through numpy. An
 unfinalized file (a crash) is a valid MCAP prefix that ends after the last flushed chunk: a streaming
 reader (mcap.stream_reader.StreamReader, `rerun mcap convert --recover`) recovers every message up to
-the last flush.
+the last flush. The records' layouts, the channels and the chunk CRC are teleop.record.mcap_format's (which
+teleop's readers share), the compiled frame program teleop.record.mcap_frames', the /tf transforms
+teleop.record.urdf_links'.
 
 Channels (message encoding "cdr", schema encoding "ros2msg"; stamps and log/publish times = the row's
 ``stamp_ns``, ns since the Unix epoch, from the anchored tick deadline; ROOT = the URDF root link):
@@ -67,294 +69,30 @@ raising, and close() just closes the file (it stays a valid, unfinalized MCAP pr
 from __future__ import annotations
 
 import hashlib
-import json
-import math
 import os
-import struct
-import xml.etree.ElementTree as ET
-import zlib
 from pathlib import Path
 
 import numpy as np
-import numpy.random  # noqa: F401 (LinkTransforms' check; numpy imports it lazily, in the middle of the work)
-import pinocchio as pin
 import zstandard  # the chunks' default compression (a dependency of mcap)
 from mcap.writer import __version__ as MCAP_VERSION
 
 from teleop.record import cdr
+from teleop.record.mcap_frames import frame_encoder
+from teleop.record.mcap_format import (CHANNELS, FORMAT, LZ4, MAGIC, MESSAGE_ENCODING, MESSAGE_HEADER, MSG_HEADER, NONE,
+                                       OP_CHANNEL, OP_CHUNK_INDEX, OP_MESSAGE, OP_METADATA_INDEX, OP_SCHEMA,
+                                       OP_STATISTICS, PER_TICK_TOPICS, PROFILE, SCHEMA_ENCODING, SPARSE, ZSTD,
+                                       channel_record, chunk_head, chunk_index_record, crc32, data_end_record,
+                                       header_record, message_index_record, message_record, meta_json,
+                                       metadata_index_record, metadata_record, schema_record, statistics_record,
+                                       summary_and_footer)
 from teleop.record.schema import CTL_MODES, EE_FRAME_TASKS, REF_KINDS, TARGET_MODES, row_dtype
+from teleop.record.urdf_links import LinkTransforms, urdf_root_link
 from teleop.robot import Robot
 
-FORMAT = "teleop-mcap/1"
-MAGIC = b"\x89MCAP0\r\n"
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_STATISTICS, OP_METADATA = 0x07, 0x08, 0x0B, 0x0C
-OP_METADATA_INDEX, OP_DATA_END, OP_SUMMARY_OFFSET = 0x0D, 0x0F, 0x0E
 ENCODE_ROWS = 2048  # rows encoded at a time (bounds the frame buffers: ~2 KB a row)
-MSG_HEADER = 31  # opcode u8, length u64, channel u16, sequence u32, log_time u64, publish_time u64
 
 REQUIRED_META = ("urdf_text", "joint_names", "nq", "nv", "ee_frame", "rate_hz", "method", "config", "q0",
                  "seeds", "t0_unix_ns")
-
-# (topic, schema name): the order here is the channel id order and the order within a tick
-PER_TICK = (("/teleop/tick", "teleop_msgs/msg/Tick"),
-            ("/joint_states", "sensor_msgs/msg/JointState"),
-            ("/joint_command", "sensor_msgs/msg/JointState"),
-            ("/ee_pose", "geometry_msgs/msg/PoseStamped"),
-            ("/reference_pose", "geometry_msgs/msg/PoseStamped"),
-            ("/ik/error", "geometry_msgs/msg/TwistStamped"))
-SPARSE = (("/target_pose", "geometry_msgs/msg/PoseStamped"),
-          ("/teleop/input", "teleop_msgs/msg/Input"),
-          ("/tf", "tf2_msgs/msg/TFMessage"))
-ONCE = (("/robot_description", "std_msgs/msg/String"),
-        ("/tf_static", "tf2_msgs/msg/TFMessage"))
-CHANNELS = PER_TICK + SPARSE + ONCE
-PER_TICK_TOPICS = tuple(t for t, _ in PER_TICK)
-
-
-# ------------------------------------------------------------------------------------- kinematics
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (..., 4) xyzw quaternions."""
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
-
-
-def _se3_quat(M: pin.SE3) -> np.ndarray:
-    c = pin.Quaternion(M.rotation).coeffs()  # x, y, z, w
-    return np.array(c, float)
-
-
-def urdf_joints(urdf_text: str) -> list[tuple[str, str, str, str]]:
-    """(joint name, type, parent link, child link) for every URDF joint, in file order."""
-    root = ET.fromstring(urdf_text)
-    out = []
-    for j in root.iter("joint"):
-        p, c = j.find("parent"), j.find("child")
-        if p is None or c is None:
-            continue
-        out.append((j.get("name"), j.get("type"), p.get("link"), c.get("link")))
-    return out
-
-
-def urdf_root_link(urdf_text: str) -> str:
-    root = ET.fromstring(urdf_text)
-    links = [lk.get("name") for lk in root.iter("link")]
-    children = {c for _, _, _, c in urdf_joints(urdf_text)}
-    roots = [lk for lk in links if lk not in children]
-    return roots[0] if roots else (links[0] if links else "world")
-
-
-class LinkTransforms:
-    """Every URDF joint's transform T_parent_child (parent link -> child link), from q, in bulk.
-
-    Moving joints (those of the Robot's model) give T = A · X(q_j) · B with constants A, B read from
-    Pinocchio (the parent link's and child link's placements about the joints, and the joint placement)
-    and X the joint motion about/along its axis; evaluated for a batch with numpy and checked against
-    Pinocchio's forward kinematics at construction. Fixed joints and the joints the Robot froze are
-    constant: `static` (from Pinocchio's kinematics at the neutral q).
-    """
-
-    def __init__(self, robot: Robot, urdf_text: str):
-        model, data = robot.model, robot.model.createData()
-        self.robot = robot
-        moving_names = set(robot.joint_names)
-        body = {}
-        for link in {x for _, _, p, c in urdf_joints(urdf_text) for x in (p, c)}:
-            if model.existFrame(link, pin.FrameType.BODY):
-                body[link] = model.getFrameId(link, pin.FrameType.BODY)
-        q_ref = robot.neutral()
-        pin.framesForwardKinematics(model, data, q_ref)
-        self.edges: list[tuple[str, str]] = []
-        self.joint_names: list[str] = []
-        self.static_edges: list[tuple[str, str]] = []
-        self.static_joint_names: list[str] = []
-        st_t, st_q = [], []
-        A_R, A_t, A_q, B_t, B_q, axes, kinds, iqs = [], [], [], [], [], [], [], []
-        for name, jtype, parent, child in urdf_joints(urdf_text):
-            if parent not in body or child not in body:
-                continue  # a link Pinocchio dropped (should not happen with URDFs it loads)
-            fp, fc = model.frames[body[parent]], model.frames[body[child]]
-            jid = model.getJointId(name) if model.existJointName(name) else model.njoints
-            if name in moving_names and jid < model.njoints and jtype != "fixed":
-                jm = model.joints[jid]
-                if fc.parentJoint != jid or fp.parentJoint != model.parents[jid]:
-                    raise ValueError(f"joint {name!r}: unexpected frame tree in the Pinocchio model")
-                A = fp.placement.inverse() * model.jointPlacements[jid]
-                B = fc.placement
-                short = jm.shortname()
-                kind = "P" if short.startswith("JointModelP") else ("U" if jm.nq == 2 else "R")
-                theta0 = 0.7
-                q = q_ref.copy()
-                if kind == "U":
-                    q[jm.idx_q:jm.idx_q + 2] = (math.cos(theta0), math.sin(theta0))
-                else:
-                    q[jm.idx_q] = theta0
-                pin.forwardKinematics(model, data, q)
-                X = model.jointPlacements[jid].inverse() * data.liMi[jid]
-                axis = (X.translation if kind == "P" else pin.log3(X.rotation)) / theta0
-                self.edges.append((parent, child))
-                self.joint_names.append(name)
-                A_R.append(A.rotation)
-                A_t.append(A.translation)
-                A_q.append(_se3_quat(A))
-                B_t.append(B.translation)
-                B_q.append(_se3_quat(B))
-                axes.append(axis / np.linalg.norm(axis))
-                kinds.append(kind)
-                iqs.append(jm.idx_q)
-            else:
-                pin.framesForwardKinematics(model, data, q_ref)
-                T = data.oMf[body[parent]].inverse() * data.oMf[body[child]]
-                self.static_edges.append((parent, child))
-                self.static_joint_names.append(name)
-                st_t.append(T.translation.copy())
-                st_q.append(_canon(_se3_quat(T)))
-        m = len(self.edges)
-        self.A_R = np.array(A_R).reshape(m, 3, 3)
-        self.A_t, self.A_q = np.array(A_t).reshape(m, 3), np.array(A_q).reshape(m, 4)
-        self.B_t, self.B_q = np.array(B_t).reshape(m, 3), np.array(B_q).reshape(m, 4)
-        self.axes = np.array(axes).reshape(m, 3)
-        self.kinds = np.array(kinds)
-        self.iq = np.array(iqs, int)
-        self.static_t = np.array(st_t).reshape(-1, 3)
-        self.static_q = np.array(st_q).reshape(-1, 4)
-        self._check(model)
-
-    def angles(self, q: np.ndarray) -> np.ndarray:
-        """(n, m) joint coordinate of each moving edge: angle (rad) or displacement (m)."""
-        th = q[:, self.iq]
-        u = np.flatnonzero(self.kinds == "U")
-        if len(u):
-            th[:, u] = np.arctan2(q[:, self.iq[u] + 1], q[:, self.iq[u]])
-        return th
-
-    def compute(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """q (n, nq) -> translations (n, m, 3) and rotations (n, m, 4, xyzw with w >= 0)."""
-        q = np.asarray(q, float).reshape(-1, self.robot.nq)
-        th = self.angles(q)                                    # (n, m)
-        rev = (self.kinds != "P")[None, :]
-        ang = np.where(rev, th, 0.0)
-        k = self.axes[None]                                    # (1, m, 3)
-        s, c = np.sin(ang)[..., None], np.cos(ang)[..., None]
-        qx = np.concatenate([k * np.sin(ang / 2)[..., None], np.cos(ang / 2)[..., None]], axis=-1)
-        v = np.broadcast_to(self.B_t, th.shape + (3,))
-        kv = np.cross(np.broadcast_to(k, v.shape), v)
-        kd = np.sum(k * v, axis=-1, keepdims=True)
-        rv = v * c + kv * s + k * kd * (1.0 - c)               # R_X t_B (Rodrigues)
-        rv = rv + np.where(rev, 0.0, th)[..., None] * k        # prismatic displacement
-        t = self.A_t[None] + np.einsum("mij,nmj->nmi", self.A_R, rv)
-        quat = _quat_mul(_quat_mul(np.broadcast_to(self.A_q, qx.shape), qx),
-                         np.broadcast_to(self.B_q, qx.shape))
-        return t, _canon(quat)
-
-    def _check(self, model: pin.Model) -> None:
-        if not self.edges:
-            return
-        data = model.createData()
-        rng = np.random.default_rng(0)
-        body = {lk: model.getFrameId(lk, pin.FrameType.BODY) for e in self.edges for lk in e}
-        qs = np.array([self.robot.random_q(rng) for _ in range(3)])
-        t, quat = self.compute(qs)
-        for i, q in enumerate(qs):
-            pin.framesForwardKinematics(model, data, q)
-            for e, (parent, child) in enumerate(self.edges):
-                T = data.oMf[body[parent]].inverse() * data.oMf[body[child]]
-                R = pin.Quaternion(quat[i, e, 3], *quat[i, e, :3]).toRotationMatrix()
-                if not (np.allclose(T.translation, t[i, e], atol=1e-9) and np.allclose(T.rotation, R, atol=1e-9)):
-                    raise ValueError(f"link transform {parent}->{child}: bulk kinematics disagree with Pinocchio")
-
-
-def _canon(q: np.ndarray) -> np.ndarray:
-    """Quaternions with w >= 0 (q and -q are the same rotation; this makes the log deterministic)."""
-    return np.where(q[..., 3:4] < 0, -q, q)
-
-
-# ------------------------------------------------------------------------------------ mcap records
-def _fast_crc32():
-    """zlib.crc32, or the kernel's carry-less-multiplication CRC-32 (the same values, ~3x faster than the
-    distribution's zlib) where the kernel is built and the CPU has PCLMULQDQ."""
-    try:
-        from teleop.ik import kernel as kernel_mod
-        if kernel_mod.available() and getattr(kernel_mod._kernel, "CRC32_CLMUL", False):
-            return kernel_mod._kernel.crc32
-    except ImportError:  # pragma: no cover - a broken install: the numpy path
-        pass
-    return zlib.crc32
-
-
-crc32 = _fast_crc32()  # chunk checksums, here and in teleop.replay's reader
-
-
-def _merge_copies(ops: list[list[int]]) -> list[list[int]]:
-    """Adjacent COPY operations (kind 0) whose source and destination both continue: one operation."""
-    out: list[list[int]] = []
-    for o in ops:
-        p = out[-1] if out else None
-        if p is not None and o[0] == 0 and p[0] == 0 and p[1] + p[3] == o[1] and p[2] + p[3] == o[2]:
-            p[3] += o[3]
-        else:
-            out.append(list(o))
-    return out
-
-
-def _rec(op: int, body: bytes) -> bytes:
-    return struct.pack("<BQ", op, len(body)) + body
-
-
-def _str(s: str) -> bytes:
-    b = s.encode("utf-8")
-    return struct.pack("<I", len(b)) + b
-
-
-def _bytes4(b: bytes) -> bytes:
-    return struct.pack("<I", len(b)) + b
-
-
-def _map_ss(d: dict[str, str]) -> bytes:
-    body = b"".join(_str(k) + _str(v) for k, v in d.items())
-    return struct.pack("<I", len(body)) + body
-
-
-def _header_rec(profile: str, library: str) -> bytes:
-    return _rec(OP_HEADER, _str(profile) + _str(library))
-
-
-def _schema_rec(sid: int, name: str, encoding: str, data: bytes) -> bytes:
-    return _rec(OP_SCHEMA, struct.pack("<H", sid) + _str(name) + _str(encoding) + _bytes4(data))
-
-
-def _channel_rec(cid: int, sid: int, topic: str, encoding: str, metadata: dict[str, str]) -> bytes:
-    return _rec(OP_CHANNEL, struct.pack("<HH", cid, sid) + _str(topic) + _str(encoding) + _map_ss(metadata))
-
-
-def _metadata_rec(name: str, data: dict[str, str]) -> bytes:
-    return _rec(OP_METADATA, _str(name) + _map_ss(data))
-
-
-def _message_index_rec(cid: int, log_times: np.ndarray, offsets: np.ndarray) -> bytes:
-    entries = np.empty((len(log_times), 2), "<u8")
-    entries[:, 0] = log_times
-    entries[:, 1] = offsets
-    body = entries.tobytes()
-    return _rec(OP_MESSAGE_INDEX, struct.pack("<HI", cid, len(body)) + body)
-
-
-def _message_rec(cid: int, seq: int, log_time: int, data: bytes) -> bytes:
-    return _rec(OP_MESSAGE, struct.pack("<HIQQ", cid, seq, log_time, log_time) + data)
-
-
-_HDR = np.dtype([("op", "u1"), ("len", "<u8"), ("chan", "<u2"), ("seq", "<u4"), ("log", "<u8"),
-                 ("pub", "<u8")])  # packed: 31 bytes
-assert _HDR.itemsize == MSG_HEADER
-
-
-def _meta_json(v) -> str:
-    """Every metadata value is a JSON text (strings quoted), so a reader never has to guess a type."""
-    return json.dumps(v, sort_keys=True, default=str)
 
 
 # ------------------------------------------------------------------------------------------- sink
@@ -376,12 +114,12 @@ class McapSink:
         self.chunk_rows = max(1, int(chunk_rows))
         self.fsync = fsync
         self.compression = compression or ""
-        if self.compression == "zstd":
+        if self.compression == ZSTD:
             self._compress = zstandard.ZstdCompressor(level=1).compress
-        elif self.compression == "lz4":
+        elif self.compression == LZ4:
             import lz4.frame
             self._compress = lz4.frame.compress
-        elif self.compression == "":
+        elif self.compression == NONE:
             self._compress = None
         else:
             raise ValueError(f"McapSink: compression must be 'zstd', 'lz4' or None, not {compression!r}")
@@ -419,7 +157,7 @@ class McapSink:
             "/tf_static": cdr.TFMessageCodec(self.links.static_edges),
         }
         self._frame_setup()
-        self._frames = self._frame_encoder(encoder)
+        self._frames = frame_encoder(self, encoder)
         self._frame_buf: np.ndarray | None = None  # the compiled encoder's output, one chunk's (see _emit)
         self.encoder = "numpy" if self._frames is None else "compiled"
 
@@ -474,10 +212,10 @@ class McapSink:
         self._frame_width = off
         fields = {"names": [], "formats": [], "offsets": [], "itemsize": off}
         for topic, o, _ in self._slots:
-            for name in _HDR.names:
+            for name in MESSAGE_HEADER.names:
                 fields["names"].append(f"{topic}:{name}")
-                fields["formats"].append(_HDR[name])
-                fields["offsets"].append(o + _HDR.fields[name][1])
+                fields["formats"].append(MESSAGE_HEADER[name])
+                fields["offsets"].append(o + MESSAGE_HEADER.fields[name][1])
         self._frame_dtype = np.dtype(fields)
         tmpl = np.zeros(1, self._frame_dtype)
         for topic, o, w in self._slots:
@@ -490,111 +228,6 @@ class McapSink:
             if topic in PER_TICK_TOPICS:
                 mask[o:o + MSG_HEADER + w] = True
         self._mask_template = mask
-
-    def _frame_encoder(self, which: str):
-        """The compiled frame assembler (teleop.ik.kernel's FrameEncoder) running this sink's frame as a program:
-        per slot a payload template (the codec's constant bytes) and copy operations from the row's fields
-        (or, for /tf, from its transforms computed in numpy); None for the numpy encoder ("numpy", or "auto"
-        without the kernel or with TELEOP_MCAP_NUMPY=1). Both write the same bytes (tests/test_mcap_frames.py)."""
-        if which not in ("auto", "numpy", "compiled"):
-            raise ValueError(f"McapSink: encoder must be 'auto', 'numpy' or 'compiled', not {which!r}")
-        if which == "numpy" or (which == "auto" and os.environ.get("TELEOP_MCAP_NUMPY") == "1"):
-            return None
-        from teleop.ik import kernel as kernel_mod
-
-        if not kernel_mod.available() or not hasattr(kernel_mod._kernel, "FrameEncoder"):
-            if which == "compiled":
-                raise ValueError("McapSink: encoder='compiled' needs the C++ kernel (teleop.ik.kernel)")
-            return None
-        K = kernel_mod._kernel
-        ops = {name: i for i, name in enumerate(K.FRAME_OPS)}
-        rf = self.dtype.fields
-        fe = K.FrameEncoder(self.dtype.itemsize, rf["stamp_ns"][1], rf["tick"][1], rf["has_target"][1],
-                            rf["session"][1], rf["session"][0].itemsize, self.tf_every)
-        pos_iq, cont = self._pos_iq, set(int(k) for k in self._pos_cont)
-        m = len(self.links.edges)
-
-        def program(codec: cdr.Codec, topic: str, nb: int | None = None) -> list[list[int]]:
-            """The codec's fields as operations; every field must be accounted for."""
-            out: list[list[int]] = []
-            done: set[str] = set()
-
-            def row(field: str, name: str, byte0: int = 0, nbytes: int | None = None) -> None:
-                """COPY of the row field's bytes [byte0, byte0 + nbytes) to the codec field `name`."""
-                fdt, off = codec.dtype.fields[name][:2]
-                rdt, roff = rf[field][:2]
-                nbytes = fdt.itemsize if nbytes is None else nbytes
-                if fdt.base != rdt.base or nbytes != fdt.itemsize or byte0 + nbytes > rdt.itemsize:
-                    raise ValueError(f"McapSink: {topic}.{name} ({fdt}) cannot be copied from the row's {field} ({rdt})")
-                out.append([ops["copy"], roff + byte0, off, nbytes])
-                done.add(name)
-
-            def op(kind: str, src: int, name: str, n: int = 0, also: tuple = ()) -> None:
-                out.append([ops[kind], src, codec.dtype.fields[name][1], n])
-                done.update((name,) + also)
-
-            names = codec.dtype.names
-            for name in names:
-                if name.endswith("sec") and not name.endswith("nanosec"):  # a stamp: sec, nanosec follow
-                    pre = name[:-3]
-                    if codec.dtype.fields[pre + "nanosec"][1] != codec.dtype.fields[name][1] + 4:
-                        raise ValueError(f"McapSink: {topic}: {pre}nanosec does not follow {name}")
-                    op("stamp", rf["stamp_ns"][1], name, also=(pre + "nanosec",))
-            if topic == "/teleop/tick":
-                for name in names:
-                    if name in done:
-                        continue
-                    if name == "has_target":
-                        op("nonzero", rf["has_target"][1], name)
-                    else:
-                        row({"goal_q": "goal_quat"}.get(name, name), name)
-            elif topic in ("/joint_states", "/joint_command"):
-                src = "q" if topic == "/joint_states" else "q_cmd"
-                if "position" in names:
-                    p_off = codec.dtype.fields["position"][1]
-                    for k, iq in enumerate(pos_iq):
-                        if k in cont:  # the angle, from the extra row (numpy's arctan2 is not libm's)
-                            e = 8 * (len(cont) * (src == "q_cmd") + sorted(cont).index(k))
-                            out.append([ops["extra"], e, p_off + 8 * k, 8])
-                        else:
-                            out.append([ops["copy"], rf[src][1] + 8 * int(iq), p_off + 8 * k, 8])
-                    done.add("position")
-                if "velocity" in names:
-                    row("v_cmd", "velocity")
-            elif topic in ("/ee_pose", "/reference_pose", "/target_pose"):
-                pre = {"/ee_pose": "ee", "/reference_pose": "ref", "/target_pose": "target"}[topic]
-                row(pre + "_p", "p")
-                row(pre + "_quat", "q")
-            elif topic == "/ik/error":
-                row("err", "linear", 0, 24)
-                row("err", "angular", 24, 24)
-            elif topic == "/tf":
-                for i in range(m):
-                    op("side", 56 * i, f"{i}_t", 24)
-                    op("side", 56 * i + 24, f"{i}_q", 32)
-            elif topic == "/teleop/input":
-                if nb:
-                    op("session", 0, "session", nb)
-                for name, field in (("seq", "seq"), ("recv_s", "recv_s"), ("recv_tick", "tick"),
-                                    ("mode", "target_mode"), ("p", "target_p"), ("q", "target_quat")):
-                    row(field, name)
-                op("nonzero", rf["engaged"][1], "engaged")
-            missing = set(names) - done
-            if missing:
-                raise ValueError(f"McapSink: {topic}: no source for {sorted(missing)}")
-            return _merge_copies(out)
-
-        whens = {name: i for i, name in enumerate(K.FRAME_WHEN)}  # always / target / tf
-        when = {"/target_pose": whens["target"], "/teleop/input": whens["target"], "/tf": whens["tf"]}
-        for topic, _, _ in self._slots:
-            c = self.codecs[topic]
-            if isinstance(c, cdr.InputCodec):
-                variants = [(c._codec(nb).template.tobytes(), program(c._codec(nb), topic, nb))
-                            for nb in range(c.max_session_bytes + 1)]
-            else:
-                variants = [(c.template.tobytes(), program(c, topic))]
-            fe.add_slot(when.get(topic, whens["always"]), self._channel_ids[topic], isinstance(c, cdr.InputCodec), variants)
-        return fe
 
     def _teleop_metadata(self) -> dict[str, str]:
         from teleop.control.controller import Status
@@ -631,25 +264,25 @@ class McapSink:
         }
         for k, v in (meta.get("extra") or {}).items():
             d[str(k)] = v
-        return {k: _meta_json(v) for k, v in d.items()}
+        return {k: meta_json(v) for k, v in d.items()}
 
     def _start(self) -> None:
         from teleop.record.fingerprint import fingerprint
-        parts = [MAGIC, _header_rec("ros2", self._library)]
+        parts = [MAGIC, header_record(PROFILE, self._library)]
         self._offset = len(MAGIC) + len(parts[1])
         self._schema_recs, self._channel_recs = [], []
         for sname, sid in self._schema_ids.items():
-            r = _schema_rec(sid, sname, "ros2msg", cdr.schema_text(sname).encode())
+            r = schema_record(sid, sname, SCHEMA_ENCODING, cdr.schema_text(sname).encode())
             self._schema_recs.append(r)
         for topic, sname in CHANNELS:
-            r = _channel_rec(self._channel_ids[topic], self._schema_ids[sname], topic, "cdr", {})
+            r = channel_record(self._channel_ids[topic], self._schema_ids[sname], topic, MESSAGE_ENCODING, {})
             self._channel_recs.append(r)
         parts += self._schema_recs + self._channel_recs
         self._offset = sum(len(p) for p in parts)
         fp = self.meta.get("fingerprint") or fingerprint()
         for name, data in (("teleop", self._teleop_metadata()),
-                           ("fingerprint", {k: _meta_json(v) for k, v in fp.items()})):
-            r = _metadata_rec(name, data)
+                           ("fingerprint", {k: meta_json(v) for k, v in fp.items()})):
+            r = metadata_record(name, data)
             self._metadata_index.append((self._offset, len(r), name))
             parts.append(r)
             self._offset += len(r)
@@ -760,7 +393,7 @@ class McapSink:
         self._once_done = True
         for topic, payload in recs:
             index[topic] = (np.array([t0], np.uint64), np.array([len(pre) + base], np.uint64))
-            pre += _message_rec(self._channel_ids[topic], self._seq[topic], t0, payload)
+            pre += message_record(self._channel_ids[topic], self._seq[topic], t0, payload)
             self._seq[topic] += 1
         return pre, index
 
@@ -921,24 +554,21 @@ class McapSink:
         usize = len(records)
         crc = crc32(records)
         data = self._compress(records) if self._compress else records
-        comp = _str(self.compression)
-        chunk_body_len = 8 + 8 + 8 + 4 + len(comp) + 8 + len(data)
-        chunk_head = struct.pack("<BQQQQI", OP_CHUNK, chunk_body_len, t_start, t_end, usize, crc) + comp + \
-            struct.pack("<Q", len(data))
-        chunk_len = len(chunk_head) + len(data)
+        head = chunk_head(t_start, t_end, usize, crc, self.compression, len(data))
+        chunk_len = len(head) + len(data)
         chunk_start = self._offset
         idx_parts, idx_offsets = [], {}
         pos = chunk_start + chunk_len
         for topic, _ in CHANNELS:
             if topic in index:
                 cid = self._channel_ids[topic]
-                r = _message_index_rec(cid, *index[topic])
+                r = message_index_record(cid, *index[topic])
                 idx_offsets[cid] = pos
                 pos += len(r)
                 idx_parts.append(r)
         idx_len = pos - chunk_start - chunk_len
         try:
-            self._write_all(b"".join([chunk_head, data, *idx_parts]))
+            self._write_all(b"".join([head, data, *idx_parts]))
         except OSError as exc:
             self.failed = exc
             self.rows_lost += len(rows)
@@ -980,39 +610,18 @@ class McapSink:
         rec = {"rows_written": self.rows_written, "rows_lost": self.rows_lost, "first_tick": self.first_tick,
                "last_tick": self.last_tick, "ticks_missing": self.ticks_missing, "chunks": self.chunks_written,
                "messages": self.messages_written, **{str(k): v for k, v in stats.items()}}
-        rec = {k: _meta_json(v) for k, v in rec.items()}
-        r = _metadata_rec("recorder", rec)
+        rec = {k: meta_json(v) for k, v in rec.items()}
+        r = metadata_record("recorder", rec)
         self._metadata_index.append((self._offset, len(r), "recorder"))
-        parts = [r, _rec(OP_DATA_END, struct.pack("<I", 0))]
+        parts = [r, data_end_record()]
         summary_start = self._offset + sum(len(p) for p in parts)
         groups: list[tuple[int, list[bytes]]] = [
             (OP_SCHEMA, self._schema_recs), (OP_CHANNEL, self._channel_recs)]
-        stats_body = struct.pack("<QHIIIIQQ", self.messages_written, len(self._schema_ids),
-                                 len(self._channel_ids), 0, len(self._metadata_index), self.chunks_written,
-                                 self._t_start or 0, self._t_end)
-        counts = b"".join(struct.pack("<HQ", cid, c) for cid, c in sorted(self._counts.items()))
-        groups.append((OP_STATISTICS, [_rec(OP_STATISTICS, stats_body + struct.pack("<I", len(counts)) + counts)]))
-        ci = []
-        for (t0, t1, start, length, offs, idx_len, csize, usize) in self._chunk_indexes:
-            offb = b"".join(struct.pack("<HQ", cid, o) for cid, o in offs.items())
-            ci.append(_rec(OP_CHUNK_INDEX, struct.pack("<QQQQ", t0, t1, start, length) + struct.pack("<I", len(offb))
-                           + offb + struct.pack("<Q", idx_len) + _str(self.compression)
-                           + struct.pack("<QQ", csize, usize)))
-        groups.append((OP_CHUNK_INDEX, ci))
-        groups.append((OP_METADATA_INDEX, [_rec(OP_METADATA_INDEX, struct.pack("<QQ", o, ln) + _str(nm))
-                                           for o, ln, nm in self._metadata_index]))
-        summary, offsets = [], []
-        pos = summary_start
-        for op, recs in groups:
-            if not recs:
-                continue
-            blob = b"".join(recs)
-            offsets.append(_rec(OP_SUMMARY_OFFSET, struct.pack("<BQQ", op, pos, len(blob))))
-            summary.append(blob)
-            pos += len(blob)
-        summary_offset_start = pos
-        summary_data = b"".join(summary + offsets)
-        footer_head = struct.pack("<BQQQ", OP_FOOTER, 20, summary_start, summary_offset_start)
-        crc = zlib.crc32(footer_head, zlib.crc32(summary_data))
-        parts += [summary_data, footer_head, struct.pack("<I", crc), MAGIC]
+        groups.append((OP_STATISTICS, [statistics_record(
+            self.messages_written, len(self._schema_ids), len(self._channel_ids), len(self._metadata_index),
+            self.chunks_written, self._t_start or 0, self._t_end, self._counts)]))
+        groups.append((OP_CHUNK_INDEX, [chunk_index_record(*c[:6], self.compression, *c[6:])
+                                        for c in self._chunk_indexes]))
+        groups.append((OP_METADATA_INDEX, [metadata_index_record(o, ln, nm) for o, ln, nm in self._metadata_index]))
+        parts.append(summary_and_footer(groups, summary_start))
         self._write_all(b"".join(parts))

@@ -74,6 +74,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.urdf import UrdfTree
 
+from teleop.pose import quat_mul
 from teleop.robot import Robot, strip_urdf
 
 APP_ID = "teleop"
@@ -126,16 +127,6 @@ def _status_labels() -> dict[int, str]:
 def _entity_name(name: str) -> str:
     """A URDF name as one entity-path part (letters, digits, _ - . kept; anything else -> _)."""
     return re.sub(r"[^A-Za-z0-9_.\-]", "_", name) or "_"
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of quaternions (x, y, z, w), broadcasting over leading axes."""
-    ax, ay, az, aw = np.moveaxis(np.asarray(a, float), -1, 0)
-    bx, by, bz, bw = np.moveaxis(np.asarray(b, float), -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
 
 
 def _rpy_quat(rpy) -> np.ndarray:

@@ -1,6 +1,6 @@
 """ReplaySource: the targets of a recorded run, handed out tick by tick.
 
-    log = teleop.replay.load_log("logs/RUN")        # or a run.mcap
+    log = teleop.record.log.load_log("logs/RUN")    # or a run.mcap
     src = ReplaySource(log)
     for n in range(len(log.tick)):
         target = src.poll()                           # exactly the Target accepted at executed tick n
@@ -34,12 +34,13 @@ class ReplayCounters:
 
 
 class ReplaySource:
-    """Source interface (``poll() -> Target | None``, ``close()``) over a loaded log (teleop.replay.Log)
-    or a path to one (a run folder or a run.mcap)."""
+    """Source interface (``poll() -> Target | None``, ``close()``) over a loaded log (teleop.record.log.Log,
+    or anything with its tick, deadline_s and inputs), or a path to one (a run folder or a run.mcap, read by
+    teleop.record.log.load_log)."""
 
     def __init__(self, log):
         if not hasattr(log, "inputs"):
-            from teleop.replay import load_log
+            from teleop.record.log import load_log
             log = load_log(log)
         self.log = log
         self._ticks = [int(k) for k in log.tick]
