@@ -22,11 +22,9 @@ Progress goes to stderr; stdout is left to the caller (the CLI prints the table 
 from __future__ import annotations
 
 import gc
-import importlib.metadata
 import json
 import math
 import os
-import platform
 import resource
 import shutil
 import sys
@@ -44,20 +42,21 @@ from teleop.control.shaping import ShapingState, shape as shape_reference
 from teleop.errors import InputError, TeleopError
 from teleop.ik import kernel as kernel_mod
 from teleop.ik.methods import METHODS, methods_for
+from teleop.ik.reference import PLACO
 from teleop.ik.solve import DEFAULT_RESTARTS, IKResult, run_restarts, solve
 from teleop.ik.tasks import make_task
 from teleop.linalg import shape_kind
 from teleop.pose import pose_errors
+from teleop.record.fingerprint import machine_info
 from teleop.record.recorder import sink_factory
 from teleop.robot import Robot
 from teleop.robots import resolve as resolve_robot, start_pose
 from teleop.runner import Run, controller_params, loop_cpu, make_recorder, run as run_live, scripted_trajectory
 from teleop.sim import SimulatedArm
 from teleop.sources.scripted import ScriptedSource
-from teleop.stats import percentile as _pct, summary
+from teleop.stats import percentile as _pct, summary, tick_stats
 
 DEFAULT_ROBOT = Path(__file__).resolve().parent.parent / "configs" / "robots" / "arm7.urdf"
-PLACO = "placo"
 PLACO_TASKS = ("pose", "position")
 PLACO_MAX_ITERS = 100          # as our Newton-type methods
 SOLVE_METHOD = "dls"           # solve()'s default method: bench_ik's row when no methods are named
@@ -78,32 +77,6 @@ ALLOC_WARMUP = 1000               # traced puts before the counted ones (see _be
 RECORD_GOAL_PUT_MEDIAN_US = 2.0    # Recorder.put median <= 2 us ...
 RECORD_GOAL_NET_BYTES = 0          # ... and no net allocation over the puts
 RECORD_GOAL_TICKS_PER_S = 50_000.0  # offline writer throughput (both sinks, bulk chunks)
-
-
-# ---------------------------------------------------------------------------- machine
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith(("model name", "hardware", "processor\t: arm")):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def _version(dist: str) -> str | None:
-    try:
-        return importlib.metadata.version(dist)
-    except importlib.metadata.PackageNotFoundError:
-        return None
-
-
-def machine_info() -> dict:
-    """Where a benchmark ran: platform, CPU model (from /proc/cpuinfo), CPU count, Python and libraries."""
-    return {"platform": platform.platform(), "machine": platform.machine(), "cpu": _cpu_model(),
-            "cpu_count": os.cpu_count(), "python": platform.python_version(),
-            "implementation": sys.implementation.name,
-            "versions": {d: _version(d) for d in ("teleop", "numpy", "pin", "placo")}}
 
 
 # ---------------------------------------------------------------------------- bench_ik
@@ -318,12 +291,6 @@ def format_ik_table(d: dict) -> str:
 
 
 # ---------------------------------------------------------------------------- bench_tick
-def _stats_or_none(x, scale: float = 1.0) -> dict:
-    """median, p99, mean, max of x (times scale); None values when x is empty (JSON has no NaN)."""
-    s = summary(x, scale)
-    return {"median": s["p50"], "p99": s["p99"], "mean": s["mean"], "max": s["max"]}
-
-
 def _tick_config(method: str, dt: float, kernel: str = "auto"):
     """The `teleop run` configuration (defaults) for bench_tick: rate 1/dt, the method, a circle source."""
     return load_config(None, {"loop.rate_hz": 1.0 / dt, "ik.method": method, "ik.kernel": kernel,
@@ -350,7 +317,7 @@ def tick_references(robot: Robot, cfg, q0, n: int, dt: float, seed: int = 0) -> 
 
 
 def _max_mean(x) -> dict:
-    st = _stats_or_none(x)
+    st = tick_stats(x)
     return {"max": st["max"], "mean": st["mean"]}
 
 
@@ -493,7 +460,7 @@ def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, see
         t_placo = float(np.median(times[-1])) * 1e-3  # placo is each pass's last lane
         placo_times.append(times[-1])
         for i, lane in enumerate(lanes):
-            row = {"tick_us": _stats_or_none(times[i], 1e-3), "timed_ticks": int(times[i].size),
+            row = {"tick_us": tick_stats(times[i], 1e-3), "timed_ticks": int(times[i].size),
                    "pos_err_m": _max_mean(err_p[i, settle:]), "rot_err_rad": _max_mean(err_r[i, settle:]),
                    "error_samples": int(total - settle)}
             if lane["name"] == PLACO:
@@ -506,7 +473,7 @@ def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, see
             row["median_vs_placo"] = row["tick_us"]["median"] / t_placo if t_placo > 0 else None
             rows[lane["name"]] = row
     pooled = np.concatenate(placo_times)
-    rows[PLACO] = {"tick_us": _stats_or_none(pooled, 1e-3), "timed_ticks": int(pooled.size),
+    rows[PLACO] = {"tick_us": tick_stats(pooled, 1e-3), "timed_ticks": int(pooled.size),
                    "pos_err_m": placo_err[0], "rot_err_rad": placo_err[1], "error_samples": int(total - settle),
                    "passes": len(passes), "median_us_per_pass": [float(np.median(x)) * 1e-3 for x in placo_times],
                    "placo_median_us": float(np.median(pooled)) * 1e-3, "median_vs_placo": 1.0}
@@ -752,7 +719,7 @@ def format_loop_table(d: dict) -> str:
 # ---------------------------------------------------------------------------- bench_record
 def record_rows(robot: Robot, n: int, rate_hz: float = 1000.0, method: str = "dls", t0_unix_ns: int = 0,
                 seed: int = 0, target_hz: float = 60.0) -> np.ndarray:
-    """n realistic, smoothly varying record rows (teleop.record.schema.row_dtype) of a run at rate_hz.
+    """n realistic, smoothly varying record rows (teleop.schema.row_dtype) of a run at rate_hz.
 
     q(t): each tangent coordinate a sinusoid about robot.middle() (a quarter of the joint's half range,
     0.5 rad for unbounded or multi-coordinate joints; frequencies 0.1 + 0.037 j Hz, seeded phases),
@@ -766,7 +733,7 @@ def record_rows(robot: Robot, n: int, rate_hz: float = 1000.0, method: str = "dl
     import pinocchio as pin
 
     from teleop.ik.methods import METHODS
-    from teleop.record.schema import empty_row, row_dtype
+    from teleop.schema import empty_row, row_dtype
 
     if n < 1:
         raise InputError(f"n must be at least 1 row, got {n}")

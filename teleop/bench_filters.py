@@ -267,7 +267,7 @@ def measure(name: str, seconds: float = DURATION_S, overrides: dict | None = Non
 def bench_filters(names=NOISY, seconds: float = DURATION_S, seeds=(None,), say=None) -> dict:
     """measure(..., variants=True) for each scenario; with several seeds, the scenario's filter again with
     each (source.seed), to see how much the numbers move with the noise drawn."""
-    from teleop.bench import machine_info
+    from teleop.record.fingerprint import machine_info
 
     res = {"seconds": seconds, "settle_s": SETTLE_S, "lag_search_s": LAG_SEARCH_S, "machine": machine_info(),
            "scenarios": {}}

@@ -89,7 +89,7 @@ def _one(serve: bool, duration_s: float, rate_hz: float, browser: bool, realtime
 def bench_serve(duration_s: float = 20.0, rate_hz: float = 1000.0, rounds: int = 2, say=None,
                 realtime="auto") -> dict:
     """The variants (module docstring), `rounds` times alternated; realtime: loop.realtime of every run."""
-    from teleop.bench import machine_info
+    from teleop.record.fingerprint import machine_info
     from teleop.browser import find_chromium
 
     browser = find_chromium() is not None

@@ -225,7 +225,7 @@ def bench_zenoh(duration_s: float = 60.0, rate_hz: float = 1000.0, target_rate_h
                 variants=("transport", "udp", "zenoh", "zenoh+state"), progress: bool = True,
                 realtime="auto") -> dict:
     """Run the variants (module docstring); a JSON-able dict. realtime: loop.realtime of the live runs."""
-    from teleop.bench import machine_info
+    from teleop.record.fingerprint import machine_info
     from teleop.errors import InputError
 
     if not (duration_s > 0 and rate_hz > 0 and target_rate_hz > 0):

@@ -80,19 +80,21 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from teleop.bench import PLACO, _stats_or_none, machine_info
 from teleop.config import TRAJECTORY_NAMES, Config, load as load_config
 from teleop.control.controller import Controller, ControllerState, Status, resolve_task
 from teleop.control.pipeline import Pipeline
 from teleop.control.shaping import ShapingState, shape
 from teleop.errors import InputError, TeleopError
-from teleop.ik.methods import METHODS, methods_for
+from teleop.ik.methods import methods_for
+from teleop.ik.reference import PLACO
 from teleop.pose import pose_errors
+from teleop.record.fingerprint import machine_info
 from teleop.robot import Robot
 from teleop.robots import load_preset, start_pose
 from teleop.runner import TRAJ_PARAM, controller_params, scripted_trajectory
 from teleop.sim import SimulatedArm
 from teleop.sources.scripted import ScriptedSource
+from teleop.stats import tick_stats
 
 SCRIPTED = "scripted:"
 SETTLE_S = 1.0
@@ -316,7 +318,7 @@ class _OurLane(_Lane):
         self.rows = self.filler = None
         if rows:
             from teleop.record.rows import RowFiller
-            from teleop.record.schema import row_dtype
+            from teleop.schema import row_dtype
 
             self.rows = np.zeros(stream.n, row_dtype(stream.robot.nq, stream.robot.nv))
             self.filler = RowFiller(stream.robot.nq, stream.robot.nv, name, float(stream.t[0]), stream.t0_unix_ns)
@@ -374,7 +376,7 @@ class _PlacoLane(_Lane):
 
             from teleop.control.controller import TRACK
             from teleop.record.rows import RowFiller
-            from teleop.record.schema import row_dtype
+            from teleop.schema import row_dtype
 
             self.rows = np.zeros(stream.n, row_dtype(robot.nq, robot.nv))
             self.filler = RowFiller(robot.nq, robot.nv, "dls", float(stream.t[0]), stream.t0_unix_ns)
@@ -448,12 +450,12 @@ def _run_pass(stream: Stream, refs: list, lanes: list, say=None) -> None:
 def _err_stats(x) -> dict:
     a = np.asarray(x, float)
     a = a[np.isfinite(a)]
-    s = _stats_or_none(a)
+    s = tick_stats(a)
     return {"mean": s["mean"], "p99": s["p99"], "max": s["max"]}
 
 
 def _time_stats(ns) -> dict:
-    s = _stats_or_none(np.asarray(ns, float), 1e-3)
+    s = tick_stats(np.asarray(ns, float), 1e-3)
     return {"median": s["median"], "p99": s["p99"], "mean": s["mean"], "max": s["max"]}
 
 

@@ -26,8 +26,7 @@ from teleop.errors import ConfigError, InputError
 from teleop.params import IkConfig, SafetyConfig, ShapingConfig
 from teleop.params import Section as _Section
 from teleop.params import param as _f
-from teleop.sources.udp import parse_udp_url
-from teleop.stream import MAX_POSITION_M
+from teleop.stream import MAX_POSITION_M, parse_udp_url
 
 TRAJECTORY_NAMES = ("circle", "figure8", "line", "waypoints", "hold")
 

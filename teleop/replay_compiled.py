@@ -1,7 +1,7 @@
 """The compiled replay chain: every tick of a log in C++ (teleop.ik.kernel's Pipeline), fed from the log as columns.
 
     prepare = compiled_pipeline(ctl, sim, cfg, log, robot)   # None: teleop.replay runs the Python loop
-    rows, produce = prepare(log); produce(0, len(rows))      # the replayed rows (teleop.record.schema's)
+    rows, produce = prepare(log); produce(0, len(rows))      # the replayed rows (teleop.schema's)
 
 ``run_args(pl, log)``: Pipeline.run's arguments for a log, its targets as columns in tick order (straight from
 the decoded /teleop/input records while log.inputs is load_log's, else from its Targets: the same arrays).
@@ -73,7 +73,7 @@ def run_args(pl, log) -> list:
 def _target_columns(pl, inputs: dict) -> tuple[np.ndarray, list]:
     """(the target ticks, sorted; [recv, seq, session, mode, engaged, p, q]) from {tick: Target}."""
     from teleop.control.shaping_kernel import MODES
-    from teleop.record.schema import SESSION_BYTES
+    from teleop.schema import SESSION_BYTES
 
     order = sorted(inputs)
     nt = len(order)
@@ -97,7 +97,7 @@ def _target_columns(pl, inputs: dict) -> tuple[np.ndarray, list]:
 def _record_columns(pl, rec: np.ndarray) -> tuple[np.ndarray, list]:
     """_target_columns of the Targets teleop.record.log builds from rec, from the records themselves (with numpy)."""
     from teleop.control.shaping_kernel import MODES
-    from teleop.record.schema import SESSION_BYTES
+    from teleop.schema import SESSION_BYTES
 
     rec = rec[np.argsort(rec["recv_tick"], kind="stable")]  # tick order
     # sessions: one Python string per distinct recorded value (decoded as the Target's), registered with pl

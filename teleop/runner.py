@@ -169,7 +169,7 @@ def make_recorder(r: "Run", out_dir: Path, live_viewer: bool = False, serve: dic
     """The Recorder (shared-memory ring + writer process) with the configured sinks, or None. serve: the
     served web viewer's {"bind", "grpc_port", "web_port"} (teleop.record.rerun_sink.RerunSink)."""
     from teleop.record.recorder import Recorder
-    from teleop.record.schema import row_dtype
+    from teleop.schema import row_dtype
 
     rc = r.cfg.record
     sinks = []

@@ -20,8 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from teleop.errors import InputError
-from teleop.sources.udp import parse_udp_url
-from teleop.stream import encode_target
+from teleop.stream import encode_target, parse_udp_url
 
 
 def new_session_id() -> str:

@@ -2,6 +2,7 @@
 
     percentile(x, 99)                  a float; nan for an empty sample
     summary(x, 1e-3, (50, 99, 99.9))   {"n", "p50", "p99", "p99.9", "mean", "max"} of x * scale (None when empty)
+    tick_stats(x, 1e-3)                {"median", "p99", "mean", "max"} of x * scale (None when empty)
 
 Both compute on the sample as given (NaN included: filter first where a NaN means "no value").
 """
@@ -25,3 +26,10 @@ def summary(x, scale: float = 1.0, qs=(50, 99)) -> dict:
         return {"n": 0, **{k: None for k in keys}, "mean": None, "max": None}
     p = np.percentile(a, qs)
     return {"n": int(a.size), **{k: float(v) for k, v in zip(keys, p)}, "mean": float(a.mean()), "max": float(a.max())}
+
+
+def tick_stats(x, scale: float = 1.0) -> dict:
+    """median, p99, mean, max of x (times scale), the benchmarks' and compare's tick-time form; None values when x
+    is empty (JSON has no NaN)."""
+    s = summary(x, scale)
+    return {"median": s["p50"], "p99": s["p99"], "mean": s["mean"], "max": s["max"]}

@@ -12,6 +12,7 @@ import json
 import math
 from collections import deque
 from dataclasses import asdict, dataclass, field
+from urllib.parse import urlsplit
 
 import numpy as np
 
@@ -308,3 +309,15 @@ class SessionGate:
         if not d <= bound:
             raise StreamReject("out-of-range", f"|p - p at engage| = {d:.6g} m > {bound:g} m")
         return engage_p
+
+
+def parse_udp_url(url: str) -> tuple[str, int]:
+    """'udp://HOST:PORT' → (host, port). IPv6 hosts in brackets: 'udp://[::1]:9000'."""
+    try:
+        parts = urlsplit(url)
+        host, port = parts.hostname, parts.port
+    except ValueError as exc:
+        raise InputError(f"bad UDP url {url!r}: {exc}") from None
+    if parts.scheme != "udp" or not host or port is None or parts.path not in ("", "/"):
+        raise InputError(f"expected udp://HOST:PORT, got {url!r}")
+    return host, port

@@ -119,7 +119,7 @@ def make_log(folder: Path, overrides: dict, seconds: float, scenario: str | None
     from teleop.config import load
     from teleop.control.pipeline import Pipeline
     from teleop.record.rows import RowFiller
-    from teleop.record.schema import row_dtype
+    from teleop.schema import row_dtype
     from teleop.record.log import load_log
     from teleop.runner import Run, make_recorder
 
@@ -308,7 +308,7 @@ def python_rows(log, ctl, sim, cfg, robot) -> np.ndarray:
     """The Python loop of teleop.replay.replay (Pipeline, ReplaySource, RowFiller), its rows kept."""
     from teleop.control.pipeline import Pipeline
     from teleop.record.rows import RowFiller
-    from teleop.record.schema import row_dtype
+    from teleop.schema import row_dtype
     from teleop.sources.replay import ReplaySource
     pipe = Pipeline(ctl, sim, cfg.shaping.to_shaping_config())
     src = ReplaySource(log)
@@ -379,7 +379,7 @@ def _status_counts(log) -> dict:
 
 def test_the_cases_reach_what_they_are_there_for(logs):
     """Each log holds the situation its case is named for (so the bit-for-bit tests above cover it)."""
-    from teleop.record.schema import REF_KINDS
+    from teleop.schema import REF_KINDS
     seen = {}
     for name in CASES:
         log = logs(name)
@@ -575,7 +575,7 @@ def test_run_refuses_wrong_dtypes_layouts_and_non_arrays(rig):
 def test_run_refuses_a_wrong_rows_array(rig):
     pl, args, rows, dt = rig["pl"], rig["args"], rig["rows"], rig["dt"]
     n = len(rows)
-    from teleop.record.schema import row_dtype
+    from teleop.schema import row_dtype
     other = row_dtype(rig["log"].nq + 1, rig["log"].nv + 1)  # another robot's rows: another itemsize
     ro = np.empty(n, dt)
     ro.flags.writeable = False
@@ -670,7 +670,7 @@ def _live_rows(compiled: bool, overrides: dict, seconds: float, scenario: str | 
     from teleop.config import load
     from teleop.control.pipeline import CompiledPipeline, Pipeline
     from teleop.record.rows import RowFiller
-    from teleop.record.schema import row_dtype
+    from teleop.schema import row_dtype
     from teleop.runner import Run
 
     cfg = load(SCENARIOS / f"{scenario}.toml" if scenario else None, {k: str(v) for k, v in overrides.items()})

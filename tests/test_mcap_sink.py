@@ -25,7 +25,7 @@ from teleop.record import cdr
 from teleop.record.fingerprint import KEYS as FINGERPRINT_KEYS
 from teleop.record.fingerprint import fingerprint
 from teleop.record.mcap_sink import CHANNELS, PER_TICK_TOPICS, McapSink
-from teleop.record.schema import empty_row, row_dtype
+from teleop.schema import empty_row, row_dtype
 from teleop.robot import Robot
 
 ROOT = Path(__file__).resolve().parents[1]

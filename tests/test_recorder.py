@@ -19,7 +19,7 @@ import pytest
 
 from teleop.record.raw_sink import read_raw
 from teleop.record.recorder import SEGMENT_PREFIX, Recorder, dtype_from_json, dtype_to_json, take_rows
-from teleop.record.schema import row_dtype
+from teleop.schema import row_dtype
 
 DT = row_dtype(8, 7)  # nq != nv on purpose
 RAW = "teleop.record.raw_sink:RawSink"

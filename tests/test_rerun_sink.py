@@ -25,7 +25,7 @@ from rerun.urdf import UrdfTree
 
 from teleop.control.controller import Status
 from teleop.record.rerun_sink import RerunSink, quat_mul
-from teleop.record.schema import empty_row
+from teleop.schema import empty_row
 from teleop.robot import Robot
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -38,7 +38,7 @@ def test_soak_at_replay_speed(arm7, tmp_path):
     NaN, and the statistics (status counts, ticks) equal those read back from the log."""
     from teleop.record.recorder import Recorder
     from teleop.record.rows import RowFiller
-    from teleop.record.schema import row_dtype
+    from teleop.schema import row_dtype
     from teleop.record.log import load_log
 
     dt = 0.001

@@ -21,7 +21,7 @@ from mcap_ros2.decoder import DecoderFactory
 from test_reliability import check_accounting, check_every_tick, check_modes  # the UDP tests' own rules
 from helpers import TELEOP, free_tcp_port, free_udp_port
 from teleop.errors import InputError, TeleopError
-from teleop.record.schema import empty_row
+from teleop.schema import empty_row
 from teleop.record.zenoh_sink import ZenohStateSink, decode_state
 from teleop.record.log import load_log
 from teleop.robot import Robot

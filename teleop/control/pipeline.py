@@ -46,7 +46,7 @@ def kernel_pipeline(controller: Controller, arm: SimulatedArm, shaping: ShapingC
     set_rows is the caller's. Raises teleop.errors.InputError for a shaping option the compiled shaping lacks."""
     from teleop.control.shaping_kernel import params_of
     from teleop.ik.methods import METHODS
-    from teleop.record.schema import empty_row, row_dtype
+    from teleop.schema import empty_row, row_dtype
 
     robot, k = controller.robot, controller.kernel._kernel
     pl = k.Pipeline(controller.kernel.k, params_of(shaping))
@@ -98,7 +98,7 @@ class CompiledPipeline:
         else:
             sid = self._sessions.get(target.session)
             if sid is None:
-                from teleop.record.schema import SESSION_BYTES
+                from teleop.schema import SESSION_BYTES
                 sid = self._sessions[target.session] = self._pl.add_session(target.session.encode()[:SESSION_BYTES])
             q_cmd, code, new, recv = self._tick_target(
                 t, float(target.receive_time_s), int(target.seq), sid, self._modes.get(target.mode, len(self._modes)),
@@ -116,7 +116,7 @@ class _CompiledRows:
     """RowFiller's interface over the compiled pipeline: fill() writes the last tick's row in C++."""
 
     def __init__(self, pipe: CompiledPipeline):
-        from teleop.record.schema import empty_row
+        from teleop.schema import empty_row
 
         self._pl = pipe._pl
         self.row = empty_row(pipe.controller.robot.nq, pipe.controller.robot.nv)

@@ -58,6 +58,7 @@ from teleop.ik.tasks import make_task
 from teleop.pose import pose_errors
 from teleop.robot import Robot, strip_urdf
 
+PLACO = "placo"  # its name as a method in reports (bench, compare)
 POSTURE_MAPPINGS = ("null-space", "weight")
 POSTURE_MIN_REST = 1e-9  # w >= 1 is capped at 1 - this in the null-space mapping
 UNBOUNDED_LIMIT = 1e10  # placo needs finite bounds; a joint our Robot leaves unbounded gets these (rad or m)

@@ -1,6 +1,6 @@
 """Recording: the shared-memory ring and writer process (teleop.record.recorder), the row layout
-(teleop.record.schema, teleop.record.rows) and the sinks (MCAP, Rerun, zenoh state, raw). Reading a log back
-is teleop.replay (``load_log``, also ``teleop.load_log``).
+(teleop.schema, teleop.record.rows), the sinks (MCAP, Rerun, zenoh state, raw), and the log format both ways:
+teleop.record.mcap_format (the constants and records), mcap_reader, log (``load_log``, also ``teleop.load_log``).
 
 The public names (``__all__``) are imported on first use (PEP 562): the writer process imports only the sinks
 it runs (the Rerun SDK is slow to import).
@@ -10,7 +10,7 @@ from teleop._exports import lazy_exports
 
 __getattr__, __dir__, __all__ = lazy_exports(__name__, {
     "teleop.record.recorder": ("Recorder",),
-    "teleop.record.schema": ("row_dtype",),
+    "teleop.schema": ("row_dtype",),
     "teleop.record.rows": ("RowFiller",),
     "teleop.record.mcap_sink": ("McapSink",),
     "teleop.record.rerun_sink": ("RerunSink",),

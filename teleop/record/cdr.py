@@ -341,7 +341,7 @@ class TickCodec(Codec):
         self.frame_id = frame_id
 
     def pack(self, rows: np.ndarray) -> np.ndarray:
-        """From teleop.record.schema rows directly."""
+        """From teleop.schema rows directly."""
         buf, rec = self.new(len(rows))
         self._stamp(rec, rows["stamp_ns"])
         for name in ("tick", "deadline_index", "deadline_s", "lateness_s", "compute_s", "status",
@@ -389,7 +389,7 @@ class InputCodec:
         return self._codec(nbytes).width
 
     def pack(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """From teleop.record.schema rows (those with a target)."""
+        """From teleop.schema rows (those with a target)."""
         n = len(rows)
         sessions = sanitize_sessions(rows["session"])
         lens = np.char.str_len(sessions).astype(np.int64) if n else np.zeros(0, np.int64)

@@ -32,6 +32,7 @@ import json
 import os
 import platform
 import sys
+from pathlib import Path
 
 PACKAGES = ("numpy", "pin", "placo", "mcap", "mcap-ros2-support", "rerun-sdk", "teleop", "zstandard")
 KEYS = ("packages", "python", "python_implementation", "executable", "platform", "os_kernel", "machine",
@@ -55,6 +56,25 @@ def _version(dist: str) -> str | None:
         return importlib.metadata.version(dist)
     except importlib.metadata.PackageNotFoundError:
         return None
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith(("model name", "hardware", "processor\t: arm")):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_info() -> dict:
+    """Where a benchmark or a comparison ran: platform, CPU model (from /proc/cpuinfo), CPU count, Python and
+    libraries (the short form of the fingerprint, for reports)."""
+    return {"platform": platform.platform(), "machine": platform.machine(), "cpu": _cpu_model(),
+            "cpu_count": os.cpu_count(), "python": platform.python_version(),
+            "implementation": sys.implementation.name,
+            "versions": {d: _version(d) for d in ("teleop", "numpy", "pin", "placo")}}
 
 
 def _cpuinfo() -> tuple[str | None, str | None]:

@@ -43,7 +43,7 @@ from teleop.errors import ConfigError, ReplayError, TeleopError
 from teleop.record import cdr
 from teleop.record.mcap_format import INPUT_TOPIC, SCHEMAS, URDF_TOPIC, json_values
 from teleop.record.mcap_reader import FastReader, Reader
-from teleop.record.schema import EE_FRAME_TASKS, SESSION_BYTES, TARGET_MODES
+from teleop.schema import EE_FRAME_TASKS, SESSION_BYTES, TARGET_MODES
 from teleop.record.urdf_links import urdf_root_link
 from teleop.robot import Robot
 from teleop.target import Target

@@ -1,4 +1,4 @@
-"""MCAP sink: batches of per-tick rows (teleop.record.schema) to ``RUN/run.mcap`` with ROS 2 schemas.
+"""MCAP sink: batches of per-tick rows (teleop.schema) to ``RUN/run.mcap`` with ROS 2 schemas.
 
     sink = McapSink(run_dir, meta, filename="run.mcap", tf_every=10, compression="zstd")
     sink.write(rows)     # a batch of structured rows, tick-ordered (any size; copied)
@@ -85,7 +85,7 @@ from teleop.record.mcap_format import (CHANNELS, FORMAT, LZ4, MAGIC, MESSAGE_ENC
                                        header_record, message_index_record, message_record, meta_json,
                                        metadata_index_record, metadata_record, schema_record, statistics_record,
                                        summary_and_footer)
-from teleop.record.schema import CTL_MODES, EE_FRAME_TASKS, REF_KINDS, TARGET_MODES, row_dtype
+from teleop.schema import CTL_MODES, EE_FRAME_TASKS, REF_KINDS, TARGET_MODES, row_dtype
 from teleop.record.urdf_links import LinkTransforms, urdf_root_link
 from teleop.robot import Robot
 

@@ -178,7 +178,7 @@ def take_rows(seq: np.ndarray, slots: np.ndarray, tail: int, limit: int) -> np.n
 class Recorder:
     """Shared-memory ring + writer process (see the module docstring).
 
-    dtype: the row dtype (teleop.record.schema.row_dtype(nq, nv)); run_dir: the run folder (created by
+    dtype: the row dtype (teleop.schema.row_dtype(nq, nv)); run_dir: the run folder (created by
     the writer); sinks: [("module:Class" or a class, kwargs), ...] (kwargs JSON-able; at most 8 sinks);
     capacity: ring rows (16384 = 16 s at 1 kHz); flush_s: the sinks' flush() period while rows arrive;
     poll_s: the writer's sleep between passes; meta: JSON-able dict handed to every sink.

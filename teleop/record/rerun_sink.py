@@ -1,4 +1,4 @@
-"""Rerun sink: batches of per-tick rows (teleop.record.schema) -> a Rerun recording (``run.rrd``).
+"""Rerun sink: batches of per-tick rows (teleop.schema) -> a Rerun recording (``run.rrd``).
 
 Used by the recorder's writer process, never by the tick. ``write(rows)`` takes a tick-ordered batch of
 structured rows and sends it as columns: one ``send_columns`` per entity per batch, never one ``rr.log``
@@ -460,7 +460,7 @@ class RerunSink:
 
     # ------------------------------------------------------------------ sink interface
     def write(self, rows: np.ndarray) -> None:
-        """Queue a tick-ordered batch of rows (dtype teleop.record.schema.row_dtype(nq, nv)); they are sent
+        """Queue a tick-ordered batch of rows (dtype teleop.schema.row_dtype(nq, nv)); they are sent
         as columns once batch_rows have gathered, or at the next flush()/close(). The batch is copied: the
         caller may reuse `rows` (e.g. a ring's memory) once this returns."""
         if self._closed:
@@ -472,7 +472,7 @@ class RerunSink:
             return
         names = rows.dtype.names or ()
         if "q" not in names or rows.dtype["q"].shape != (self.nq,):
-            raise ValueError(f"rows must have the tick-row dtype for nq={self.nq} (teleop.record.schema)")
+            raise ValueError(f"rows must have the tick-row dtype for nq={self.nq} (teleop.schema)")
         if not self._pending and len(rows) >= self.batch_rows:  # nothing queued: sent now (_write_rows copies)
             self._write_now(rows)
             return
@@ -522,7 +522,7 @@ class RerunSink:
             return
         names = rows.dtype.names or ()
         if "q" not in names or rows.dtype["q"].shape != (self.nq,):
-            raise ValueError(f"rows must have the tick-row dtype for nq={self.nq} (teleop.record.schema)")
+            raise ValueError(f"rows must have the tick-row dtype for nq={self.nq} (teleop.schema)")
         # nothing sent may alias the caller's buffer (Arrow can wrap numpy memory): every column is a copy of
         # its own (np.array copies; ascontiguousarray would not for a single row), the rows are not copied whole
         tick = np.array(rows["tick"], np.int64)

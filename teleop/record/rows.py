@@ -1,4 +1,4 @@
-"""Fill one preallocated record row per tick (teleop.record.schema) from what the tick produced.
+"""Fill one preallocated record row per tick (teleop.schema) from what the tick produced.
 
 The row and per-field views are made once; fill() only stores into them (no new arrays for the row).
 """
@@ -10,7 +10,7 @@ import pinocchio as pin
 
 from teleop.control.controller import HALT, HOLD
 from teleop.ik.methods import METHODS
-from teleop.record.schema import REF_KINDS, SESSION_BYTES, empty_row
+from teleop.schema import REF_KINDS, SESSION_BYTES, empty_row
 
 _REF = {k: i for i, k in enumerate(REF_KINDS)}
 _METHOD = {m: i for i, m in enumerate(METHODS)}

@@ -38,7 +38,7 @@ import math
 
 import numpy as np
 
-from teleop.record.schema import CTL_MODES, REF_KINDS
+from teleop.schema import CTL_MODES, REF_KINDS
 
 FORMAT = "teleop-state"
 VERSION = 1

@@ -8,7 +8,7 @@ from teleop._exports import lazy_exports
 __getattr__, __dir__, __all__ = lazy_exports(__name__, {
     "teleop.target": ("Target", "Source"),
     "teleop.sources.scripted": ("ScriptedSource", "make_trajectory"),
-    "teleop.sources.udp": ("UdpSource", "parse_udp_url"),
+    "teleop.sources.udp": ("UdpSource",),
     "teleop.sources.zenoh": ("ZenohSource",),
     "teleop.sources.replay": ("ReplaySource",),
 })

@@ -10,28 +10,16 @@ import struct
 import sys
 import time
 import warnings
-from urllib.parse import urlsplit
 
 from teleop.errors import InputError, TeleopError
 from teleop.target import Target
-from teleop.stream import MAX_DATAGRAM_BYTES, MAX_POSITION_M, SessionGate, StreamCounters, admit_payload
+from teleop.stream import (MAX_DATAGRAM_BYTES, MAX_POSITION_M, SessionGate, StreamCounters, admit_payload,
+                           parse_udp_url)
 
 DEFAULT_RCVBUF_BYTES = 256 * 1024  # Linux doubles it and caps it at net.core.rmem_max
 _SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
 # Kernel receive timestamps (struct timespec, CLOCK_REALTIME) on each datagram: Linux's SO_TIMESTAMPNS.
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
-
-
-def parse_udp_url(url: str) -> tuple[str, int]:
-    """'udp://HOST:PORT' → (host, port). IPv6 hosts in brackets: 'udp://[::1]:9000'."""
-    try:
-        parts = urlsplit(url)
-        host, port = parts.hostname, parts.port
-    except ValueError as exc:
-        raise InputError(f"bad UDP url {url!r}: {exc}") from None
-    if parts.scheme != "udp" or not host or port is None or parts.path not in ("", "/"):
-        raise InputError(f"expected udp://HOST:PORT, got {url!r}")
-    return host, port
 
 
 class UdpSource:
