@@ -48,7 +48,7 @@ from teleop.ik.tasks import make_task
 from teleop.linalg import shape_kind
 from teleop.pose import pose_errors
 from teleop.record.fingerprint import machine_info
-from teleop.record.recorder import sink_factory
+from teleop.record.writer import sink_factory
 from teleop.robot import Robot
 from teleop.robots import resolve as resolve_robot, start_pose
 from teleop.runner import Run, controller_params, loop_cpu, make_recorder, run as run_live, scripted_trajectory

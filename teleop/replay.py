@@ -293,7 +293,7 @@ def _open_recorder(chain: _Chain, log: Log, cfg, changes: dict, out_dir: Path | 
                                int(log.stamp_ns[0]))
     import_s = 0.0
     if rec is not None:  # the sinks' modules (the Rerun SDK: ~0.5 s) are start-up, not replay: imported before
-        from teleop.record.recorder import sink_factory  # the timed region, their time reported as import_s
+        from teleop.record.writer import sink_factory  # the timed region, their time reported as import_s
 
         t_imp = time.perf_counter()
         for spec, _ in rec.sinks:

@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from teleop.record.raw_sink import read_raw
-from teleop.record.recorder import SEGMENT_PREFIX, Recorder, dtype_from_json, dtype_to_json, take_rows
+from teleop.record.recorder import Recorder
+from teleop.record.ring import SEGMENT_PREFIX, dtype_from_json, dtype_to_json, take_rows
 from teleop.schema import row_dtype
 
 DT = row_dtype(8, 7)  # nq != nv on purpose

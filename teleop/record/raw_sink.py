@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from teleop.record.recorder import dtype_from_json, dtype_to_json, writer_interrupted
+from teleop.record.ring import dtype_from_json, dtype_to_json
+from teleop.record.writer import writer_interrupted
 
 FORMAT = "teleop.raw"
 

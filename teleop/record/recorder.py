@@ -66,114 +66,22 @@ The writer also writes its report to run_dir/recorder.json (best effort).
 from __future__ import annotations
 
 import contextlib
-import importlib
 import json
 import multiprocessing as mp
 import os
 import secrets
-import signal
-import sys
 import threading
 import time
-from multiprocessing import resource_tracker, shared_memory
 from pathlib import Path
 
 import numpy as np
 
-try:
-    import _posixshmem
-except ImportError:  # pragma: no cover - not POSIX
-    _posixshmem = None
+from teleop.record.ring import (SEGMENT_PREFIX, MAX_SINKS, HEAD, TAIL, DROPS, STOP, STATUS, ERROR, SINK_ERRORS,
+                                REPORT_LEN, SINK0, SINK_FIELDS, HEADER_LEN, REPORT_OFF, REPORT_BYTES, STATUSES,
+                                STARTING, CRASHED, dtype_to_json, ring_layout, ring_views, open_segment,
+                                unlink_segment, close_segment)
+from teleop.record.writer import writer_main, Writer, NoSegment, sink_entry, sink_factory
 
-SEGMENT_PREFIX = "teleop_rec_"
-MAX_SINKS = 8
-HEAD, TAIL, DROPS, HEARTBEAT, STOP, STATUS, ERROR, SINK_ERRORS, REPORT_LEN, WRITER_PID = range(10)
-SINK0, SINK_FIELDS = 16, 4  # per sink: rows delivered, rows lost, failed (0/1), errno
-HEADER_LEN = 512
-REPORT_OFF, REPORT_BYTES = HEADER_LEN * 8, 1 << 16
-STATUSES = ("starting", "running", "draining", "done", "crashed")
-STARTING, RUNNING, DRAINING, DONE, CRASHED = range(5)
-_FAIL_LOCK = threading.Lock()  # _Writer.fail: write_all's sink threads share the header's counters
-
-
-# ---------------------------------------------------------------------------------------- shared helpers
-
-def dtype_to_json(dt: np.dtype) -> dict:
-    """A JSON-able description of a structured dtype (names, formats, shapes, offsets, itemsize, aligned)."""
-    dt = np.dtype(dt)
-    if dt.names is None or dt.hasobject:
-        raise TypeError(f"a structured dtype without Python objects is required, got {dt}")
-    fields = []
-    for name in dt.names:
-        f, off = dt.fields[name][:2]
-        fmt = dtype_to_json(f.base) if f.base.names is not None else f.base.str
-        fields.append([name, fmt, list(f.shape), off])
-    return {"fields": fields, "itemsize": dt.itemsize, "aligned": bool(dt.isalignedstruct)}
-
-
-def dtype_from_json(d: dict) -> np.dtype:
-    """Inverse of dtype_to_json (the same layout, byte for byte)."""
-    names, formats, offsets = [], [], []
-    for name, fmt, shape, off in d["fields"]:
-        base = dtype_from_json(fmt) if isinstance(fmt, dict) else np.dtype(fmt)
-        names.append(name)
-        formats.append((base, tuple(shape)) if shape else base)
-        offsets.append(int(off))
-    return np.dtype({"names": names, "formats": formats, "offsets": offsets,
-                     "itemsize": int(d["itemsize"]), "aligned": bool(d["aligned"])})
-
-
-def _layout(capacity: int, itemsize: int) -> tuple[int, int, int]:
-    """(seq offset, slots offset, total size) of the segment, bytes."""
-    seq_off = REPORT_OFF + REPORT_BYTES
-    slots_off = -(-(seq_off + 8 * capacity) // 64) * 64
-    return seq_off, slots_off, slots_off + capacity * itemsize
-
-
-def _views(buf, capacity: int, itemsize: int):
-    seq_off, slots_off, _ = _layout(capacity, itemsize)
-    return (np.ndarray((HEADER_LEN,), np.int64, buf, 0), np.ndarray((capacity,), np.int64, buf, seq_off),
-            np.ndarray((capacity,), np.dtype((np.void, itemsize)), buf, slots_off))
-
-
-def _open_segment(name: str, size: int = 0) -> shared_memory.SharedMemory:
-    """Create (size > 0) or attach, without leaving the segment to the resource tracker: we unlink it."""
-    if sys.version_info >= (3, 13):
-        return shared_memory.SharedMemory(name, create=size > 0, size=size, track=False)
-    shm = shared_memory.SharedMemory(name, create=size > 0, size=size)
-    resource_tracker.unregister(shm._name, "shared_memory")  # 3.11 registers on create and on attach
-    return shm
-
-
-def _unlink(name: str) -> None:
-    """Remove the segment's name (idempotent; never through the resource tracker)."""
-    if _posixshmem is not None:
-        with contextlib.suppress(FileNotFoundError):
-            _posixshmem.shm_unlink("/" + name)
-
-
-def _close(shm: shared_memory.SharedMemory) -> None:
-    with contextlib.suppress(BufferError):  # a view still alive: the mapping goes with the process
-        shm.close()
-
-
-def take_rows(seq: np.ndarray, slots: np.ndarray, tail: int, limit: int) -> np.ndarray:
-    """Copy the rows tail, tail+1, ... (< limit, up to the ring's end) whose seq is published before and
-    after the copy; stops at the first slot that is not. Returns the accepted copies (slots' dtype)."""
-    cap = len(seq)
-    i0 = tail % cap
-    m = min(limit - tail, cap - i0)
-    if m <= 0:
-        return slots[:0].copy()
-    expected = np.arange(tail + 1, tail + m + 1, dtype=np.int64)
-    before = seq[i0:i0 + m] == expected
-    rows = slots[i0:i0 + m].copy()
-    ok = before & (seq[i0:i0 + m] == expected)  # read again after the copy: it was not being rewritten
-    k = m if ok.all() else int(np.argmin(ok))
-    return rows[:k]
-
-
-# ------------------------------------------------------------------------------------------ the producer
 
 class Recorder:
     """Shared-memory ring + writer process (see the module docstring).
@@ -259,18 +167,18 @@ class Recorder:
         if self._proc is not None:
             raise RuntimeError("Recorder.start(): already started")
         self.name = f"{SEGMENT_PREFIX}{os.getpid()}_{secrets.token_hex(4)}"
-        size = _layout(self.capacity, self.dtype.itemsize)[2]
-        self._shm = _open_segment(self.name, size)
+        size = ring_layout(self.capacity, self.dtype.itemsize)[2]
+        self._shm = open_segment(self.name, size)
         # Touch every page now: put() must not page-fault in the tick (and RSS stays flat afterwards).
         np.frombuffer(self._shm.buf, np.uint8)[:] = 0
         drops = self._hdr[DROPS]
-        self._hdr, self._seq, self._slots = _views(self._shm.buf, self.capacity, self.dtype.itemsize)
+        self._hdr, self._seq, self._slots = ring_views(self._shm.buf, self.capacity, self.dtype.itemsize)
         self._hdr[DROPS] = drops  # put() before start() counted drops too
         config = {"shm": self.name, "capacity": self.capacity, "dtype": self._dtype_json,
                   "run_dir": str(self.run_dir), "sinks": self.sinks, "meta": self.meta,
                   "flush_s": self.flush_s, "poll_s": self.poll_s, "parent_pid": os.getpid()}
         ctx = mp.get_context("spawn")
-        self._proc = ctx.Process(target=_writer_main, args=(json.dumps(config),), name="teleop-recorder",
+        self._proc = ctx.Process(target=writer_main, args=(json.dumps(config),), name="teleop-recorder",
                                  daemon=True)
         try:
             self._proc.start()
@@ -357,7 +265,7 @@ class Recorder:
         rows = np.asarray(rows)
         if rows.ndim != 1 or rows.dtype != self.dtype:
             raise TypeError(f"write_all() takes a 1-d array of the recorder's dtype, got {rows.shape} {rows.dtype}")
-        w = _Writer.__new__(_Writer)  # its sink bookkeeping, without a segment
+        w = Writer.__new__(Writer)  # its sink bookkeeping, without a segment
         w.run_dir, w.sinks = self.run_dir, []
         hdr = np.zeros(HEADER_LEN, np.int64)
         w.hdr = hdr
@@ -368,7 +276,7 @@ class Recorder:
         hdr[HEAD] = n
         factories = []
         for j, (spec, kwargs) in enumerate(self.sinks):
-            s = _sink_entry(spec, j)
+            s = sink_entry(spec, j)
             w.sinks.append(s)
             try:  # imported here, before any fork
                 factory = sink_factory(spec)
@@ -524,7 +432,7 @@ class Recorder:
             raise failure[0]
         w.tail = n
         hdr[TAIL] = w.tail
-        w.shm = _NoSegment()
+        w.shm = NoSegment()
         w.finish("stop")
         report = {"exit": "stop", "accepted": n, "written": n, "drops": 0,
                   "sink_errors": int(hdr[SINK_ERRORS]),
@@ -538,8 +446,8 @@ class Recorder:
         self._hdr = self._hdr.copy()  # counters stay readable
         self._seq = self._slots = None
         if self._shm is not None:
-            _unlink(self.name)
-            _close(self._shm)
+            unlink_segment(self.name)
+            close_segment(self._shm)
             self._shm = None
 
     def __enter__(self) -> Recorder:
@@ -549,209 +457,3 @@ class Recorder:
         self.stop()
 
 
-# ------------------------------------------------------------------------------------- the writer process
-
-_flags = {"signal": None, "parent_pid": None}
-
-
-def _on_signal(signum, frame) -> None:
-    _flags["signal"] = _flags["signal"] or signal.Signals(signum).name
-
-
-def writer_interrupted() -> bool:
-    """In the writer process: True once SIGTERM/SIGHUP arrived or the parent is gone. For a sink that
-    has to wait for something (it must not hold the writer forever)."""
-    return bool(_flags["signal"]) or (_flags["parent_pid"] is not None and os.getppid() != _flags["parent_pid"])
-
-
-def _writer_main(config_json: str) -> None:
-    """Entry point of the writer process (spawned; its one argument is a JSON string)."""
-    # A process group of its own: a SIGKILL (or Ctrl-C) sent to the run's process group must not take
-    # the writer with it, or nobody would finalize the log and unlink the segment. It learns of the
-    # parent's death from os.getppid() instead, and of a stop from the STOP flag.
-    with contextlib.suppress(OSError):
-        os.setpgid(0, 0)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGHUP, _on_signal)
-    cfg = json.loads(config_json)
-    _flags["parent_pid"] = int(cfg["parent_pid"])
-    try:
-        w = _Writer(cfg)
-    except BaseException:
-        _unlink(cfg["shm"])
-        raise
-    try:
-        w.run()
-    except BaseException:
-        w.hdr[STATUS] = CRASHED
-        raise  # multiprocessing prints the traceback; the exit code is 1
-    finally:
-        w.release()
-
-
-def _sink_entry(spec: str, index: int) -> dict:
-    """A sink's bookkeeping in the writer (and in Recorder.write_all)."""
-    return {"sink": spec, "obj": None, "rows": 0, "lost": 0, "unflushed": 0, "error": None, "errno": None,
-            "index": index}
-
-
-def sink_factory(spec: str):
-    """The class (or callable) named by a sink spec "module:Class" (or "module:Outer.Inner")."""
-    module, _, cls = spec.partition(":")
-    factory = importlib.import_module(module)
-    for part in cls.split("."):
-        factory = getattr(factory, part)
-    return factory
-
-
-class _NoSegment:
-    """write_all's stand-in for the shared segment: _Writer.finish stores its report there."""
-
-    buf = bytearray(REPORT_OFF + REPORT_BYTES)
-
-
-class _Writer:
-    def __init__(self, cfg: dict):
-        self.cfg = cfg
-        self.parent_pid = int(cfg["parent_pid"])
-        self.dtype = dtype_from_json(cfg["dtype"])
-        self.cap = int(cfg["capacity"])
-        self.shm = _open_segment(cfg["shm"])
-        self.hdr, self.seq, self.slots = _views(self.shm.buf, self.cap, self.dtype.itemsize)
-        self.hdr[WRITER_PID] = os.getpid()
-        self.tail = int(self.hdr[TAIL])
-        self.run_dir = Path(cfg["run_dir"])
-        self.sinks: list[dict] = []
-
-    def parent_gone(self) -> bool:
-        return os.getppid() != self.parent_pid  # an orphan is re-parented (to init or a subreaper)
-
-    def stop_reason(self) -> str | None:
-        if self.hdr[STOP]:
-            return "stop"
-        if _flags["signal"]:
-            return _flags["signal"]
-        if self.parent_gone():
-            return "parent died"
-        return None
-
-    def run(self) -> None:
-        with contextlib.suppress(OSError):
-            self.run_dir.mkdir(parents=True, exist_ok=True)  # else the sinks fail and say why
-        for j, (spec, kwargs) in enumerate(self.cfg["sinks"]):
-            s = _sink_entry(spec, j)
-            self.sinks.append(s)
-            try:
-                s["obj"] = sink_factory(spec)(run_dir=self.run_dir, meta=self.cfg["meta"], **kwargs)
-            except Exception as exc:
-                self.fail(s, exc, "open")
-        self.hdr[STATUS] = RUNNING
-        flush_s, poll_s = float(self.cfg["flush_s"]), float(self.cfg["poll_s"])
-        last_flush = time.monotonic()
-        while (reason := self.stop_reason()) is None:
-            n = self.drain(int(self.hdr[HEAD]))
-            self.hdr[HEARTBEAT] += 1
-            now = time.monotonic()
-            if now - last_flush >= flush_s:
-                self.flush_all()
-                last_flush = now
-            if n < max(1, self.cap // 4):  # not far behind: let a batch build up
-                time.sleep(poll_s)
-        self.hdr[STATUS] = DRAINING
-        # The parent can no longer write when it is gone: every published seq is a complete row
-        # (also one whose HEAD store it did not live to make).
-        self.drain(self.tail + self.cap if reason == "parent died" else int(self.hdr[HEAD]))
-        self.flush_all(close=True)
-        self.finish(reason)
-
-    def drain(self, limit: int) -> int:
-        total = 0
-        while True:
-            batch = take_rows(self.seq, self.slots, self.tail, limit)
-            k = len(batch)
-            if k == 0:
-                return total
-            self.tail += k
-            self.hdr[TAIL] = self.tail  # frees the slots: the copy is ours
-            total += k
-            rows = batch.view(self.dtype)
-            for s in self.sinks:
-                if s["obj"] is None:
-                    s["lost"] += k
-                    self.hdr[SINK0 + SINK_FIELDS * s["index"] + 1] = s["lost"]
-                    continue
-                try:
-                    s["obj"].write(rows)
-                except Exception as exc:
-                    s["lost"] += k
-                    self.fail(s, exc, "write")
-                    continue
-                s["rows"] += k
-                s["unflushed"] += k
-                self.hdr[SINK0 + SINK_FIELDS * s["index"]] = s["rows"]
-
-    def flush_all(self, close: bool = False, only: dict | None = None) -> None:
-        for s in self.sinks if only is None else (only,):
-            if s["obj"] is None or not (close or s["unflushed"]):
-                continue
-            try:
-                s["obj"].flush()
-                s["unflushed"] = 0
-                if close:
-                    obj, s["obj"] = s["obj"], None
-                    if getattr(obj, "accepts_stats", False):  # e.g. McapSink records the ring's drops
-                        obj.close({"drops": int(self.hdr[DROPS]), "accepted": int(self.hdr[HEAD])})
-                    else:
-                        obj.close()
-            except Exception as exc:  # what was not known to be flushed is lost
-                s["rows"] -= s["unflushed"]
-                s["lost"] += s["unflushed"]
-                s["unflushed"] = 0
-                self.fail(s, exc, "close" if close else "flush")
-
-    def fail(self, s: dict, exc: Exception, where: str) -> None:
-        """A sink raised: report it, close it best effort, give it no more rows (under a lock: write_all's
-        sink threads share the header's counters)."""
-        with _FAIL_LOCK:
-            self._fail(s, exc, where)
-
-    def _fail(self, s: dict, exc: Exception, where: str) -> None:
-        obj, s["obj"] = s["obj"], None
-        if obj is not None:
-            with contextlib.suppress(Exception):
-                obj.close()
-        code = exc.errno if isinstance(exc, OSError) and exc.errno else -1
-        s["error"] = f"{where}: {type(exc).__name__}: {exc}"[:400]
-        s["errno"] = code
-        base = SINK0 + SINK_FIELDS * s["index"]
-        self.hdr[base:base + SINK_FIELDS] = (s["rows"], s["lost"], 1, code)
-        if not self.hdr[ERROR]:
-            self.hdr[ERROR] = code
-        self.hdr[SINK_ERRORS] += 1
-        print(f"teleop recorder: sink {s['sink']} failed ({s['error']}) after {s['rows']} rows; its later "
-              f"rows are counted as lost", file=sys.stderr, flush=True)
-
-    def finish(self, reason: str) -> None:
-        report = {"exit": reason, "accepted": max(int(self.hdr[HEAD]), self.tail), "written": self.tail,
-                  "drops": int(self.hdr[DROPS]), "sink_errors": int(self.hdr[SINK_ERRORS]),
-                  "sinks": [{k: s[k] for k in ("sink", "rows", "lost", "error", "errno")} for s in self.sinks]}
-        data = json.dumps(report).encode()
-        if len(data) > REPORT_BYTES:  # cannot happen with <= 8 sinks and 400-character errors
-            data = json.dumps({k: v for k, v in report.items() if k != "sinks"}).encode()
-        self.shm.buf[REPORT_OFF:REPORT_OFF + len(data)] = data
-        self.hdr[REPORT_LEN] = len(data)  # published after the bytes
-        with contextlib.suppress(OSError):
-            tmp = self.run_dir / ".recorder.json.tmp"
-            tmp.write_text(json.dumps(report, indent=2) + "\n")
-            os.replace(tmp, self.run_dir / "recorder.json")
-        self.hdr[STATUS] = DONE
-
-    def release(self) -> None:
-        for s in self.sinks:  # only after a crash of the writer itself
-            if s["obj"] is not None:
-                with contextlib.suppress(Exception):
-                    s["obj"].close()
-        _unlink(self.cfg["shm"])
-        self.hdr = self.seq = self.slots = None
-        _close(self.shm)
