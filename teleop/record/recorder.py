@@ -65,22 +65,20 @@ The writer also writes its report to run_dir/recorder.json (best effort).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import multiprocessing as mp
 import os
 import secrets
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-from teleop.record.ring import (SEGMENT_PREFIX, MAX_SINKS, HEAD, TAIL, DROPS, STOP, STATUS, ERROR, SINK_ERRORS,
-                                REPORT_LEN, SINK0, SINK_FIELDS, HEADER_LEN, REPORT_OFF, REPORT_BYTES, STATUSES,
-                                STARTING, CRASHED, dtype_to_json, ring_layout, ring_views, open_segment,
-                                unlink_segment, close_segment)
-from teleop.record.writer import writer_main, Writer, NoSegment, sink_entry, sink_factory
+from teleop.record.bulk import BulkWrite
+from teleop.record.ring import (CRASHED, DROPS, HEAD, HEADER_LEN, MAX_SINKS, REPORT_BYTES, REPORT_LEN, REPORT_OFF,
+                                SEGMENT_PREFIX, SINK_ERRORS, STARTING, STATUS, STATUSES, STOP, TAIL, close_segment,
+                                dtype_to_json, open_segment, ring_layout, ring_views, unlink_segment)
+from teleop.record.writer import writer_main
 
 
 class Recorder:
@@ -265,179 +263,7 @@ class Recorder:
         rows = np.asarray(rows)
         if rows.ndim != 1 or rows.dtype != self.dtype:
             raise TypeError(f"write_all() takes a 1-d array of the recorder's dtype, got {rows.shape} {rows.dtype}")
-        w = Writer.__new__(Writer)  # its sink bookkeeping, without a segment
-        w.run_dir, w.sinks = self.run_dir, []
-        hdr = np.zeros(HEADER_LEN, np.int64)
-        w.hdr = hdr
-        w.cfg = {"sinks": self.sinks, "meta": self.meta}
-        with contextlib.suppress(OSError):
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-        n = len(rows)
-        hdr[HEAD] = n
-        factories = []
-        for j, (spec, kwargs) in enumerate(self.sinks):
-            s = sink_entry(spec, j)
-            w.sinks.append(s)
-            try:  # imported here, before any fork
-                factory = sink_factory(spec)
-            except Exception as exc:
-                factory = None
-                w.fail(s, exc, "open")
-            factories.append((factory, kwargs))
-
-        def one(s: dict, ends) -> None:  # open, the rows up to each end in turn, flush and close
-            factory, kwargs = factories[s["index"]]
-            if factory is not None:
-                try:
-                    s["obj"] = factory(run_dir=self.run_dir, meta=self.meta, **kwargs)
-                except Exception as exc:
-                    w.fail(s, exc, "open")
-            done = 0
-            for end in ends:
-                for i in range(done, end, chunk_rows):
-                    part = rows[i:min(i + chunk_rows, end)]
-                    if s["obj"] is None:
-                        s["lost"] += len(part)
-                        continue
-                    try:
-                        s["obj"].write(part)
-                    except Exception as exc:
-                        s["lost"] += len(part)
-                        w.fail(s, exc, "write")
-                        continue
-                    s["rows"] += len(part)
-                    s["unflushed"] += len(part)
-                done = max(done, end)
-            w.flush_all(close=True, only=s)
-
-        def pipe_ends(fd: int):  # a child's blocks: 8-byte ends until EOF
-            with os.fdopen(fd, "rb") as f:
-                while len(b := f.read(8)) == 8:
-                    yield int.from_bytes(b, "little")
-
-        keys = ("rows", "lost", "unflushed", "error", "errno")
-        children = []  # (sink, pid, report fd, block fd)
-        if parallel not in ("thread", "fork", True, False):
-            raise ValueError(f"write_all: parallel must be 'thread', 'fork' or False, not {parallel!r}")
-        threads = parallel in ("thread", True) and len(w.sinks) > 1
-        forking = parallel == "fork" and len(w.sinks) > 1 and hasattr(os, "fork")
-        for s in (w.sinks[:-1] if forking else ()):
-            r, wr = os.pipe()
-            br, bw = os.pipe()
-            pid = os.fork()
-            if pid == 0:  # the child: this sink only, its counts back through the pipe
-                code = 0
-                try:
-                    os.close(r)
-                    os.close(bw)
-                    for _, _, _, other in children:
-                        os.close(other)
-                    one(s, pipe_ends(br) if produce is not None else [n])
-                    os.write(wr, json.dumps({k: s[k] for k in keys}).encode())
-                except BaseException:  # never return into the parent's code
-                    code = 1
-                finally:
-                    os._exit(code)
-            os.close(wr)
-            os.close(br)
-            children.append((s, pid, r, bw))
-        local = w.sinks[-1:] if forking else w.sinks
-
-        def in_threads(ends_of) -> None:  # each local sink in a thread of its own, over the ends ends_of() gives
-            ts = [threading.Thread(target=one, args=(s, ends_of()), name=f"teleop-write-all-{s['index']}")
-                  for s in local]
-            for t in ts:
-                t.start()
-            for t in ts:
-                t.join()
-
-        failure = []
-        if produce is None:
-            for _, _, _, bw in children:
-                os.close(bw)
-            if threads:
-                in_threads(lambda: [n])
-            else:
-                for s in local:
-                    one(s, [n])
-        else:
-            cond = threading.Condition()
-            state = {"ready": 0, "done": False}
-
-            def producer() -> None:
-                try:
-                    for begin in range(0, n, block_rows):
-                        end = min(n, begin + block_rows)
-                        produce(begin, end)
-                        for _, _, _, bw in children:
-                            with contextlib.suppress(OSError):
-                                os.write(bw, end.to_bytes(8, "little"))
-                        with cond:
-                            state["ready"] = end
-                            cond.notify_all()
-                except BaseException as exc:  # raised in the caller's thread below
-                    failure.append(exc)
-                finally:
-                    for _, _, _, bw in children:
-                        with contextlib.suppress(OSError):
-                            os.close(bw)
-                    with cond:
-                        state["done"] = True
-                        cond.notify_all()
-
-            def local_ends():
-                seen = 0
-                while True:
-                    with cond:
-                        while state["ready"] == seen and not state["done"]:
-                            cond.wait()
-                        ready, done = state["ready"], state["done"]
-                    if ready > seen:
-                        seen = ready
-                        yield ready
-                    elif done:
-                        return
-
-            thread = threading.Thread(target=producer, name="teleop-write-all-producer")
-            thread.start()
-            try:
-                if threads:
-                    in_threads(local_ends)
-                elif len(local) == 1:
-                    one(local[0], local_ends())
-                else:  # no fork: the sinks one after the other, once every row is there
-                    for _ in local_ends():
-                        pass
-                    for s in local:
-                        one(s, [state["ready"]])
-            finally:
-                thread.join()
-        for s, pid, r, _ in children:
-            with os.fdopen(r, "rb") as f:
-                data = f.read()
-            os.waitpid(pid, 0)
-            if data:
-                s.update(json.loads(data))
-                if s["error"]:  # the child's w.fail counted it there
-                    hdr[SINK_ERRORS] += 1
-                    base = SINK0 + SINK_FIELDS * s["index"]
-                    hdr[base:base + SINK_FIELDS] = (s["rows"], s["lost"], 1, s["errno"] or -1)
-                    if not hdr[ERROR]:
-                        hdr[ERROR] = s["errno"] or -1
-            else:
-                s["lost"], s["rows"] = n - s["rows"], 0
-                s["error"], s["errno"] = "write: the sink's process died", -1
-                hdr[SINK_ERRORS] += 1
-        if failure:
-            raise failure[0]
-        w.tail = n
-        hdr[TAIL] = w.tail
-        w.shm = NoSegment()
-        w.finish("stop")
-        report = {"exit": "stop", "accepted": n, "written": n, "drops": 0,
-                  "sink_errors": int(hdr[SINK_ERRORS]),
-                  "sinks": [{k: s[k] for k in ("sink", "rows", "lost", "error", "errno")} for s in w.sinks],
-                  "exitcode": None}
+        report = BulkWrite(self.run_dir, self.sinks, self.meta, rows, chunk_rows).run(parallel, produce, block_rows)
         self.report = report
         return report
 

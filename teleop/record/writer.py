@@ -15,10 +15,9 @@ import time
 from pathlib import Path
 
 
-from teleop.record.ring import (HEAD, TAIL, DROPS, HEARTBEAT, STOP, STATUS, ERROR, SINK_ERRORS, REPORT_LEN,
-                                WRITER_PID, SINK0, SINK_FIELDS, REPORT_OFF, REPORT_BYTES, RUNNING, DRAINING,
-                                DONE, CRASHED, dtype_from_json, ring_views, open_segment, unlink_segment,
-                                close_segment, take_rows)
+from teleop.record.ring import (CRASHED, DONE, DRAINING, DROPS, ERROR, HEAD, HEARTBEAT, REPORT_BYTES, REPORT_LEN,
+                                REPORT_OFF, RUNNING, SINK0, SINK_ERRORS, SINK_FIELDS, STATUS, STOP, TAIL, WRITER_PID,
+                                close_segment, dtype_from_json, open_segment, ring_views, take_rows, unlink_segment)
 
 _FAIL_LOCK = threading.Lock()  # Writer.fail: write_all's sink threads share the header's counters
 
