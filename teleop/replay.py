@@ -1115,9 +1115,9 @@ def _compiled_pipeline(ctl, sim, cfg, log, robot):
     compiled shaping, the kernel's tick and the simulated arm, operation for operation the Python chain's), or
     None where that chain is not available (the numpy path, a shaping option the compiled shaping lacks, or
     TELEOP_REPLAY_PYTHON=1): the Python loop then replays tick by tick."""
-    import os
+    from teleop.ik import kernel as kernel_mod
 
-    if ctl.kernel is None or os.environ.get("TELEOP_REPLAY_PYTHON") == "1":
+    if ctl.kernel is None or kernel_mod.replay_python():
         return None
     from teleop.control.shaping_kernel import params_of
 

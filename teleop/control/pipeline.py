@@ -137,11 +137,10 @@ class _CompiledRows:
 def make_pipeline(controller: Controller, arm: SimulatedArm, shaping: ShapingConfig = DEFAULT_CONFIG):
     """CompiledPipeline where the controller runs on the kernel and the compiled shaping has every option
     set (TELEOP_PIPELINE_PYTHON=1: never), else Pipeline. Both give the same bits."""
-    import os
-
     from teleop.errors import TeleopError
+    from teleop.ik import kernel as kernel_mod
 
-    if controller.kernel is not None and os.environ.get("TELEOP_PIPELINE_PYTHON") != "1":
+    if controller.kernel is not None and not kernel_mod.pipeline_python():
         try:
             return CompiledPipeline(controller, arm, shaping)
         except (TeleopError, AttributeError):

@@ -498,10 +498,12 @@ class McapSink:
         without the kernel or with TELEOP_MCAP_NUMPY=1). Both write the same bytes (tests/test_mcap_frames.py)."""
         if which not in ("auto", "numpy", "compiled"):
             raise ValueError(f"McapSink: encoder must be 'auto', 'numpy' or 'compiled', not {which!r}")
-        if which == "numpy" or (which == "auto" and os.environ.get("TELEOP_MCAP_NUMPY") == "1"):
+        if which == "numpy":
             return None
         from teleop.ik import kernel as kernel_mod
 
+        if which == "auto" and kernel_mod.mcap_numpy():
+            return None
         if not kernel_mod.available() or not hasattr(kernel_mod._kernel, "FrameEncoder"):
             if which == "compiled":
                 raise ValueError("McapSink: encoder='compiled' needs the C++ kernel (teleop.ik.kernel)")

@@ -1,9 +1,10 @@
 """The compiled hot path: the controller tick, every step method and the offline solve in C++ on Pinocchio.
 
 ``teleop.ik.kernel._kernel`` is a nanobind extension built by ``pip install`` (scikit-build-core,
-teleop/ik/kernel/CMakeLists.txt, kernel.cpp). It builds its own Pinocchio model from the URDF text
-(pinocchio::urdf::buildModelFromXML) and reduces it with the joints and reference q that teleop.robot.Robot
-locked, so no object crosses between the two binding systems and both models agree by construction.
+teleop/ik/kernel/CMakeLists.txt; module.cpp, the bind_*.cpp and the algorithm headers they bind). It builds its
+own Pinocchio model from the URDF text (pinocchio::urdf::buildModelFromXML) and reduces it with the joints and
+reference q that teleop.robot.Robot locked, so no object crosses between the two binding systems and both
+models agree by construction.
 
 The numpy code (teleop.ik.methods, teleop.ik.solve, teleop.control.controller) stays the reference: the
 kernel mirrors it operation for operation, except where the maths is computed another way on purpose:
@@ -18,6 +19,11 @@ CRC-32 by carry-less multiplication (crc32, CRC32_CLMUL), each held to its Pytho
 Choosing the path: ``resolve("auto" | "on" | "off")``. The environment variable TELEOP_NO_KERNEL=1 hides the
 compiled module (the numpy path then runs, as after a failed build). "auto" takes the kernel when it imports and otherwise
 says once, on stderr, that the numpy path is used; "on" insists (a clear error when it is missing).
+
+The package's TELEOP_* switches are read here and nowhere else: TELEOP_NO_KERNEL once, at import (NO_KERNEL: it
+decides whether the module loads); the three that take the Python or numpy path of a part that the kernel also
+runs, when that part is set up (replay_python(), pipeline_python(), mcap_numpy(): a run, or a test, may set them
+after this module is imported).
 """
 
 from __future__ import annotations
@@ -29,7 +35,26 @@ import numpy as np
 
 from teleop.errors import InputError
 
-if os.environ.get("TELEOP_NO_KERNEL", "") not in ("", "0"):  # hide it, as a failed build would
+# TELEOP_NO_KERNEL set (not empty, not "0"): hide the compiled module, as a failed build would
+NO_KERNEL = os.environ.get("TELEOP_NO_KERNEL", "") not in ("", "0")
+
+
+def replay_python() -> bool:
+    """TELEOP_REPLAY_PYTHON=1: `teleop replay` runs the tick-by-tick Python loop, not the kernel's Pipeline.run."""
+    return os.environ.get("TELEOP_REPLAY_PYTHON") == "1"
+
+
+def pipeline_python() -> bool:
+    """TELEOP_PIPELINE_PYTHON=1: teleop.control.pipeline.make_pipeline never takes the compiled Pipeline."""
+    return os.environ.get("TELEOP_PIPELINE_PYTHON") == "1"
+
+
+def mcap_numpy() -> bool:
+    """TELEOP_MCAP_NUMPY=1: the MCAP sink's encoder="auto" takes the numpy encoder, not the compiled one."""
+    return os.environ.get("TELEOP_MCAP_NUMPY") == "1"
+
+
+if NO_KERNEL:
     _kernel = None
     UNAVAILABLE: str | None = "TELEOP_NO_KERNEL is set"
 else:
