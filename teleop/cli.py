@@ -151,14 +151,14 @@ def cmd_bench(args) -> int:
         _emit(args, res, bench.format_replay_table(res))
         return 0
     if args.what == "zenoh":
-        from teleop.bench_zenoh import bench_zenoh, format_zenoh_table
+        from teleop.bench.zenoh import bench_zenoh, format_zenoh_table
 
         res = bench_zenoh(duration_s=60.0 if args.duration is None else args.duration, rate_hz=args.rate,
                           target_rate_hz=args.target_rate, method=methods[0] if methods else "dls")
         _emit(args, res, format_zenoh_table(res))
         return 0
     if args.what == "filters":
-        from teleop import bench_filters as bf
+        from teleop.bench import filters as bf
 
         names = [m.strip() for m in args.scenarios.split(",") if m.strip()] if args.scenarios else bf.NOISY
         seeds = [int(x) for x in args.seeds.split(",") if x.strip()] if args.seeds else []
@@ -167,11 +167,11 @@ def cmd_bench(args) -> int:
         _emit(args, res, bf.format_filters_table(res))
         return 0
     if args.what == "serve":
-        from teleop import bench_serve
+        from teleop.bench.serve import bench_serve, format_serve_table
 
-        res = bench_serve.bench_serve(duration_s=20.0 if args.duration is None else args.duration, rate_hz=args.rate,
-                                      say=lambda m: print(m, file=sys.stderr, flush=True))
-        _emit(args, res, bench_serve.format_serve_table(res))
+        res = bench_serve(duration_s=20.0 if args.duration is None else args.duration, rate_hz=args.rate,
+                          say=lambda m: print(m, file=sys.stderr, flush=True))
+        _emit(args, res, format_serve_table(res))
         return 0
     raise TeleopError(f"unknown benchmark {args.what!r}")
 

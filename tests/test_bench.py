@@ -65,7 +65,9 @@ def test_bench_tick_all_lanes_in_one_pass(arm7):
 
 
 def test_tick_references_start_at_the_arm(arm7):
-    cfg = bench._tick_config("dls", bench.TICK_DT)
+    from teleop.bench.tick import _tick_config
+
+    cfg = _tick_config("dls", bench.TICK_DT)
     q0 = arm7.middle()
     refs = bench.tick_references(arm7, cfg, q0, 100, bench.TICK_DT)
     assert len(refs) == 100 and [r.t_s for r in refs] == [k * bench.TICK_DT for k in range(100)]

@@ -5,7 +5,7 @@ dt <= 0 changes nothing, an old state can be stepped again with the same result 
 on the manifold (unit, sign-blind, along the geodesic), unit gain at rest, the cascade's delay n·tau and the
 lead cancelling it, the second-order lead on a parabola, continuity across target loss and session changes, restart on a fresh state.
 
-Scenarios (teleop.bench_filters.measure: the real Pipeline, Controller and SimulatedArm in simulated time,
+Scenarios (teleop.bench.filters.measure: the real Pipeline, Controller and SimulatedArm in simulated time,
 8 s, measured after 2 s): on each noisy scenario the commanded joint jerk with its filter is <= 0.1 x without
 and the filter's lag (delay of the best cross-correlation with the noise-free reference) <= 20 ms; on the
 noise-free reference scenario (slow_circle) each of those filters adds <= 5 ms. Where a bound is not met the
@@ -245,7 +245,7 @@ LAG_NOT_MET: dict[str, str] = {}  # name -> the measured miss (an xfail, strict)
 
 @lru_cache(maxsize=None)
 def measured(name: str) -> dict:
-    from teleop.bench_filters import measure
+    from teleop.bench.filters import measure
 
     return measure(name)
 
@@ -268,7 +268,7 @@ def test_at_a_lag_of_at_most_20_ms(name):
 @pytest.mark.parametrize("name", NOISY)
 def test_on_the_noise_free_scenario_the_filter_adds_at_most_5_ms(name):
     """slow_circle (the noise-free reference scenario) with each noisy scenario's filter."""
-    from teleop.bench_filters import measure, scenario_config
+    from teleop.bench.filters import measure, scenario_config
 
     sh = scenario_config(name).shaping
     keys = ("filter", "filter_order", "filter_lead", "filter_lead2", "min_cutoff_hz", "min_cutoff_rot_hz", "beta", "beta_rot",

@@ -556,7 +556,7 @@ def test_repr_matches_python():
 def test_scenario_lockstep(name):
     """A scenario's scripted source (built as Run.build builds it, on a simulated clock t = k dt) through its
     own [shaping] config, 6000 ticks."""
-    from teleop.bench_filters import scenario_config
+    from teleop.bench.filters import scenario_config
     from teleop.runner import Run
     cfg = scenario_config(name)
     now = [0.0]

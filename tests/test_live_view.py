@@ -2,7 +2,7 @@
 
 A `teleop run --serve` subprocess (the noisy hand-tracking scenario, until SIGINT) serves the web viewer and
 its gRPC server on free ports of 127.0.0.1; Debian's chromium (headless, software WebGL) loads the page and is
-driven over the DevTools protocol (teleop/browser.py). The test checks that
+driven over the DevTools protocol (teleop/bench/browser.py). The test checks that
 - both servers listen on 127.0.0.1 only (/proc/net/tcp);
 - the page loads and the viewer connects to the live run: its state (WebHandle.viewer_state(), the Viewer
   Control API's GetStateResponse) holds a recording of application "teleop" whose id is the one in the run's
@@ -38,7 +38,7 @@ import pytest
 
 from conftest import NO_RT
 from helpers import free_tcp_port
-from teleop.browser import Browser, find_chromium, rerun_state
+from teleop.bench.browser import Browser, find_chromium, rerun_state
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "configs" / "scenarios" / "hand_90hz.toml"
@@ -193,7 +193,7 @@ def test_served_web_viewer_shows_the_live_run(tmp_path):
 
 def test_bench_serve_smoke():
     """`teleop bench serve`, very short: each variant runs the live loop, records, and reports."""
-    from teleop.bench_serve import bench_serve, format_serve_table
+    from teleop.bench.serve import bench_serve, format_serve_table
 
     d = bench_serve(duration_s=1.0, rounds=1, realtime=False)
     assert set(d["runs"]) == {"record", "serve"} | ({"serve + page"} if d["browser"] else set())

@@ -14,7 +14,7 @@ import sys
 
 import pytest
 
-PACKAGES = ("teleop", "teleop.ik", "teleop.control", "teleop.record", "teleop.sources")
+PACKAGES = ("teleop", "teleop.ik", "teleop.control", "teleop.record", "teleop.sources", "teleop.bench")
 
 
 @pytest.mark.parametrize("package", PACKAGES)

@@ -576,7 +576,7 @@ def test_watch_without_a_run_exits_1():
 
 def test_bench_zenoh_smoke():
     """`teleop bench zenoh`'s code path, briefly: the transport variant and one live variant (no timing asserted)."""
-    from teleop.bench_zenoh import bench_zenoh, format_zenoh_table
+    from teleop.bench.zenoh import bench_zenoh, format_zenoh_table
 
     d = bench_zenoh(duration_s=1.0, variants=("transport", "zenoh"), progress=False, realtime=False)
     t, z = d["variants"]["transport"], d["variants"]["zenoh"]

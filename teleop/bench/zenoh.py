@@ -76,7 +76,7 @@ class _Probe:
 
 def _sender_cmd(url: str, rate_hz: float, duration_s: float, connect: str | None = None,
                 reliable: bool = False) -> list[str]:
-    cmd = [sys.executable, "-m", "teleop.bench_zenoh", "send", url, str(rate_hz), str(duration_s),
+    cmd = [sys.executable, "-m", "teleop.bench.zenoh", "send", url, str(rate_hz), str(duration_s),
            "reliable" if reliable else "drop"]
     return cmd + ([connect] if connect else [])
 
@@ -301,4 +301,4 @@ if __name__ == "__main__":
         _send_main(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[6] if len(sys.argv) > 6 else None,
                    reliable=sys.argv[5] == "reliable")
     else:
-        sys.exit("usage: python -m teleop.bench_zenoh send URL RATE_HZ DURATION_S reliable|drop [CONNECT]")
+        sys.exit("usage: python -m teleop.bench.zenoh send URL RATE_HZ DURATION_S reliable|drop [CONNECT]")

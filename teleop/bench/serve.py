@@ -6,7 +6,7 @@ hits all alike:
 - "record": as `teleop run`;
 - "serve": as `teleop run --serve` (the web viewer and its gRPC server on free ports of 127.0.0.1), no page
   open: the robot computer's share when the people watching use their own devices;
-- "serve + page": the same with a headless chromium (teleop.browser, niceness 19) opening the page from the
+- "serve + page": the same with a headless chromium (teleop.bench.browser, niceness 19) opening the page from the
   first tick on, on this machine, so the viewer really pulls the run while the loop is measured. The
   browser's view is reported too: whether it connected, how many ticks it had received by the end (the served
   viewer gets every 10th tick). Skipped without chromium.
@@ -41,7 +41,7 @@ class _Viewer(threading.Thread):
         self.cpus = os.sched_getaffinity(0)  # built before the loop: the CPUs before its thread is pinned
 
     def run(self) -> None:
-        from teleop.browser import Browser, rerun_state
+        from teleop.bench.browser import Browser, rerun_state
 
         # started by the loop thread (on_first_tick): SCHED_OTHER (SCHED_RESET_ON_FORK), but pinned to the loop's
         # CPU as it is; chromium, started from here, gets the machine's CPUs back
@@ -90,7 +90,7 @@ def bench_serve(duration_s: float = 20.0, rate_hz: float = 1000.0, rounds: int =
                 realtime="auto") -> dict:
     """The variants (module docstring), `rounds` times alternated; realtime: loop.realtime of every run."""
     from teleop.record.fingerprint import machine_info
-    from teleop.browser import find_chromium
+    from teleop.bench.browser import find_chromium
 
     browser = find_chromium() is not None
     variants = {"record": (False, False), "serve": (True, False)} | ({"serve + page": (True, True)} if browser else {})

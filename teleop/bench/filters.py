@@ -35,7 +35,7 @@ from teleop.control.controller import Status
 from teleop.control.pipeline import Pipeline
 from teleop.runner import Run
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS_DIR = ROOT / "configs" / "scenarios"
 NOISY = ("hand_90hz", "phone_30hz", "vr_60hz")  # the noisy-operator scenarios
 SETTLE_S = 2.0
@@ -323,5 +323,5 @@ def format_filters_table(d: dict) -> str:
     return "\n".join(lines).rstrip()
 
 
-if __name__ == "__main__":  # python -m teleop.bench_filters NAME [key=value ...]: one scenario, its filter
+if __name__ == "__main__":  # python -m teleop.bench.filters NAME [key=value ...]: one scenario, its filter
     print(measure(sys.argv[1], overrides=dict(a.split("=", 1) for a in sys.argv[2:])))
