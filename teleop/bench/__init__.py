@@ -12,7 +12,7 @@
   records written, dropped and lost.
 - ``bench_record`` (bench/record.py): the recording path: ``Recorder.put`` per call (time, net allocation)
   with the writer running both sinks, and the sinks' offline throughput (ticks/s, bytes per tick) on smooth
-  rows.
+  rows (bench/rows.py: ``record_rows``).
 - ``bench_replay`` (bench/replay.py): `teleop replay` of a recorded run (given, or a live `teleop run`
   recorded first), each replay a fresh process, with and without writing (--out) and beside the numpy MCAP
   encoder and the Python chain, interleaved: reading, replay and process times, x real time against issue
@@ -33,8 +33,9 @@ __getattr__, __dir__, __all__ = lazy_exports(__name__, {
     "teleop.bench.ik": ("bench_ik", "format_ik_table"),
     "teleop.bench.tick": ("bench_tick", "format_tick_table", "tick_references", "TICK_DT"),
     "teleop.bench.loop": ("bench_loop", "format_loop_table"),
-    "teleop.bench.record": ("bench_record", "format_record_table", "record_rows", "RECORD_PUTS", "RECORD_ROWS",
-                            "RECORD_PACED_PUTS", "RECORD_BATCHES"),
+    "teleop.bench.record": ("bench_record", "format_record_table", "RECORD_PUTS", "RECORD_ROWS", "RECORD_PACED_PUTS",
+                            "RECORD_BATCHES"),
+    "teleop.bench.rows": ("record_rows",),
     "teleop.bench.replay": ("bench_replay", "format_replay_table"),
     "teleop.bench.filters": ("bench_filters", "format_filters_table"),
     "teleop.bench.serve": ("bench_serve", "format_serve_table"),
