@@ -1,0 +1,127 @@
+"""The result: per-lane statistics and the JSON-able dict compare() returns (see teleop.compare's docstring)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from teleop.compare.lanes import _Lane, _PlacoLane
+from teleop.compare.streams import Stream
+from teleop.control.controller import Status
+from teleop.ik.methods import methods_for
+from teleop.ik.reference import PLACO
+from teleop.record.fingerprint import machine_info
+from teleop.robot import Robot
+from teleop.stats import tick_stats
+
+
+CLAMPS = ("velocity-clamped", "joint-limit")
+
+
+# ---------------------------------------------------------------------------- statistics
+def _err_stats(x) -> dict:
+    a = np.asarray(x, float)
+    a = a[np.isfinite(a)]
+    s = tick_stats(a)
+    return {"mean": s["mean"], "p99": s["p99"], "max": s["max"]}
+
+
+def _time_stats(ns) -> dict:
+    s = tick_stats(np.asarray(ns, float), 1e-3)
+    return {"median": s["median"], "p99": s["p99"], "mean": s["mean"], "max": s["max"]}
+
+
+def _joint_distance(robot: Robot, qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    return np.array([float(np.linalg.norm(robot.difference(a, b))) for a, b in zip(qa, qb)])
+
+
+def _row(lane: _Lane, settle: int) -> dict:
+    return {"pos_err_m": _err_stats(lane.err_p[settle:]), "rot_err_rad": _err_stats(lane.err_r[settle:]),
+            "error_samples": int(np.isfinite(lane.err_p[settle:]).sum()),
+            "tick_us": _time_stats(lane.times), "timed_ticks": int(lane.times.size)}
+
+
+def _our_status(codes: np.ndarray) -> dict:
+    c = np.bincount(codes.astype(np.int64), minlength=len(Status))
+    return {st.label: int(c[st]) for st in Status if c[st]}
+
+
+def _method_names(robot: Robot, methods, task: str = "pose") -> list[str]:
+    return methods_for((3 if task == "position" else 6, robot.nv), methods, skip=(PLACO,))
+
+
+
+def _method_row(robot: Robot, lane, pl, settle: int) -> tuple[dict, dict]:
+    """A method's row, and its series for the plots, beside the placo of its pass."""
+    row = _row(lane, settle)
+    dist = _joint_distance(robot, lane.q, pl.q)
+    row["joint_dist_to_placo_rad"] = {"mean": _err_stats(dist[settle:])["mean"],
+                                      "max": _err_stats(dist[settle:])["max"]}
+    t_placo = float(np.median(pl.times)) * 1e-3
+    row["placo_median_us"] = t_placo
+    row["median_vs_placo"] = row["tick_us"]["median"] / t_placo if t_placo > 0 else None
+    status = _our_status(lane.status)
+    row["clamps"] = {c: status.get(c, 0) for c in CLAMPS}
+    row["status"] = status
+    row["alpha"] = lane.ctl.alpha
+    row["ref_mismatch_ticks"] = lane.ref_mismatch
+    return row, {"pos": lane.err_p, "rot": lane.err_r, "dist": dist, "us": lane.times * 1e-3}
+
+
+def _placo_row(stream: Stream, placos: list, settle: int) -> tuple[dict, dict]:
+    """placo's row, its passes pooled, and its series."""
+    placo = placos[0]
+    pooled = np.concatenate([p.times for p in placos])
+    prow = _row(placo, settle)
+    prow["tick_us"] = _time_stats(pooled)
+    prow["timed_ticks"] = int(pooled.size)
+    prow["joint_dist_to_placo_rad"] = {"mean": 0.0, "max": 0.0}
+    prow["placo_median_us"] = float(np.median(pooled)) * 1e-3
+    prow["median_vs_placo"] = 1.0
+    counts = np.bincount(placo.status.astype(np.int64), minlength=4)
+    prow["status"] = {_PlacoLane.LABELS[c]: int(counts[c]) for c in range(4) if counts[c]}
+    prow["clamps"] = {c: prow["status"].get(c, 0) for c in CLAMPS}
+    prow["passes"] = len(placos)
+    prow["median_us_per_pass"] = [float(np.median(p.times)) * 1e-3 for p in placos]
+    prow["identical_passes"] = all(np.array_equal(p.q, placo.q) for p in placos)
+    if placo.errors:
+        prow["qp_errors"] = placo.errors
+    return prow, {"pos": placo.err_p, "rot": placo.err_r, "dist": np.zeros(stream.n), "us": pooled * 1e-3}
+
+
+def method_rows(stream: Stream, passes: list, settle: int) -> tuple[dict, dict]:
+    """{name: row} (the methods, then placo) and the plots' series ({"t": ..., name: ...})."""
+    rows, series = {}, {"t": stream.t - stream.t[0]}
+    for lanes in passes:
+        if len(lanes) < 2:
+            continue
+        lane, pl = lanes
+        rows[lane.name], series[lane.name] = _method_row(stream.robot, lane, pl, settle)
+    rows[PLACO], series[PLACO] = _placo_row(stream, [lanes[-1] for lanes in passes], settle)
+    return rows, series
+
+
+def result_dict(label: str, stream: Stream, task, settle: int, settle_s: float, placo: _PlacoLane,
+                rows: dict) -> dict:
+    """compare()'s dict before its outputs (plots, logs, rrd) are added."""
+    robot, cfg = stream.robot, stream.cfg
+    ik, sf = cfg.ik, cfg.safety
+    d = {"compare": label, "source": stream.source, "robot": robot.model.name, "task": task[0],
+         "orientation_weight": task[1],
+         "urdf": str(robot.urdf_path or ""), "ee": robot.ee_frame, "nq": robot.nq, "nv": robot.nv,
+         "rate_hz": cfg.loop.rate_hz, "dt_s": stream.dt, "ticks": stream.n, "settle_s": float(settle_s),
+         "settle_ticks": settle, "q0": [float(x) for x in stream.q0],
+         "controller": "teleop.control.pipeline.Pipeline (shaping -> Controller.tick -> SimulatedArm), "
+                       "the config's parameters, ik.method varied",
+         "placo": {"posture_weight": ik.posture_weight, "regularization": ik.damping ** 2,
+                   "posture_mapping": placo.placo.posture_mapping,
+                   "posture_task_weight": placo.placo.posture_task_weight,
+                   "q_rest": [float(x) for x in stream.q_rest], "dt_s": stream.dt,
+                   "velocity_scale": sf.velocity_scale,
+                   "how": "PlacoReference.step(q, T_goal) per tick, |dq| <= v_max dt, joint limits; its q "
+                          "through the same SimulatedArm"},
+         "timer": "time.perf_counter_ns around Controller.tick / PlacoReference.step only; each method beside "
+                  "its own placo, order alternating per tick; gc disabled",
+         "error": "pose_errors(fk(q measured), goal of the tick) from t >= settle_s; goal = the shaped reference "
+                  "(relative mode: applied to the clutch pose)",
+         "config": cfg.to_dict(), "machine": machine_info(), "methods": rows}
+    return d
