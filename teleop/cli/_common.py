@@ -33,14 +33,12 @@ def _emit(args, obj: dict, text: str) -> None:
     print(json.dumps(obj) if args.json else text)
 
 
-
 def _zenoh_flags(s) -> None:
     s.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="zenoh: connect to this endpoint (repeatable; default tcp/127.0.0.1:7447, the run's default)")
     s.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="zenoh: listen on this endpoint (repeatable; default none; beyond the host it warns)")
     s.add_argument("--scouting", action="store_true", help="zenoh: multicast scouting on (discover peers on the LAN)")
-
 
 
 def _zenoh_endpoints(args):
@@ -50,9 +48,7 @@ def _zenoh_endpoints(args):
     return Endpoints.client_side(args.connect, args.listen, args.scouting)
 
 
-
 def _out_dir(cfg, out: str | None) -> Path:
     import time as _time
 
     return Path(out or cfg.run.out or Path("logs") / _time.strftime("%Y%m%d-%H%M%S"))
-

@@ -7,6 +7,7 @@ import sys
 from teleop.cli._common import _emit, _robot, _robot_flags
 from teleop.errors import InputError, TeleopError
 
+
 def _paths(text):
     if not text:
         return None
@@ -85,7 +86,6 @@ def cmd_bench(args) -> int:
         _emit(args, res, bench_serve.format_serve_table(res))
         return 0
     raise TeleopError(f"unknown benchmark {args.what!r}")
-
 
 
 def add_parser(sub) -> None:

@@ -9,6 +9,7 @@ import numpy as np
 
 from teleop.cli._common import _out_dir, _robot_flags, _robot_preset
 
+
 def cmd_demo(args) -> int:
     """The main job: a streamer process sends a 60 Hz figure-8 over UDP to a live `teleop run`."""
     import subprocess

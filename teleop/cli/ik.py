@@ -6,6 +6,7 @@ import numpy as np
 
 from teleop.cli._common import DEFAULT_ROBOT, _emit, _robot_flags, _robot_preset
 
+
 def cmd_ik(args) -> int:
     from teleop.ik.methods import StepState
     from teleop.ik.solve import solve
@@ -32,7 +33,6 @@ def cmd_ik(args) -> int:
             f"  ee = {np.array2string(p, precision=5)}  quat xyzw {np.array2string(quat, precision=5)}")
     _emit(args, out, text)
     return 0 if res.converged else 1
-
 
 
 def add_parser(sub) -> None:

@@ -7,6 +7,7 @@ from pathlib import Path
 from teleop.cli._common import _emit
 from teleop.errors import TeleopError
 
+
 def cmd_info(args) -> int:
     from teleop.info import format_info, info
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from teleop.cli._common import _emit
 
+
 def cmd_methods(args) -> int:
     from teleop.ik.methods import METHODS
 
@@ -15,7 +16,6 @@ def cmd_methods(args) -> int:
     return 0
 
 
-
 def cmd_robots(args) -> int:
     from teleop.config import FIELDS
     from teleop.robots import COND_MARGIN, format_table, table
@@ -24,7 +24,6 @@ def cmd_robots(args) -> int:
     rows = table(slowdown)
     _emit(args, {"robots": rows, "cond_slowdown": slowdown, "cond_limit": COND_MARGIN * slowdown}, format_table(rows))
     return 0
-
 
 
 def add_parser(sub) -> None:

@@ -7,6 +7,7 @@ import sys
 from teleop.cli._common import EE_HELP, ROBOT_HELP, _emit, _out_dir
 from teleop.errors import TeleopError
 
+
 def _run_config(args):
     from teleop.config import load
 
@@ -27,7 +28,6 @@ def _run_config(args):
         else:
             raise TeleopError(f"--source {src!r}: expected udp://HOST:PORT, zenoh:KEY or scripted:NAME")
     return load(args.config, sets)
-
 
 
 def _check_serve_ports(host: str, ports) -> None:
@@ -89,7 +89,6 @@ def cmd_run(args) -> int:
     if failed:
         print("teleop run: the log is incomplete (see 'record' / 'errors' in the summary)", file=sys.stderr)
     return 1 if failed else 0
-
 
 
 def add_parser(sub) -> None:

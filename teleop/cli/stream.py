@@ -5,6 +5,7 @@ from __future__ import annotations
 from teleop.cli._common import _emit, _zenoh_endpoints, _zenoh_flags
 from teleop.errors import TeleopError
 
+
 def cmd_stream(args) -> int:
     zen = args.to.startswith("zenoh:")
     if not zen and (args.connect or args.listen or args.scouting):

@@ -6,6 +6,7 @@ import sys
 
 from teleop.cli._common import _emit, _zenoh_endpoints, _zenoh_flags
 
+
 def cmd_watch(args) -> int:
     from teleop.watch import check_url, format_watch, watch
 

@@ -11,7 +11,6 @@ from teleop.config import load as load_config
 from teleop.errors import InputError
 
 
-
 def add_compare_parser(sub) -> argparse.ArgumentParser:
     """`teleop compare LOG | --source scripted:NAME [...]` on an argparse subparsers object."""
     s = sub.add_parser("compare", help="every IK method's chain and placo on the same target stream: errors, "

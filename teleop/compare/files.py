@@ -15,7 +15,6 @@ from teleop.compare.streams import Stream
 from teleop.errors import TeleopError
 from teleop.ik.reference import PLACO
 
-
 RRD_BATCH = 1000                  # ticks per send_columns batch of the Rerun recording
 GHOST_PREFIX = "placo"           # entity path prefix of placo's arm, and its frame prefix (+ "/")
 GHOST_COLOR = (255, 140, 0, 110)  # RGBA: orange, translucent

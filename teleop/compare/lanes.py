@@ -19,7 +19,6 @@ from teleop.pose import pose_errors
 from teleop.runner import controller_params
 from teleop.sim import SimulatedArm
 
-
 _VEL_TOL = 1e-6                   # placo's |dq_i| >= (1 - tol) v_max dt counts as velocity-bound
 _LIM_TOL = 1e-9                   # q_i within this of a limit counts as at the limit (rad or m)
 POSTURE_MAPPING = "null-space"    # PlacoReference's posture: the same null-space pull per step as ours
@@ -224,7 +223,6 @@ def _run_pass(stream: Stream, refs: list, lanes: list, say=None) -> None:
     finally:
         if gc_was:
             gc.enable()
-
 
 
 def run_passes(stream: Stream, refs: list, names: list[str], goal_ctl: Controller, *, logs: bool,

@@ -13,7 +13,6 @@ from teleop.record.fingerprint import machine_info
 from teleop.robot import Robot
 from teleop.stats import tick_stats
 
-
 CLAMPS = ("velocity-clamped", "joint-limit")
 
 
@@ -47,7 +46,6 @@ def _our_status(codes: np.ndarray) -> dict:
 
 def _method_names(robot: Robot, methods, task: str = "pose") -> list[str]:
     return methods_for((3 if task == "position" else 6, robot.nv), methods, skip=(PLACO,))
-
 
 
 def _method_row(robot: Robot, lane, pl, settle: int) -> tuple[dict, dict]:

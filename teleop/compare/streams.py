@@ -18,7 +18,6 @@ from teleop.robots import load_preset, start_pose
 from teleop.runner import TRAJ_PARAM, scripted_trajectory
 from teleop.sources.scripted import ScriptedSource
 
-
 SCRIPTED = "scripted:"
 SETTLE_S = 1.0
 
@@ -158,7 +157,6 @@ def shaped_references(stream: Stream) -> list:
         sh, ref = shape(sh, stream.inputs.get(k), float(stream.t[k]), shcfg)
         refs.append(ref)
     return refs
-
 
 
 def source_stream(source, config=None, duration_s: float | None = None, seed: int = 0,

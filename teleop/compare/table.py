@@ -6,7 +6,6 @@ from teleop.compare.files import GHOST_PREFIX
 from teleop.ik.reference import PLACO
 
 
-
 def format_table(d: dict) -> str:
     """The comparison as a text table: one row per method, placo last; mm, mrad, rad, us."""
     def f(x, scale=1.0, fmt="{:.3g}"):
@@ -61,4 +60,3 @@ def format_table(d: dict) -> str:
     if d.get("rrd"):
         notes.append(f"Rerun: {d['rrd']} ({d['rrd_method']}; placo's arm as the ghost under /{GHOST_PREFIX})")
     return "\n".join(lines + notes)
-
