@@ -50,8 +50,8 @@ SOAK_S       ?= 600
 SOAK_FLOOD_S ?= 120
 soak: $(STAMP)
 	TELEOP_SOAK_S=$(SOAK_S) TELEOP_SOAK_FLOOD_S=$(SOAK_FLOOD_S) $(BIN)/python -m pytest -q -s \
-		tests/test_reliability.py -k "hostile or soak"
-	TELEOP_SOAK_TICKS=1000000 $(BIN)/python -m pytest -q -s tests/test_security_soak.py -k soak
+		tests/e2e/test_reliability.py -k "hostile or soak"
+	TELEOP_SOAK_TICKS=1000000 $(BIN)/python -m pytest -q -s tests/unit/test_security_soak.py -k soak
 
 clean:
 	rm -rf $(VENV) logs

@@ -4,7 +4,7 @@
 
 A name is imported from its module on first access, then kept in the package's namespace. No name may be that
 of one of the package's submodules: importing the submodule would rebind the name on the package
-(tests/test_public_api.py holds every package to this, and every name to importing).
+(tests/unit/test_public_api.py holds every package to this, and every name to importing).
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ beyond 1e8, cond(A^T A) > 1e16 is past what float64 resolves, so the inverse wou
 the edge of rounding (eigvalsh's absolute error is ~eps * lam_max, about the cutoff itself): an exactly singular Gram
 matrix can pass it, and numpy's inverse then raises LinAlgError, which is re-raised as SingularJacobianError too,
 so no numpy error leaves the closed forms (measured: a UR5 solve from its singular zero pose,
-tests/test_solve_defaults.py).
+tests/unit/test_solve_defaults.py).
 """
 
 from __future__ import annotations

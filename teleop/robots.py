@@ -63,7 +63,7 @@ class Preset:
     ``home_q``: a hand-picked pose tried next, one joint angle per DoF (rad, or m; a continuous joint's angle
     becomes its (cos, sin)); neither, or both failing the rule: the automatic choice; ``demo_amplitude_m``: the
     scripted figure-8 / line amplitude and circle radius (m) when the config leaves them at 0, checked reachable
-    from the home pose (tests/test_robots.py)."""
+    from the home pose (tests/e2e/test_robots.py)."""
 
     name: str
     urdf: str

@@ -212,7 +212,7 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     events = {"hold": 0, "halt": 0, "resume": 0}
     stop = {"flag": False, "signal": None}
     # on the kernel, the whole chain (shaping, tick, simulated arm, the log row) is one C++ call a tick; the
-    # Python Pipeline otherwise (the same bits either way: tests/test_kernel_pipeline.py)
+    # Python Pipeline otherwise (the same bits either way: tests/equivalence/test_kernel_pipeline.py)
     pipe = make_pipeline(r.controller, r.sim, cfg.shaping.to_shaping_config())
     src = r.source
     last = {"mode": HALT, "n": 0, "fault_tick": None}

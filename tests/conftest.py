@@ -12,7 +12,7 @@
 - ``NO_RT`` (``--set loop.realtime=false``, for the argv of `teleop run`) and ``NO_RT_SET``
   (``loop.realtime=false``, for ``config.load`` overrides): every run a test starts sets loop.realtime (the
   benchmarks: ``realtime=False``, ``--realtime false``), false but in the tests of that feature
-  (tests/test_realtime.py, test_loop.py's test_realtime_obtained_or_reported_and_restored). CI runs as root,
+  (tests/e2e/test_realtime.py, test_loop.py's test_realtime_obtained_or_reported_and_restored). CI runs as root,
   where the default ("auto") makes each run's loop a SCHED_FIFO thread with its memory locked: tests running
   side by side would compete as FIFO threads on one CPU.
 
@@ -49,22 +49,18 @@ def _env_on(name: str) -> bool:
     return os.environ.get(name, "") not in ("", "0")
 
 
-# The kind of each test module (pytest markers, declared in pyproject.toml): a module not listed is a unit test.
-KINDS = {
-    "e2e": ("test_run_cli", "test_record_run", "test_reliability", "test_zenoh", "test_live_view", "test_realtime",
-            "test_keyboard", "test_robots", "test_every_arm", "test_suite_kernel_check"),
-    "equivalence": ("test_kernel", "test_kernel_pipeline", "test_kernel_shaping", "test_lockstep_extreme",
-                    "test_mcap_frames"),
-    "soak": ("test_security_soak", "test_fuzz_stream"),
-}
+# The kind of each test: its folder (tests/unit, tests/equivalence: the kernel against the numpy reference,
+# tests/e2e: the teleop command in subprocesses, whole runs), as pytest markers declared in pyproject.toml; the
+# encoder-equivalence and soak modules are named.
+FOLDER_KINDS = {"e2e": "e2e", "equivalence": "equivalence"}
+MODULE_KINDS = {"test_mcap_frames": "equivalence", "test_security_soak": "soak", "test_fuzz_stream": "soak"}
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        module = item.module.__name__.rsplit(".", 1)[-1] if item.module is not None else ""
-        for kind, modules in KINDS.items():
-            if module in modules:
-                item.add_marker(kind)
+        path = Path(str(item.fspath))
+        for kind in {FOLDER_KINDS.get(path.parent.name), MODULE_KINDS.get(path.stem)} - {None}:
+            item.add_marker(kind)
 
 
 def pytest_sessionstart(session):

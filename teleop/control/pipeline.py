@@ -69,7 +69,7 @@ class _Applied:
 class CompiledPipeline:
     """Pipeline on the C++ kernel (teleop.ik.kernel's Pipeline): the compiled shaping, the kernel's tick and the
     simulated arm in one call a tick, the same bits as Pipeline with the same controller
-    (tests/test_kernel_pipeline.py). ``step(target, t) -> (applied, q_command, status)`` where `applied` carries
+    (tests/equivalence/test_kernel_pipeline.py). ``step(target, t) -> (applied, q_command, status)`` where `applied` carries
     only the reference's new_target and receive_time_s (the same object every tick, overwritten); ``state`` is the controller's KernelState (live: its
     inhibit can be set); ``rows(nq, nv, method)`` a RowFiller stand-in writing the log row in C++. The arm object
     handed in gives the initial state and constants; it is not stepped (``q`` is the compiled arm's)."""

@@ -3,7 +3,7 @@
 ``params_of(cfg)`` is the kernel's ShapingParams of a ShapingConfig; ``KernelShaper(cfg)`` runs the C++
 ``Shaper`` on teleop Targets (session, frame and mode strings mapped to integer ids) and hands back
 teleop.control.shaping.Reference values (read-only arrays), so they compare field by field with
-``shape()``'s. tests/test_kernel_shaping.py holds the two together tick by tick.
+``shape()``'s. tests/equivalence/test_kernel_shaping.py holds the two together tick by tick.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ Each slot of the sink's frame (a Message record per channel, teleop.record.mcap_
 a payload template (its codec's constant bytes) and operations filling it from the row: copies of the row's
 fields (adjacent ones merged), stamps, nonzero flags, the session, and for /tf and the continuous joints'
 angles values computed in numpy beside the rows. The numpy encoder is the reference: both write the same bytes
-(tests/test_mcap_frames.py).
+(tests/unit/test_mcap_frames.py).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def frame_encoder(sink, which: str):
     """The compiled frame assembler (teleop.ik.kernel's FrameEncoder) running the sink's frame as a program:
     per slot a payload template (the codec's constant bytes) and copy operations from the row's fields
     (or, for /tf, from its transforms computed in numpy); None for the numpy encoder ("numpy", or "auto"
-    without the kernel or with TELEOP_MCAP_NUMPY=1). Both write the same bytes (tests/test_mcap_frames.py)."""
+    without the kernel or with TELEOP_MCAP_NUMPY=1). Both write the same bytes (tests/unit/test_mcap_frames.py)."""
     if which not in ("auto", "numpy", "compiled"):
         raise ValueError(f"McapSink: encoder must be 'auto', 'numpy' or 'compiled', not {which!r}")
     if which == "numpy":

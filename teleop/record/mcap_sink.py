@@ -14,7 +14,7 @@ summary (schemas, channels, statistics, chunk and metadata indexes) is written b
 kernel built, the frames are assembled by its FrameEncoder (encoder="auto"/"compiled"; ~10x faster than
 numpy, which stays the reference, encoder="numpy" or TELEOP_MCAP_NUMPY=1): the sink compiles each channel's
 CDR layout into a byte template and copy operations from the row's fields, and both write the same bytes
-(tests/test_mcap_frames.py); a chunk with a session that is not valid UTF-8 goes through numpy. An
+(tests/unit/test_mcap_frames.py); a chunk with a session that is not valid UTF-8 goes through numpy. An
 unfinalized file (a crash) is a valid MCAP prefix that ends after the last flushed chunk: a streaming
 reader (mcap.stream_reader.StreamReader, `rerun mcap convert --recover`) recovers every message up to
 the last flush. The records' layouts, the channels and the chunk CRC are teleop.record.mcap_format's (which

@@ -8,7 +8,7 @@ Each is a `teleop run` of a reference scenario (configs/scenarios/NAME.toml) for
 lossy_30hz listens on UDP (a free port instead of the scenario's, via --set source.url=...) and is fed, from the
 first tick on, by teleop.sender.stream_trajectory in this process: the scenario's documented stream (a 0.05 m
 circle, period 4 s, relative mode, 30 Hz, 20 % loss, +-3 ms jitter, seed 1), as `teleop stream` sends it.
-0.6 s at 1 kHz is about 270 KB of MCAP. tests/test_scenarios.py replays every folder here bit for bit.
+0.6 s at 1 kHz is about 270 KB of MCAP. tests/unit/test_scenarios.py replays every folder here bit for bit.
 They run on the compiled kernel (ik.kernel = "auto", the default; the fingerprint says ik_kernel "compiled"): its
 tick uses no BLAS, so the replay's bits do not depend on the kernels OpenBLAS picks for the CPU (checked: the same
 bits with OPENBLAS_CORETYPE=Haswell, SkylakeX, Sandybridge and Prescott). Re-make them after any change that

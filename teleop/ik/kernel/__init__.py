@@ -11,7 +11,7 @@ kernel mirrors it operation for operation, except where the maths is computed an
 - pinv's W+ comes from a one-sided (Hestenes) Jacobi SVD of J, not LAPACK's divide and conquer: it is
   relatively accurate for the small singular values, which the eigenvalues of J J^T are not (cond^2).
 - the closed forms solve with an LU factorisation instead of forming the inverse.
-tests/test_kernel.py checks every method per call on identical inputs, and the tick and the solve end to end.
+tests/equivalence/test_kernel.py checks every method per call on identical inputs, and the tick and the solve end to end.
 Beside the IK: the compiled shaping (shaping.hpp, shaping_bind.cpp), the whole replay/live chain (Pipeline,
 SimArm, the log row), and for the logs (frames.cpp) the MCAP sink's frame assembler (FrameEncoder) and a
 CRC-32 by carry-less multiplication (crc32, CRC32_CLMUL), each held to its Python/zlib reference by tests.
@@ -69,7 +69,7 @@ else:
 
 CHOICES = ("auto", "on", "off")
 # the step parameters: StepState's fields but its memory (gd-bb's, kept in the kernel's StepMemory); the kernel's
-# StepParams holds each by name (tests/test_params_declared_once.py)
+# StepParams holds each by name (tests/unit/test_params_declared_once.py)
 STEP_FIELDS = tuple(f.name for f in dataclasses.fields(StepState) if not f.metadata.get("memory"))
 _said = False
 

@@ -11,7 +11,7 @@ from teleop.ik.reference import PlacoReference, placo_urdf
 from teleop.pose import pose_errors
 from teleop.robot import Robot
 
-MESSY = Path(__file__).parent / "urdf" / "messy.urdf"  # continuous, unbounded, name clash, mimic
+MESSY = Path(__file__).resolve().parents[1] / "urdf" / "messy.urdf"  # continuous, unbounded, name clash, mimic
 
 
 def _near(robot, rng, q, radius=0.3):

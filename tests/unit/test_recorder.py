@@ -27,7 +27,7 @@ RAW = "teleop.record.raw_sink:RawSink"
 STALL = "teleop.record.raw_sink:StallingRawSink"
 FSIZE = "teleop.record.raw_sink:FsizeLimitedRawSink"
 TESTS = Path(__file__).resolve().parent
-ROOT = TESTS.parent
+ROOT = TESTS.parents[1]
 
 
 def make_rows(n: int, start: int = 0) -> np.ndarray:

@@ -40,7 +40,7 @@ from conftest import NO_RT
 from helpers import free_tcp_port
 from teleop.bench.browser import Browser, find_chromium, rerun_state
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "configs" / "scenarios" / "hand_90hz.toml"
 DOCS_SHOT = ROOT / "docs" / "live_view.png"
 WINDOW = (1400, 900)

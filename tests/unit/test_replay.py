@@ -512,7 +512,7 @@ def test_continuous_joint_robot_is_bit_identical(tmp_path):
                                  "robot.urdf=tests/urdf/messy.urdf", "--set", "robot.ee=tool", "--set",
                                  "source.trajectory=circle", "--set", "source.radius_m=0.02", "--set",
                                  "loop.realtime=false"],
-                       capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+                       capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[2])
     assert p.returncode == 0, p.stderr
     log = load_log(out)
     assert log.nq == log.nv + 1 and not log.q_exact

@@ -244,7 +244,7 @@ def test_gc_frozen_disabled_during_run_and_restored():
 
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no POSIX scheduling API")
 def test_realtime_obtained_or_reported_and_restored():
-    """realtime="auto" (more in tests/test_realtime.py, where the refusal is real: a child without the privileges)."""
+    """realtime="auto" (more in tests/e2e/test_realtime.py, where the refusal is real: a child without the privileges)."""
     policy_before, affinity_before = os.sched_getscheduler(0), os.sched_getaffinity(0)
     cpu = max(affinity_before)
     clock = FakeClock()

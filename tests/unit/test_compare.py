@@ -187,7 +187,7 @@ def test_same_stream_for_everyone():
 
 
 # ---------------------------------------------------------------------------- the slow circle, full period
-SLOW_CIRCLE = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / "slow_circle.toml"
+SLOW_CIRCLE = Path(__file__).resolve().parents[2] / "configs" / "scenarios" / "slow_circle.toml"
 FULL_S, SETTLE_S = 11.0, 1.0  # one 10 s period after 1 s of settling
 
 

@@ -46,7 +46,7 @@ from teleop.sim import SimulatedArm
 from teleop.target import Target
 from teleop.stream import REJECT_REASONS, SessionGate, StreamReject, decode_datagram, encode_target
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SOAK_S = float(os.environ.get("TELEOP_SOAK_S", "0") or 0)
 SOAK_FLOOD_S = float(os.environ.get("TELEOP_SOAK_FLOOD_S", "0") or 0)
 MODE_CODE = {TRACK: 0, HOLD: 1, HALT: 2}

@@ -28,7 +28,7 @@ from teleop.record.mcap_sink import CHANNELS, PER_TICK_TOPICS, McapSink
 from teleop.schema import empty_row, row_dtype
 from teleop.robot import Robot
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ARM7 = ROOT / "configs" / "robots" / "arm7.urdf"
 MESSY = ROOT / "tests" / "urdf" / "messy.urdf"
 RERUN = Path(sys.executable).parent / "rerun"
@@ -611,7 +611,7 @@ def test_write_failure_is_reported_and_counted(tmp_path):
     the file cut back to its last whole chunk (a valid prefix)."""
     script = textwrap.dedent(f"""
         import resource, sys, json
-        sys.path.insert(0, {str(ROOT / 'tests')!r})
+        sys.path.insert(0, {str(ROOT / 'tests' / 'unit')!r})
         from test_mcap_sink import make_rows, make_meta
         from teleop.robot import Robot
         from teleop.record.mcap_sink import McapSink

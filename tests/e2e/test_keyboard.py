@@ -23,7 +23,7 @@ from teleop.errors import InputError
 from teleop.keyboard import KeyState, apply_key, format_status, quat_to_rpy, run_keyboard, split_keys
 from teleop.sources.udp import UdpSource
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 STEP_M = 0.005
 STEP_RAD = 0.05
 START_P = (0.3, 0.0, 0.5)

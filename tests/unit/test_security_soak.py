@@ -20,7 +20,7 @@ from teleop.target import Target
 from teleop.sources.udp import UdpSource
 from teleop.stream import encode_target
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SOAK_TICKS = int(os.environ.get("TELEOP_SOAK_TICKS", "120000"))   # `make soak`: 1 000 000
 
 

@@ -41,7 +41,7 @@ from teleop.ik import kernel as K
 
 pytestmark = pytest.mark.skipif(not K.available(), reason=f"the kernel is not built: {K.UNAVAILABLE}")
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "configs" / "scenarios"
 PER_TICK = ("q", "q_cmd", "v_cmd")
 PER_TICK_SIDES = ("status", "ctl_mode", "iterations", "err_pos_m", "err_rot_rad")

@@ -28,7 +28,7 @@ from teleop.record.rerun_sink import RerunSink, quat_mul
 from teleop.schema import empty_row
 from teleop.robot import Robot
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ARM7 = ROOT / "configs" / "robots" / "arm7.urdf"
 MESSY = ROOT / "tests" / "urdf" / "messy.urdf"
 RERUN = shutil.which("rerun", path=str(Path(rr.__file__).parents[4] / "bin")) or shutil.which("rerun")
@@ -471,7 +471,7 @@ os._exit(3)  # killed: no close(), no footer
 
 def test_a_killed_writer_leaves_every_flushed_tick_readable(tmp_path):
     import sys
-    res = subprocess.run([sys.executable, "-c", CRASH.format(tests=str(ROOT / "tests"), run_dir=str(tmp_path))],
+    res = subprocess.run([sys.executable, "-c", CRASH.format(tests=str(Path(__file__).resolve().parent), run_dir=str(tmp_path))],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert res.returncode == 3, res.stderr
     path = tmp_path / "run.rrd"

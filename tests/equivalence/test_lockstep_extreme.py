@@ -2,7 +2,7 @@
 
 Before the position bound, a target at p = 1e160 m was accepted and the two paths parted: the numpy tick raised
 LinAlgError in `_cond` (halted with a fault), the kernel went to singular-halt without one. Now such a target is
-rejected at admission (`out-of-range`, tests/test_stream_format.py); on everything admission accepts the two
+rejected at admission (`out-of-range`, tests/unit/test_stream_format.py); on everything admission accepts the two
 paths must agree. Hypothesis writes operator streams: absolute targets near the end effector (to resume on) or
 anywhere within the bound (up to |p| = 10 m, exactly at it, tiny: 5e-324 m), relative sessions whose engage
 position is far from the origin (up to 1000 x the bound) with offsets up to the bound, arbitrary unit
@@ -10,7 +10,7 @@ quaternions, near-antipodal sign flips and 180 degree turns, engage / release to
 silences that end just before, at, or just after hold_after_s and halt_after_s. Each datagram goes through the
 real admission (encode_target, admit_payload with the configured bound), the accepted ones through the real
 shaping, and the one reference of each tick to both controllers, which get the same measured q (the numpy one's
-command drives the arm, as in tests/test_kernel.py). Every tick: commands within 1e-12, equal statuses, modes,
+command drives the arm, as in tests/equivalence/test_kernel.py). Every tick: commands within 1e-12, equal statuses, modes,
 iteration counts and fault counts. The divergences it found are pinned as @example (see their comments): each was a
 decision taken by rounding noise, fixed in both paths by teleop.control.safety's ERROR_FLOOR, STATUS_TOL and
 COND_DEADBAND; none needed an extreme target.

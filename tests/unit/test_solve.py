@@ -4,7 +4,7 @@
 Targets: q_t uniform within the limits, target = fk(q_t). "One start": q_t perturbed uniformly by
 +-0.3 rad per joint and clamped (a warm start, as in teleoperation). Cold starts are in `teleop bench ik`.
 These are the numpy reference's one-start rates: each solve passes restarts=0 and kernel="off" where solve()'s
-defaults (the kernel, DEFAULT_RESTARTS restarts: tests/test_solve_defaults.py) would change what is measured.
+defaults (the kernel, DEFAULT_RESTARTS restarts: tests/unit/test_solve_defaults.py) would change what is measured.
 Every solve is held to the invariants: iterations within the budget, q within the limits, the reported errors
 those of fk(q), and converged only within the tolerances. The rates are the issue's goals, except the two
 gradient methods on arm7's pose task (docs/METHODS.md, "Measured convergence"): gd-bb is held to its measured

@@ -32,12 +32,12 @@ from teleop.errors import InputError
 from teleop.runner import Run, scripted_trajectory
 from teleop.sources.scripted import ScriptedSource, make_trajectory
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS_DIR = ROOT / "configs" / "scenarios"
-DATA = Path(__file__).resolve().parent / "data"
+DATA = Path(__file__).resolve().parents[1] / "data"
 SCENARIOS = ("slow_circle", "fast_figure8", "singular_reach", "unreachable", "jumps", "lossy_30hz",
              "hand_90hz", "phone_30hz", "vr_60hz")
-NOISY = ("hand_90hz", "phone_30hz", "vr_60hz")  # the noisy operators (tests/test_filters.py measures them)
+NOISY = ("hand_90hz", "phone_30hz", "vr_60hz")  # the noisy operators (tests/unit/test_filters.py measures them)
 KEPT = ("slow_circle", "jumps", "lossy_30hz")   # the recordings in tests/data
 RUN_S = 1.5
 

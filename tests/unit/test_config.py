@@ -13,7 +13,7 @@ from teleop.control.shaping import ShapingConfig
 from teleop.errors import TeleopError
 from teleop.ik.methods import METHODS
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_TOML = ROOT / "configs" / "default.toml"
 
 

@@ -396,14 +396,14 @@ def test_without_the_kernel_the_numpy_path_runs_and_says_so_once(tmp_path):
             "[s.solve(r, r.fk(r.middle()), kernel='auto') for _ in range(3)];"
             "print(K.available())")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120,
-                         cwd=os.path.dirname(os.path.dirname(__file__)))
+                         cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
     assert out.stderr.count("compiled IK kernel is not available") == 1
     res = subprocess.run([sys.executable, "-m", "teleop.cli", "ik", "--robot", "configs/robots/arm7.urdf",
                           "--ee", "ee", "--task", "position", "--target", "0.4 0.1 0.5", "--json"],
                          env=env, capture_output=True, text=True, timeout=120,
-                         cwd=os.path.dirname(os.path.dirname(__file__)))
+                         cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["converged"] is True
 

@@ -15,8 +15,8 @@ import pytest
 
 from teleop.ik import kernel as K
 
-ROOT = Path(__file__).resolve().parents[1]
-FILES = ["tests/test_kernel.py", "tests/test_mcap_frames.py"]
+ROOT = Path(__file__).resolve().parents[2]
+FILES = ["tests/equivalence/test_kernel.py", "tests/unit/test_mcap_frames.py"]
 LINE = "teleop: the compiled C++ kernel is not available"
 
 

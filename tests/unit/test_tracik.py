@@ -21,9 +21,9 @@ from teleop.robot import Robot
 HAVE_PYTRACIK = importlib.util.find_spec("pytracik") is not None
 needs_pytracik = pytest.mark.skipif(
     not HAVE_PYTRACIK, reason="pytracik is not installed (the extra 'bench': make bench installs it)")
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ARM7 = ROOT / "configs" / "robots" / "arm7.urdf"
-MESSY = Path(__file__).parent / "urdf" / "messy.urdf"  # continuous, unbounded, name clash, mimic, branch
+MESSY = Path(__file__).resolve().parents[1] / "urdf" / "messy.urdf"  # continuous, unbounded, name clash, mimic, branch
 ROBOTS = ["arm7", "panda", "ur5"]
 TIMEOUT = 0.5  # s: generous, so that a slow CI machine does not turn a hard pose into a failure
 
