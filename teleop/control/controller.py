@@ -177,7 +177,8 @@ class Controller:
     # ------------------------------------------------------------------ the tick
     def tick(self, state: ControllerState, q, reference, t: float):
         """Advance the controller by one tick at time t (s) from the measured q. The state is updated in
-        place and returned (copy it first to keep the old one)."""
+        place and returned (copy it first to keep the old one). The steps of the module docstring: the goal,
+        the mode, the IK toward the goal, the safety layer (the kernel's tick has the same parts)."""
         p, robot = self.p, self.robot
         st = state
         status = Status.OK
@@ -186,8 +187,17 @@ class Controller:
         st.T_ee = T_ee
         st.iterations = 0
         goal, fresh, status = self._goal(st, reference, T_ee, status)
+        rejected = self._transition(st, reference, goal, fresh, T_ee)
+        v_des, cond, status = self._ik_toward_goal(st, q, T_ee, J_local, status)
+        v, status = self._safety(st, q, J_local, v_des, cond, status)
+        st.v = v
+        q_cmd = robot.clamp(robot.integrate(q, v * p.dt))
+        return st, q_cmd, (Status.REJECTED_INPUT if rejected else status)
 
-        # ---- mode transitions
+    def _transition(self, st: ControllerState, reference, goal, fresh: bool, T_ee: pin.SE3) -> bool:
+        """The mode transitions (TRACK, HOLD, HALT and the resume rule); the goal kept while tracking. Returns
+        whether a fresh target was refused (too far from the arm to resume on)."""
+        p = self.p
         age = reference.age_s if reference is not None and reference.kind != "none" else math.inf
         rejected = False
         if st.mode == HALT:
@@ -210,8 +220,12 @@ class Controller:
             st.goal = goal
             if reference.new_target and self.method.name == "gd-bb":
                 st.step.reset()  # Barzilai-Borwein's memory is about one target
+        return rejected
 
-        # ---- IK toward the goal (or braking)
+    def _ik_toward_goal(self, st: ControllerState, q, T_ee: pin.SE3, J_local, status: Status):
+        """steps_per_tick partial steps of the method toward the goal from the measured q (or braking): (v_des,
+        the singularity measure at q, status). A fault in it halts (module docstring, "Faults")."""
+        p, robot = self.p, self.robot
         v_des = np.zeros(robot.nv)
         cond = st.cond_prev
         if st.goal is not None:
@@ -259,8 +273,11 @@ class Controller:
                 status = max(status, Status.HALTED)
         else:
             status = max(status, Status.HALTED)
+        return v_des, cond, status
 
-        # ---- safety layer
+    def _safety(self, st: ControllerState, q, J_local, v_des, cond: float, status: Status):
+        """The safety layer on v_des, in the module docstring's order: (the command v, status)."""
+        p = self.p
         k_v = uniform_scale(v_des, self.v_max)
         v_des *= k_v
         tw = J_local @ v_des  # ee twist in its own axes: the norms are the same in world axes
@@ -300,9 +317,7 @@ class Controller:
         if not np.all(np.isfinite(v)):
             v = v_prev - np.clip(v_prev, -self.dv_max, self.dv_max)  # NaN guard: brake
             status = max(status, Status.REJECTED_INPUT)
-        st.v = v
-        q_cmd = robot.clamp(robot.integrate(q, v * p.dt))
-        return st, q_cmd, (Status.REJECTED_INPUT if rejected else status)
+        return v, status
 
     # ------------------------------------------------------------------ helpers
     def _leads_away(self, q, v, cond: float) -> bool:
