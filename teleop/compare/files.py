@@ -148,7 +148,8 @@ def _log_ghost(sink, robot, meta: dict, fp: str, ghost_offset_m, lane_name: str)
     import rerun as rr
     from rerun.urdf import UrdfTree
 
-    from teleop.record.rerun_sink import RerunSink, _entity_name, _Joint
+    from teleop.record.rerun_parts import UrdfJoint, entity_name
+    from teleop.record.rerun_sink import RerunSink
 
     rec, root = sink.rec, sink.root_frame
     # ---- the ghost, static: its model with prefixed frames, attached to our root, and a skeleton
@@ -162,7 +163,7 @@ def _log_ghost(sink, robot, meta: dict, fp: str, ghost_offset_m, lane_name: str)
     ghost_root = fp + tree.root_link().name
     rec.log(f"/{GHOST_PREFIX}/attach", rr.Transform3D(translation=np.asarray(ghost_offset_m, float),
                                                       parent_frame=root, child_frame=ghost_root), static=True)
-    joints = [_Joint(j) for j in tree.joints()]
+    joints = [UrdfJoint(j) for j in tree.joints()]
     by_name = {j.name: j for j in joints}
     model = robot.model
     moving = [(by_name[model.names[j]], model.joints[j].idx_q, model.joints[j].nq) for j in range(1, model.njoints)]
@@ -175,7 +176,7 @@ def _log_ghost(sink, robot, meta: dict, fp: str, ghost_offset_m, lane_name: str)
     radius = max(0.002, 0.012 * reach)
     used = set()
     for link in [tree.root_link().name] + [j.child for j in joints]:
-        ent = _entity_name(link)
+        ent = entity_name(link)
         while ent in used:
             ent += "_"
         used.add(ent)
@@ -202,7 +203,7 @@ def _log_ghost_ticks(sink, stream: Stream, lane: _OurLane, placo: _PlacoLane, tf
     import pyarrow as pa
     import rerun as rr
 
-    from teleop.record.rerun_sink import _repeat
+    from teleop.record.rerun_parts import repeat_utf8
 
     rec, robot = sink.rec, stream.robot
     parents = tuple(fp + j.parent for j, _, _ in moving)
@@ -242,7 +243,7 @@ def _log_ghost_ticks(sink, stream: Stream, lane: _OurLane, placo: _PlacoLane, tf
         rec.send_columns(f"/{GHOST_PREFIX}/tf", indexes=index(np.repeat(pos, nj)), columns=rr.Transform3D.columns(
             translation=np.ascontiguousarray(trans.reshape(-1, 3), np.float32),
             quaternion=np.ascontiguousarray(quat.reshape(-1, 4), np.float32),
-            parent_frame=_repeat(parents, m * nj), child_frame=_repeat(childs, m * nj)))
+            parent_frame=repeat_utf8(parents, m * nj), child_frame=repeat_utf8(childs, m * nj)))
         if frozen_pending:
             tq = [j.transforms([j.locked_value()]) for j in frozen]
             rec.send_columns(f"/{GHOST_PREFIX}/tf", indexes=index(np.repeat(pos[:1], len(frozen))),

@@ -1,6 +1,7 @@
-"""The MCAP sink's compiled frame assembler: its per-tick frame as a program for teleop.ik.kernel's FrameEncoder.
+"""The MCAP sink's two frame encoders: the numpy one (encode_numpy, the reference) and the compiled frame
+assembler, its per-tick frame as a program for teleop.ik.kernel's FrameEncoder.
 
-    sink._frames = frame_encoder(sink, "auto")     # None: the numpy encoder (McapSink._encode_numpy)
+    sink._frames = frame_encoder(sink, "auto")     # None: the numpy encoder (encode_numpy)
 
 Each slot of the sink's frame (a Message record per channel, teleop.record.mcap_sink.McapSink._frame_setup) gets
 a payload template (its codec's constant bytes) and operations filling it from the row: copies of the row's
@@ -11,8 +12,10 @@ angles values computed in numpy beside the rows. The numpy encoder is the refere
 
 from __future__ import annotations
 
+import numpy as np
 
 from teleop.record import cdr
+from teleop.record.mcap_format import MSG_HEADER
 
 
 def _merge_copies(ops: list[list[int]]) -> list[list[int]]:
@@ -134,3 +137,81 @@ def frame_encoder(sink, which: str):
             variants = [(c.template.tobytes(), program(c, topic))]
         fe.add_slot(when.get(topic, whens["always"]), sink._channel_ids[topic], isinstance(c, cdr.InputCodec), variants)
     return fe
+
+
+def encode_numpy(sink, rows: np.ndarray, base: int = 0) -> tuple[bytes, dict[str, tuple[np.ndarray, np.ndarray]], int]:
+    """rows -> (uncompressed chunk records, {topic: (log times, offsets + base)}, message count): the numpy
+    encoder, every channel packed for the whole batch (the reference for the compiled one)."""
+    n = len(rows)
+    stamps = rows["stamp_ns"]
+    ticks = rows["tick"]
+    C = sink.codecs
+    dense = {
+        "/teleop/tick": C["/teleop/tick"].pack(rows),
+        "/joint_states": C["/joint_states"].pack(stamps, sink._joint_positions(rows["q"])),
+        "/joint_command": C["/joint_command"].pack(stamps, sink._joint_positions(rows["q_cmd"]), rows["v_cmd"]),
+        "/ee_pose": C["/ee_pose"].pack(stamps, rows["ee_p"], rows["ee_quat"]),
+        "/reference_pose": C["/reference_pose"].pack(stamps, rows["ref_p"], rows["ref_quat"]),
+        "/ik/error": C["/ik/error"].pack(stamps, rows["err"][:, :3], rows["err"][:, 3:]),
+    }
+    has_t = rows["has_target"] != 0
+    is_tf = (ticks % sink.tf_every) == 0
+    sel_t, sel_tf = np.flatnonzero(has_t), np.flatnonzero(is_tf)
+    tr = rows[sel_t]
+    sparse = {"/target_pose": (sel_t, C["/target_pose"].pack(tr["stamp_ns"], tr["target_p"], tr["target_quat"]), None)}
+    ibuf, iwidth = C["/teleop/input"].pack(tr)
+    sparse["/teleop/input"] = (sel_t, ibuf, iwidth)
+    if len(sel_tf):
+        t, qr = sink.links.compute(rows["q"][sel_tf])
+        sparse["/tf"] = (sel_tf, C["/tf"].pack(stamps[sel_tf], t, qr), None)
+    else:
+        sparse["/tf"] = (sel_tf, np.zeros((0, C["/tf"].width), np.uint8), None)
+
+    F = np.empty((n, sink._frame_width), np.uint8)
+    F[:] = sink._frame_template
+    H = F.view(sink._frame_dtype).reshape(n)
+    M = np.empty((n, sink._frame_width), bool)
+    M[:] = sink._mask_template
+    nslots = len(sink._slots)
+    reclen = np.zeros((n, nslots), np.int64)
+    log = stamps.astype("<u8")
+    for s, (topic, o, w) in enumerate(sink._slots):
+        p0 = o + MSG_HEADER
+        H[f"{topic}:log"] = log
+        H[f"{topic}:pub"] = log
+        if topic in dense:
+            F[:, p0:p0 + w] = dense[topic]
+            H[f"{topic}:seq"] = (sink._seq[topic] + np.arange(n)).astype(np.uint64) & 0xFFFFFFFF
+            reclen[:, s] = MSG_HEADER + w
+            sink._seq[topic] += n
+            continue
+        sel, buf, widths = sparse[topic]
+        if not len(sel):
+            continue
+        F[sel, p0:p0 + w] = buf
+        seq = (sink._seq[topic] + np.arange(len(sel))).astype(np.uint64) & 0xFFFFFFFF
+        sink._seq[topic] += len(sel)
+        H[f"{topic}:seq"][sel] = seq
+        if widths is None:
+            M[sel, o:o + MSG_HEADER + w] = True
+            reclen[sel, s] = MSG_HEADER + w
+        else:
+            H[f"{topic}:len"][sel] = MSG_HEADER - 9 + widths
+            M[sel, o:o + MSG_HEADER + w] = np.arange(MSG_HEADER + w)[None, :] < (MSG_HEADER + widths)[:, None]
+            reclen[sel, s] = MSG_HEADER + widths
+    body = F[M]
+
+    pre, out = sink._once_records(stamps, base)
+    flat = reclen.reshape(-1)
+    starts = (np.cumsum(flat) - flat).reshape(n, nslots) + (len(pre) + base)
+    nmsg = len(out)
+    for s, (topic, o, w) in enumerate(sink._slots):
+        if topic in dense:
+            out[topic] = (log, starts[:, s].astype(np.uint64))
+            nmsg += n
+        else:
+            sel = sparse[topic][0]
+            if len(sel):
+                out[topic] = (log[sel], starts[sel, s].astype(np.uint64))
+                nmsg += len(sel)
+    return pre + body.tobytes(), out, nmsg

@@ -77,7 +77,7 @@ import zstandard  # the chunks' default compression (a dependency of mcap)
 from mcap.writer import __version__ as MCAP_VERSION
 
 from teleop.record import cdr
-from teleop.record.mcap_frames import frame_encoder
+from teleop.record.mcap_frames import encode_numpy, frame_encoder
 from teleop.record.mcap_format import (CHANNELS, FORMAT, LZ4, MAGIC, MESSAGE_ENCODING, MESSAGE_HEADER, MSG_HEADER, NONE,
                                        OP_CHANNEL, OP_CHUNK_INDEX, OP_MESSAGE, OP_METADATA_INDEX, OP_SCHEMA,
                                        OP_STATISTICS, PER_TICK_TOPICS, PROFILE, SCHEMA_ENCODING, SPARSE, ZSTD,
@@ -445,81 +445,8 @@ class McapSink:
         return memoryview(out)[:end], index, nmsg
 
     def _encode_numpy(self, rows: np.ndarray, base: int = 0) -> tuple[bytes, dict[str, tuple[np.ndarray, np.ndarray]], int]:
-        """rows -> (uncompressed chunk records, {topic: (log times, offsets + base)}, message count): the numpy
-        encoder, every channel packed for the whole batch (the reference for the compiled one)."""
-        n = len(rows)
-        stamps = rows["stamp_ns"]
-        ticks = rows["tick"]
-        C = self.codecs
-        dense = {
-            "/teleop/tick": C["/teleop/tick"].pack(rows),
-            "/joint_states": C["/joint_states"].pack(stamps, self._joint_positions(rows["q"])),
-            "/joint_command": C["/joint_command"].pack(stamps, self._joint_positions(rows["q_cmd"]), rows["v_cmd"]),
-            "/ee_pose": C["/ee_pose"].pack(stamps, rows["ee_p"], rows["ee_quat"]),
-            "/reference_pose": C["/reference_pose"].pack(stamps, rows["ref_p"], rows["ref_quat"]),
-            "/ik/error": C["/ik/error"].pack(stamps, rows["err"][:, :3], rows["err"][:, 3:]),
-        }
-        has_t = rows["has_target"] != 0
-        is_tf = (ticks % self.tf_every) == 0
-        sel_t, sel_tf = np.flatnonzero(has_t), np.flatnonzero(is_tf)
-        tr = rows[sel_t]
-        sparse = {"/target_pose": (sel_t, C["/target_pose"].pack(tr["stamp_ns"], tr["target_p"], tr["target_quat"]), None)}
-        ibuf, iwidth = C["/teleop/input"].pack(tr)
-        sparse["/teleop/input"] = (sel_t, ibuf, iwidth)
-        if len(sel_tf):
-            t, qr = self.links.compute(rows["q"][sel_tf])
-            sparse["/tf"] = (sel_tf, C["/tf"].pack(stamps[sel_tf], t, qr), None)
-        else:
-            sparse["/tf"] = (sel_tf, np.zeros((0, C["/tf"].width), np.uint8), None)
-
-        F = np.empty((n, self._frame_width), np.uint8)
-        F[:] = self._frame_template
-        H = F.view(self._frame_dtype).reshape(n)
-        M = np.empty((n, self._frame_width), bool)
-        M[:] = self._mask_template
-        nslots = len(self._slots)
-        reclen = np.zeros((n, nslots), np.int64)
-        log = stamps.astype("<u8")
-        for s, (topic, o, w) in enumerate(self._slots):
-            p0 = o + MSG_HEADER
-            H[f"{topic}:log"] = log
-            H[f"{topic}:pub"] = log
-            if topic in dense:
-                F[:, p0:p0 + w] = dense[topic]
-                H[f"{topic}:seq"] = (self._seq[topic] + np.arange(n)).astype(np.uint64) & 0xFFFFFFFF
-                reclen[:, s] = MSG_HEADER + w
-                self._seq[topic] += n
-                continue
-            sel, buf, widths = sparse[topic]
-            if not len(sel):
-                continue
-            F[sel, p0:p0 + w] = buf
-            seq = (self._seq[topic] + np.arange(len(sel))).astype(np.uint64) & 0xFFFFFFFF
-            self._seq[topic] += len(sel)
-            H[f"{topic}:seq"][sel] = seq
-            if widths is None:
-                M[sel, o:o + MSG_HEADER + w] = True
-                reclen[sel, s] = MSG_HEADER + w
-            else:
-                H[f"{topic}:len"][sel] = MSG_HEADER - 9 + widths
-                M[sel, o:o + MSG_HEADER + w] = np.arange(MSG_HEADER + w)[None, :] < (MSG_HEADER + widths)[:, None]
-                reclen[sel, s] = MSG_HEADER + widths
-        body = F[M]
-
-        pre, out = self._once_records(stamps, base)
-        flat = reclen.reshape(-1)
-        starts = (np.cumsum(flat) - flat).reshape(n, nslots) + (len(pre) + base)
-        nmsg = len(out)
-        for s, (topic, o, w) in enumerate(self._slots):
-            if topic in dense:
-                out[topic] = (log, starts[:, s].astype(np.uint64))
-                nmsg += n
-            else:
-                sel = sparse[topic][0]
-                if len(sel):
-                    out[topic] = (log[sel], starts[sel, s].astype(np.uint64))
-                    nmsg += len(sel)
-        return pre + body.tobytes(), out, nmsg
+        """The numpy encoder (teleop.record.mcap_frames.encode_numpy): the reference the compiled one matches."""
+        return encode_numpy(self, rows, base)
 
     def _records(self, rows: np.ndarray) -> tuple:
         """A chunk's uncompressed records (a bytes-like object), {topic: (log times, offsets)} and the message

@@ -57,9 +57,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -74,7 +72,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.urdf import UrdfTree
 
-from teleop.pose import quat_mul
+from teleop.record.rerun_parts import UrdfJoint, entity_name, repeat_utf8, status_labels
 from teleop.robot import Robot, strip_urdf
 
 APP_ID = "teleop"
@@ -116,83 +114,6 @@ def serve_url(serve: dict, host: str | None = None) -> str:
     return f"http://{h}:{int(serve['web_port'])}/?url={grpc}"
 
 
-def _status_labels() -> dict[int, str]:
-    try:
-        from teleop.control.controller import Status
-        return {int(s): s.label for s in Status}
-    except Exception:  # the sink still records when the controller module cannot be imported
-        return {}
-
-
-def _entity_name(name: str) -> str:
-    """A URDF name as one entity-path part (letters, digits, _ - . kept; anything else -> _)."""
-    return re.sub(r"[^A-Za-z0-9_.\-]", "_", name) or "_"
-
-
-def _rpy_quat(rpy) -> np.ndarray:
-    """URDF rpy (R = Rz(yaw) Ry(pitch) Rx(roll)) as a quaternion (x, y, z, w)."""
-    r, p, y = (0.5 * float(v) for v in rpy)
-    qx = np.array([math.sin(r), 0.0, 0.0, math.cos(r)])
-    qy = np.array([0.0, math.sin(p), 0.0, math.cos(p)])
-    qz = np.array([0.0, 0.0, math.sin(y), math.cos(y)])
-    return quat_mul(quat_mul(qz, qy), qx)
-
-
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """v rotated by the unit quaternion q (x, y, z, w)."""
-    u, w = q[:3], q[3]
-    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
-
-
-_REPEATS: dict[tuple[str, ...], pa.Array] = {}
-
-
-def _repeat(pattern: tuple[str, ...], n: int) -> pa.Array:
-    """utf8 Arrow array of `pattern` repeated to length n (n a multiple of its length): a slice of a
-    cached array, so frame names cost nothing per row."""
-    arr = _REPEATS.get(pattern)
-    if arr is None or len(arr) < n:
-        grown = 2 * len(arr) // len(pattern) if arr is not None else 0
-        reps = max(-(-n // len(pattern)), 2048 // len(pattern) + 1, grown)
-        arr = _REPEATS[pattern] = pa.array(list(pattern) * reps, pa.utf8())
-    return arr.slice(0, n)
-
-
-class _Joint:
-    """One URDF joint (from Rerun's parse): origin, axis, and its transform at given joint values."""
-
-    def __init__(self, j):
-        self.name, self.kind = j.name, j.joint_type
-        self.parent, self.child = j.parent_link, j.child_link
-        self.xyz = np.asarray(j.origin_xyz, float)
-        self.q_origin = _rpy_quat(j.origin_rpy)
-        axis = np.asarray(j.axis, float)
-        n = np.linalg.norm(axis)
-        self.axis = axis / n if n > 0 else np.array([1.0, 0.0, 0.0])
-        self.lower, self.upper = float(j.limit_lower), float(j.limit_upper)
-
-    def locked_value(self) -> float:
-        """Where teleop.robot.Robot locks a joint it freezes: 0 clipped into the limits (if any)."""
-        if self.kind != "continuous" and self.upper > self.lower:
-            return min(max(0.0, self.lower), self.upper)
-        return 0.0
-
-    def transforms(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(translation (n, 3), quaternion xyzw (n, 4)) of the child link in the parent link."""
-        values = np.asarray(values, float)
-        n = len(values)
-        if self.kind == "prismatic":
-            t = self.xyz + np.outer(values, _rotate(self.q_origin, self.axis))
-            return t, np.broadcast_to(self.q_origin, (n, 4))
-        if self.kind not in ("revolute", "continuous"):
-            return np.broadcast_to(self.xyz, (n, 3)), np.broadcast_to(self.q_origin, (n, 4))
-        half = 0.5 * values
-        qa = np.empty((n, 4))
-        qa[:, :3] = np.outer(np.sin(half), self.axis)
-        qa[:, 3] = np.cos(half)
-        return np.broadcast_to(self.xyz, (n, 3)), quat_mul(self.q_origin, qa)
-
-
 class RerunSink:
     """Write tick rows into ``run_dir/filename`` as a Rerun recording (see the module docstring).
 
@@ -230,7 +151,7 @@ class RerunSink:
         self.viewer_every = max(1, int((serve or {}).get("every", 10))) if serve else 1
         self._to_file = self._to_viewer = True
         self._viewer_memo = (None, True)  # the viewer pass's own (last status, frozen joints pending)
-        self._status_labels = _status_labels()
+        self._status_labels = status_labels()
 
         text = meta["urdf_text"]
         self.robot = Robot.from_urdf_string(text, meta["ee_frame"], freeze=tuple(meta.get("freeze", ())))
@@ -294,11 +215,11 @@ class RerunSink:
 
     def _map_joints(self, tree: UrdfTree) -> None:
         """Which q entries drive which URDF joint: Pinocchio's reduced model (nq == 2: continuous)."""
-        joints = [_Joint(j) for j in tree.joints()]
+        joints = [UrdfJoint(j) for j in tree.joints()]
         by_name = {j.name: j for j in joints}
         model = self.robot.model
         self._joints = joints
-        self._moving: list[tuple[_Joint, int, int]] = []
+        self._moving: list[tuple[UrdfJoint, int, int]] = []
         for jid in range(1, model.njoints):
             name, jm = model.names[jid], model.joints[jid]
             if name not in by_name:
@@ -401,7 +322,7 @@ class RerunSink:
         radius = max(0.002, 0.012 * reach)
         used: set[str] = set()
         for link in [self.root_frame] + [j.child for j in self._joints]:
-            ent = _entity_name(link)
+            ent = entity_name(link)
             while ent in used:
                 ent += "_"
             used.add(ent)
@@ -560,7 +481,7 @@ class RerunSink:
             trans[:, k], quat[:, k] = joint.transforms(values)
         quat *= np.where(quat[..., 3:] < 0, -1.0, 1.0)  # w >= 0, as on the MCAP's /tf
         self._send_transform(TF, index(np.repeat(pos, nj)), trans.reshape(-1, 3), quat.reshape(-1, 4),
-                             _repeat(self._tf_parents, m * nj), _repeat(self._tf_children, m * nj))
+                             repeat_utf8(self._tf_parents, m * nj), repeat_utf8(self._tf_children, m * nj))
         if self._frozen_pending and self._frozen:
             tq = [j.transforms([j.locked_value()]) for j in self._frozen]
             self._send_transform(TF, index(np.repeat(pos[:1], len(self._frozen))),
@@ -595,7 +516,7 @@ class RerunSink:
             return
         order = np.argsort(i, kind="stable")  # tick-major; ee, target, reference, goal within a tick
         self._send_transform(FRAMES_ENTITY, index(pos[i[order]]), np.concatenate(ps)[order],
-                             np.concatenate(qs)[order], _repeat((self.root_frame,), len(i)),
+                             np.concatenate(qs)[order], repeat_utf8((self.root_frame,), len(i)),
                              _FRAME_IDS.take(pa.array(np.concatenate(which)[order])))
 
     def _write_status_events(self, status: np.ndarray, index) -> None:

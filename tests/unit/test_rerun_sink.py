@@ -24,7 +24,8 @@ from rerun.chunk import RrdReader
 from rerun.urdf import UrdfTree
 
 from teleop.control.controller import Status
-from teleop.record.rerun_sink import RerunSink, quat_mul
+from teleop.pose import quat_mul
+from teleop.record.rerun_sink import RerunSink
 from teleop.schema import empty_row
 from teleop.robot import Robot
 
