@@ -27,6 +27,19 @@ def free_tcp_port() -> int:
     return free_port(socket.SOCK_STREAM)
 
 
+def wait_first_tick(proc) -> str:
+    """Read a started `teleop run`'s stderr up to its first-tick line (the recorder may print lines before it);
+    returns what was read. Fails with everything it printed when the run ended first."""
+    seen = []
+    while True:
+        line = proc.stderr.readline()
+        seen.append(line)
+        if "first tick" in line or not line:
+            break
+    assert "first tick" in line, "".join(seen) + proc.stderr.read()
+    return "".join(seen)
+
+
 def circle_source(robot, q0, clock, mode="absolute", radius=0.1, period=8.0, seed=0) -> ScriptedSource:
     """A 60 Hz scripted circle (+-3 ms jitter) that starts at the end effector of q0, its orientation held."""
     p0, quat0 = pq_from_se3(robot.fk(q0))

@@ -416,7 +416,7 @@ class Controller:
 
 
 _MODES = (TRACK, HOLD, HALT)  # the kernel's mode codes
-_TASK_IDS = {"pose": 0, "position": 1, "weighted-pose": 2}  # the kernel's task codes (LIVE_TASKS)
+_TASK_IDS = {name: i for i, name in enumerate(LIVE_TASKS)}  # the kernel's task codes (its enum Task)
 _KINDS = {"interpolated": 0, "extrapolated": 1, "held": 2, "none": 3}
 _STATUSES = tuple(Status)
 

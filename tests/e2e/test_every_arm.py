@@ -180,3 +180,50 @@ def test_a_five_joint_run_records_its_task_and_replays_bit_identically(tmp_path,
     rep = subprocess.run(TELEOP + ["replay", str(tmp_path / "run"), "--strict", "--json"], capture_output=True,
                          text=True, timeout=180)
     assert rep.returncode == 0, rep.stdout[-2000:] + rep.stderr
+
+
+@pytest.mark.parametrize("kernel", ["off", "on"] if K.available() else ["off"])
+def test_the_position_task_is_not_halted_by_a_wrist_singularity(kernel):
+    """UR5 with its wrist singular (q5 = 0: the pose measure is 2e16) and its position well conditioned (3.1): the
+    position task measures the linear rows only, so a reachable position target 5 cm away is reached without a
+    singular slowdown or halt; the pose task, from the same start and with the same target, halts."""
+    import pinocchio as pin
+    from teleop.control.controller import Status
+    from teleop.control.pipeline import Pipeline
+    from teleop.sim import SimulatedArm
+    from teleop.target import Target
+
+    robot = robots.load("ur5")
+    q0 = np.array([0.0, -1.2, 1.6, -1.9, 0.0, 0.0])
+    assert robot.conditioning(q0) > 1e12
+    T0 = robot.fk(q0)
+    quat = pin.Quaternion(T0.rotation).coeffs().copy()
+    seen, reached, first = {}, {}, {}
+    for task in ("position", "pose"):
+        ctl = Controller(robot, ControllerParams(task=task, kernel=kernel, resume_distance_m=1.0))
+        pipe = Pipeline(ctl, SimulatedArm(robot, q0, 0.001))
+        statuses = []
+        for k in range(3000):  # the target slides 5 cm sideways over 1 s, then stays
+            t = k * 0.001
+            p = T0.translation + np.array([0.0, 0.05 * min(1.0, k / 1000), 0.0])
+            target = Target("s", k // 16, t, t, "absolute", True, p, quat) if k % 16 == 0 else None
+            statuses.append(pipe.step(target, t)[2])
+            if k == 0:
+                first[task] = pipe.state.cond_prev  # the measure at the singular start, on the first tracked tick
+        seen[task] = set(statuses)
+        reached[task] = float(np.linalg.norm(robot.fk(pipe.q).translation - p))
+    # numpy: the measure itself; the kernel: it, or below the thresholds its certified upper bound (METHODS)
+    c3 = _cond3(robot, q0)
+    if kernel == "off":
+        assert first["position"] == pytest.approx(c3, rel=1e-9), first
+    assert c3 * (1 - 1e-9) <= first["position"] < ControllerParams().cond_slowdown, (c3, first)
+    assert first["pose"] == float("inf"), first
+    assert reached["position"] <= 1e-4, reached
+    assert not {Status.SINGULAR_SLOWDOWN, Status.SINGULAR_HALT} & seen["position"], seen["position"]
+    assert Status.SINGULAR_HALT in seen["pose"], seen["pose"]
+
+
+def _cond3(robot, q) -> float:
+    """The condition number of the length-scaled linear rows of the end-effector Jacobian at q."""
+    s = np.linalg.svd(robot.scaled_jacobian(robot.fk_jacobian(q)[1])[:3], compute_uv=False)
+    return float(s[0] / s[-1])

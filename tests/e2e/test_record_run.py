@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from conftest import NO_RT
+from helpers import wait_first_tick
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
@@ -32,14 +33,7 @@ def _segments(pid):
 def _start(out, *args, preexec=None, new_group=False):
     proc = subprocess.Popen(TELEOP + ["run", *NO_RT, "--json", "--out", str(out), *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, preexec_fn=preexec, start_new_session=new_group)
-    seen = []
-    while True:   # the recorder may report a failing sink before the first tick
-        line = proc.stderr.readline()
-        seen.append(line)
-        if "first tick" in line or not line:
-            break
-    assert "first tick" in line, "".join(seen) + proc.stderr.read()
-    proc.early_stderr = "".join(seen)
+    proc.early_stderr = wait_first_tick(proc)
     return proc
 
 

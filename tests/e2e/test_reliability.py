@@ -34,7 +34,7 @@ import pinocchio as pin
 import pytest
 
 from conftest import NO_RT, NO_RT_SET
-from helpers import TELEOP, free_udp_port
+from helpers import TELEOP, free_udp_port, wait_first_tick
 from teleop.control.controller import HALT, HOLD, TRACK, Controller, ControllerParams, Status
 from teleop.control.pipeline import Pipeline
 from teleop.control.safety import ee_speed_excess
@@ -66,13 +66,7 @@ def _start_run(port: int, duration: float, out: Path, *extra: str) -> subprocess
     proc = subprocess.Popen(TELEOP + ["run", "--source", f"udp://127.0.0.1:{port}", "--duration", str(duration),
                                       "--json", "--out", str(out), "--set", "record.rerun=false", *NO_RT, *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    seen = []
-    while True:  # the recorder may print lines before the first tick
-        line = proc.stderr.readline()
-        seen.append(line)
-        if "first tick" in line or not line:
-            break
-    assert "first tick" in line, "".join(seen) + proc.stderr.read()
+    wait_first_tick(proc)
     if _udp_queue(port) is None:  # the sender paces itself on /proc/net/udp (Linux)
         proc.kill()
         proc.communicate()

@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import sys
 import time
 import warnings
 
@@ -19,7 +18,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from test_reliability import check_accounting, check_every_tick, check_modes  # the UDP tests' own rules
-from helpers import TELEOP, free_tcp_port, free_udp_port
+from helpers import TELEOP, free_tcp_port, free_udp_port, wait_first_tick
 from teleop.errors import InputError, TeleopError
 from teleop.schema import empty_row
 from teleop.record.zenoh_sink import ZenohStateSink, decode_state
@@ -370,13 +369,7 @@ def _start_run(port, out, *extra, key="teleop/e2e/target", listen=True):
     proc = subprocess.Popen(TELEOP + ["run", "--source", f"zenoh:{key}", *at, "--duration", "0", "--json", "--out",
                                       str(out), "--set", "record.rerun=false", "--set", "loop.realtime=false", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    seen = []
-    while True:  # the recorder may print lines before the first tick
-        line = proc.stderr.readline()
-        seen.append(line)
-        if "first tick" in line or not line:
-            break
-    assert "first tick" in line, "".join(seen) + proc.stderr.read()
+    wait_first_tick(proc)
     return proc
 
 
