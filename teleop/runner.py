@@ -205,9 +205,6 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     rate = cfg.loop.rate_hz
     duration = cfg.run.duration_s or None
     n_max = int((duration or 3600.0) * rate) + 2
-    err_p = np.full(n_max, np.nan)
-    err_r = np.full(n_max, np.nan)
-    delays = np.full(n_max, np.nan)
     status_counts = np.zeros(len(Status), np.int64)
     events = {"hold": 0, "halt": 0, "resume": 0}
     stop = {"flag": False, "signal": None}
@@ -222,6 +219,9 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     put = rec.put if rec is not None else None
     loop = FixedRateLoop(rate, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
                          priority=cfg.loop.priority, cpu=loop_cpu(cfg), on_first_tick=on_first_tick)
+    native = native_loop(cfg, pipe, n_max, on_first_tick)  # None: the Python loop (FixedRateLoop, tick below)
+    # per deadline: the tracking errors and receive -> applied delays (the native loop keeps its own, in C++)
+    err_p, err_r, delays = (np.full(0 if native is not None else n_max, np.nan) for _ in range(3))
 
     def tick(k: int, t: float) -> None:
         target = src.poll()
@@ -264,7 +264,12 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
             loop.probe()
         if rec is not None:  # started before the loop thread turns SCHED_FIFO and is pinned (never inherited)
             rec.start()
-        stats = loop.run(tick, duration_s=duration, max_ticks=n_max - 1, should_stop=lambda: stop["flag"])
+        if native is not None:
+            stats = _run_native(native, src, rec, duration, n_max, stop, last, events)
+            err_p, err_r, delays = native.results.err_p, native.results.err_r, native.results.delay
+            status_counts[:] = native.results.status_counts[:len(status_counts)]
+        else:
+            stats = loop.run(tick, duration_s=duration, max_ticks=n_max - 1, should_stop=lambda: stop["flag"])
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -277,6 +282,7 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     if r.start is not None:
         summary["start_pose"] = r.start_summary()
     summary["pipeline"] = "compiled" if isinstance(pipe, CompiledPipeline) else "python"
+    summary["loop"] = "native" if native is not None else "python"
     summary["faults"] = int(pipe.state.faults)
     summary["fault"] = pipe.state.fault
     summary["fault_tick"] = last["fault_tick"]
@@ -303,6 +309,58 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
             summary.setdefault("errors", []).append(f"cannot write the run folder {out_dir}: {exc}")
         summary["out"] = str(out_dir)
     return summary
+
+
+def native_loop(cfg: Config, pipe, n_max: int, on_first_tick):
+    """The native loop thread (teleop.control.native_loop) for the compiled chain, unless TELEOP_LOOP_PYTHON=1 or
+    the chain runs in Python (then None: FixedRateLoop ticks the Python way, the reference)."""
+    from teleop.ik import kernel as kernel_mod
+
+    if not isinstance(pipe, CompiledPipeline) or kernel_mod.loop_python():
+        return None
+    from teleop.control.native_loop import NativeLoop
+
+    return NativeLoop(pipe, cfg.loop.rate_hz, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
+                      priority=cfg.loop.priority, cpu=loop_cpu(cfg), n_max=n_max, on_first_tick=on_first_tick)
+
+
+def _run_native(native, src, rec, duration, n_max: int, stop: dict, last: dict, events: dict):
+    """The run on the native loop: a Feeder thread hands the source's accepted targets to it, the main thread
+    supervises (faults printed once, targets inhibited when the log fails, the stop flag of the signal handlers)
+    and, after it ended, the counts are brought back to what the Python loop's tick keeps (last, events)."""
+    from teleop.control.native_loop import Feeder
+
+    if rec is not None:
+        native.attach_ring(*rec.ring_arrays(), owner=rec)
+    feeder = Feeder(src, native)
+    seen = {"fault": False, "checks": 0}
+
+    def supervise():
+        if native.faults and not seen["fault"]:
+            seen["fault"] = True
+            fault = native._pipe.state.fault or ""
+            print(f"teleop run: controller fault, the arm is halted:\n{fault}", file=sys.stderr,
+                  end="" if fault.endswith("\n") else "\n", flush=True)
+        if rec is not None and (rec.sink_errors or not rec.alive):
+            native.inhibit()
+
+    feeder.start()
+    try:
+        stats = native.run(duration_s=duration, max_ticks=n_max - 1, should_stop=lambda: stop["flag"],
+                           supervise=supervise)
+    finally:
+        feeder.stop()
+        if rec is not None:
+            rec.producer_done()
+    res = native.results
+    native.adjust_counters(src.counters)
+    last["n"], last["fault_tick"] = res.ticks, res.fault_tick
+    events.update(res.events)
+    if res.log_failed_tick is not None:
+        events["log_failed_tick"] = res.log_failed_tick
+    if feeder.error is not None:
+        print(f"teleop run: the target feeder failed, no targets after it: {feeder.error!r}", file=sys.stderr)
+    return stats
 
 
 def _read_json(path: Path) -> dict:

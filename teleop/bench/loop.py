@@ -1,141 +1,205 @@
-"""``bench_loop``: the real live loop (``teleop.runner.run``, scripted figure-8) and the loop alone (an empty
-tick), as FixedRateLoop measured them: missed deadlines, wake lateness, compute time; with ``record=True`` the
-live loop records (both sinks, a temporary run folder) and the result adds the records written, dropped and
-lost."""
+"""``bench_loop``: the live loop (``teleop.runner.run``, scripted figure-8) on the native loop thread and on
+FixedRateLoop, and the C floor (the native wait with a no-op tick), interleaved in rotations within one run: missed
+deadlines, wake lateness, compute time, the host's steal; with ``record=True`` the live loops record (both sinks,
+a temporary run folder) and the result adds the records written, dropped and lost."""
 
 from __future__ import annotations
 
 import math
 import os
 import tempfile
+import time
 from pathlib import Path
 
+import numpy as np
+
 from teleop.bench.common import _bench_config, _children_cpu_s, _file_sizes, _nan_none, _say
-from teleop.control.loop import FixedRateLoop
 from teleop.errors import InputError
 from teleop.record.fingerprint import machine_info
 from teleop.robots import resolve as resolve_robot
 from teleop.runner import loop_cpu, run as run_live
 
-LOOP_GOAL_MISSED = 0           # bench_loop's goal: no missed deadline ...
-LOOP_GOAL_P999_US = 100.0      # ... and wake lateness p99.9 <= 100 us (1 kHz, 60 s, idle machine)
-LOOP_GOAL_DROPS = 0            # ... and, recording, no dropped (or lost) record
+VARIANTS = ("native", "python", "floor")  # the live loop on the native thread, on FixedRateLoop, the C floor
+GOAL_COMPUTE_US = {1000.0: (10.0, 30.0), 4000.0: (None, 50.0)}  # rate -> (p50, p99) bound on the native loop
+GOAL_DROPS = 0                 # recording: no dropped (or lost) record
+MIN_ROTATIONS = 6
 
 
-def _loop_goal(missed: int, p999_us) -> bool:
-    return missed <= LOOP_GOAL_MISSED and p999_us is not None and p999_us <= LOOP_GOAL_P999_US
+def missed_bound(floor_missed: int) -> float:
+    """The native loop's missed-deadline bound: the floor's count (the same wait with a no-op tick, over the same
+    rotations) + 3 sqrt(floor) + 3: what the host's steal alone explains, with a Poisson allowance."""
+    return floor_missed + 3.0 * math.sqrt(floor_missed) + 3.0
 
 
-def _record_goal(rec: dict) -> bool:
-    """Every row put was written by every sink: no drop, nothing lost, no sink error."""
-    return (rec.get("drops") == LOOP_GOAL_DROPS and not rec.get("lost") and not rec.get("sink_errors")
-            and rec.get("written") == rec.get("rows"))
+def _steal_ticks() -> int | None:
+    """The machine's steal time so far (USER_HZ ticks, /proc/stat's cpu line, 8th value), or None."""
+    try:
+        with open("/proc/stat") as fh:
+            cols = fh.readline().split()
+        return int(cols[8]) if cols[0] == "cpu" and len(cols) > 8 else None
+    except (OSError, ValueError, IndexError):
+        return None
 
 
-def _empty_loop(cfg, rate_hz: float, duration_s: float, say) -> dict:
-    """bench_loop's "empty" variant: FixedRateLoop.run with a no-op tick and the loop settings of `cfg`."""
-    load1 = os.getloadavg()[0]
-    say(f"empty loop (no-op tick) at {rate_hz:g} Hz for {duration_s:g} s (load {load1:.2f}) ...")
-    loop = FixedRateLoop(rate_hz, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
-                         priority=cfg.loop.priority, cpu=loop_cpu(cfg))
-    st = loop.run(lambda k, t: None, duration_s=duration_s)
-    v = {
-        "ticks": st.executed_ticks, "deadlines": st.deadline_index + 1, "missed_deadlines": st.missed_deadlines,
-        "lateness_us": {"p50": _nan_none(st.lateness_p50_us), "p99": _nan_none(st.lateness_p99_us),
-                        "p99.9": _nan_none(st.lateness_p999_us), "max": _nan_none(st.lateness_max_us)},
-        "compute_us": {"p50": _nan_none(st.compute_p50_us), "p99": _nan_none(st.compute_p99_us),
-                       "p99.9": _nan_none(st.compute_p999_us), "max": _nan_none(st.compute_max_us)},
-        "scheduler": st.scheduler, "affinity": st.affinity, "memory_locked": st.memory_locked,
-        "realtime_fallback": st.realtime_fallback,
-        "load1_before": load1}
-    say(f"empty loop: {st.executed_ticks} ticks of {st.deadline_index + 1} deadlines, {st.missed_deadlines} "
-        f"missed, lateness p99.9 {st.lateness_p999_us:.1f} us")
+def _stats_dict(st) -> dict:
+    return {"ticks": st.executed_ticks, "deadlines": st.deadline_index + 1, "missed_deadlines": st.missed_deadlines,
+            "lateness_us": {"p50": _nan_none(st.lateness_p50_us), "p99": _nan_none(st.lateness_p99_us),
+                            "p99.9": _nan_none(st.lateness_p999_us), "max": _nan_none(st.lateness_max_us)},
+            "compute_us": {"p50": _nan_none(st.compute_p50_us), "p99": _nan_none(st.compute_p99_us),
+                           "p99.9": _nan_none(st.compute_p999_us), "max": _nan_none(st.compute_max_us)},
+            "scheduler": st.scheduler, "affinity": st.affinity, "memory_locked": st.memory_locked,
+            "realtime_fallback": st.realtime_fallback}
+
+
+def _floor(cfg, rate_hz: float, duration_s: float) -> dict:
+    """The C floor: the native loop's own wait (clock_nanosleep + spin) with a no-op tick and cfg's loop settings."""
+    from teleop.control.native_loop import NativeLoop
+
+    loop = NativeLoop(None, rate_hz, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
+                      priority=cfg.loop.priority, cpu=loop_cpu(cfg))
+    return _stats_dict(loop.run(duration_s=duration_s))
+
+
+def _live(cfg, name: str, record: bool) -> dict:
+    """`teleop run` (runner.run) for cfg's duration: on the native loop, or on FixedRateLoop (TELEOP_LOOP_PYTHON=1,
+    the reference); recording both sinks into a temporary folder when `record`."""
+    old = os.environ.get("TELEOP_LOOP_PYTHON")
+    os.environ["TELEOP_LOOP_PYTHON"] = "1" if name == "python" else "0"
+    try:
+        if not record:
+            return _live_result(run_live(cfg, out_dir=None), None, None)
+        with tempfile.TemporaryDirectory(prefix="teleop-bench-loop-") as tmp:
+            out = Path(tmp) / "run"
+            cpu0 = _children_cpu_s()
+            s = run_live(cfg, out_dir=out)
+            return _live_result(s, _children_cpu_s() - cpu0, _file_sizes(out))  # the writer: joined by stop()
+    finally:
+        if old is None:
+            os.environ.pop("TELEOP_LOOP_PYTHON", None)
+        else:
+            os.environ["TELEOP_LOOP_PYTHON"] = old
+
+
+def _live_result(s: dict, writer_cpu_s, sizes) -> dict:
+    v = {k: s[k] for k in ("ticks", "deadlines", "missed_deadlines", "scheduler", "affinity", "memory_locked",
+                           "realtime_fallback", "status_counts", "loop")}
+    v["lateness_us"] = {k: _nan_none(x) for k, x in s["lateness_us"].items()}
+    v["compute_us"] = {k: _nan_none(x) for k, x in s["compute_us"].items()}
+    if sizes is not None:
+        rec = s.get("record") or {}
+        v["record"] = {"rows": rec.get("rows"), "written": rec.get("written"), "drops": rec.get("drops"),
+                       "lost": rec.get("lost"), "sink_errors": rec.get("sink_errors"), "sinks": rec.get("sinks"),
+                       "bytes": sizes, "writer_cpu_s": writer_cpu_s, "errors": s.get("errors", [])}
     return v
+
+
+def _pool(segments: list[dict], steal: int | None, hz: float, wall_s: float) -> dict:
+    """One variant over its segments: counts summed; p50 the median of the segments' p50, p99 / p99.9 / max the
+    worst segment's (conservative: the segments' samples are not pooled); steal over the variant's segments."""
+    def pct(key: str) -> dict:
+        vals = {q: [x[key][q] for x in segments if x[key][q] is not None] for q in ("p50", "p99", "p99.9", "max")}
+        return {q: (None if not v else float(np.median(v)) if q == "p50" else max(v)) for q, v in vals.items()}
+
+    first = segments[0]
+    v = {"ticks": sum(x["ticks"] for x in segments), "deadlines": sum(x["deadlines"] for x in segments),
+         "missed_deadlines": sum(x["missed_deadlines"] for x in segments), "segments": len(segments),
+         "lateness_us": pct("lateness_us"), "compute_us": pct("compute_us"),
+         "steal_ms": None if steal is None else 1e3 * steal / hz,
+         "steal_share": None if steal is None or wall_s <= 0 else steal / hz / wall_s / (os.cpu_count() or 1),
+         **{k: first[k] for k in ("scheduler", "affinity", "memory_locked", "realtime_fallback")}}
+    if "status_counts" in first:
+        v["status_counts"] = {}
+        for x in segments:
+            for k, n in x["status_counts"].items():
+                v["status_counts"][k] = v["status_counts"].get(k, 0) + n
+        v["loop"] = first["loop"]
+    if "record" in first:
+        recs = [x["record"] for x in segments]
+        v["record"] = {k: sum(int(r.get(k) or 0) for r in recs) for k in ("rows", "written", "drops", "lost",
+                                                                           "sink_errors")}
+        v["record"]["writer_cpu_s"] = sum(r["writer_cpu_s"] for r in recs)
+        v["record"]["bytes"] = {f: sum(r["bytes"].get(f, 0) for r in recs) for f in recs[0]["bytes"]}
+        v["record"]["errors"] = [e for r in recs for e in r["errors"]]
+    return v
+
+
+def _goals(variants: dict, rate_hz: float, record: bool) -> dict:
+    """Whether the native loop met the issue's goals in this run: compute p50 / p99 at the rate's bounds, missed
+    deadlines within missed_bound(floor), and, recording, no record dropped or lost."""
+    nat, floor = variants["native"], variants["floor"]
+    p50_max, p99_max = GOAL_COMPUTE_US.get(float(rate_hz), (None, None))
+    bound = missed_bound(floor["missed_deadlines"])
+    g = {"compute_p50_us_max": p50_max, "compute_p99_us_max": p99_max, "missed_max": bound,
+         "missed_met": nat["missed_deadlines"] <= bound}
+    c = nat["compute_us"]
+    g["compute_met"] = ((p50_max is None or (c["p50"] is not None and c["p50"] <= p50_max))
+                        and (p99_max is None or (c["p99"] is not None and c["p99"] <= p99_max)))
+    if record:
+        r = nat["record"]
+        g["dropped_records"] = GOAL_DROPS
+        g["record_met"] = r["drops"] == GOAL_DROPS and not r["lost"] and not r["sink_errors"] and r["written"] == r["rows"]
+    g["met"] = all(v for k, v in g.items() if k.endswith("_met"))
+    return g
 
 
 def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = "dls", *, record: bool = False,
                realtime: bool | str = "auto", cpu: int | str | None = "auto", urdf: str | None = None,
-               ee: str | None = None,
-               progress: bool = True) -> dict:
-    """The real live loop, then the loop alone, each for duration_s at rate_hz, as FixedRateLoop measured them.
+               ee: str | None = None, rotations: int = MIN_ROTATIONS, progress: bool = True) -> dict:
+    """The live loop on the native thread, on FixedRateLoop (the reference) and the C floor, interleaved.
 
-    1. "controller": ``teleop.runner.run`` with the `teleop run` defaults, a scripted figure-8 source, the
-       IK `method`, no run folder: source poll, shaping, Controller.tick and the simulated arm every tick.
-       With `record`, "recorded" instead: the same with a run folder in a temporary directory and both sinks
-       on (record.mcap, record.rerun; the other record.* defaults), so every tick also fills a row and puts
-       it into the Recorder's ring, and the writer process encodes MCAP and Rerun meanwhile.
-    2. "empty": ``FixedRateLoop.run`` with a no-op tick and the same loop settings (spin margin, realtime,
-       cpu): the loop's own floor (sleep, spin, wake-up on this machine).
-    Per variant: executed ticks, deadlines, missed deadlines (executed + missed == deadlines), wake
-    lateness p50/p99/p99.9/max (us), compute p50/p99/p99.9/max (us), the scheduler and CPU affinity
-    obtained, the 1-minute load average before it ran, and whether the goal (0 missed deadlines and
-    lateness p99.9 <= 100 us; recording, also 0 dropped records and every row written by every sink) was
-    met. "recorded" adds ``record``: rows put, rows written, drops, lost, sink errors, per sink rows, the
-    files' sizes and bytes per tick, and the writer process's CPU time. `realtime` and `cpu` are loop.realtime
-    and loop.cpu ("auto": SCHED_FIFO, memory lock and pinning where granted; True: required, InputError when
-    refused; False: none; cpu None = -1, no pinning); each variant says what was obtained (scheduler,
-    affinity, memory_locked) and why not (realtime_fallback).
+    Variants, each for duration_s in all, run in `rotations` segments of duration_s / rotations, the order
+    rotated every round (native, python, floor; python, floor, native; ...) so that the host's load and steal
+    fall on all three alike:
+    - "native": ``teleop.runner.run`` (scripted figure-8, the IK `method`) on the native loop thread;
+    - "python": the same on FixedRateLoop (TELEOP_LOOP_PYTHON=1), the reference;
+    - "floor": the native loop's wait (clock_nanosleep to the deadline minus the spin margin, then a spin) with a
+      no-op tick: what this machine allows, measured beside the others.
+    With `record`, native and python record both sinks (MCAP + Rerun) into a temporary folder.
+    Per variant: ticks, deadlines, missed deadlines (summed), wake lateness and compute p50 / p99 / p99.9 / max
+    (us; p50 the median of the segments', the others the worst segment's), the host's steal time over its
+    segments (/proc/stat), the scheduling obtained; recording, rows written / dropped / lost, the writer's CPU.
+    ``goal``: the native loop's compute bounds at this rate (GOAL_COMPUTE_US), missed <= missed_bound(floor) and,
+    recording, nothing dropped. `realtime`, `cpu`: loop.realtime and loop.cpu (as `teleop run`'s).
     """
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise InputError(f"duration_s must be a positive number of seconds, got {duration_s!r}")
-    sets = {"source.kind": "scripted", "source.trajectory": "figure8", "run.duration_s": float(duration_s),
+    if type(rotations) is not int or rotations < 1:
+        raise InputError(f"rotations must be an int >= 1, got {rotations!r}")
+    seg = duration_s / rotations
+    sets = {"source.kind": "scripted", "source.trajectory": "figure8", "run.duration_s": float(seg),
             "loop.rate_hz": float(rate_hz), "ik.method": method, "loop.realtime": realtime,
             "loop.cpu": -1 if cpu is None else cpu}
     if record:
         sets |= {"record.mcap": True, "record.rerun": True}
     cfg = _bench_config(sets, urdf, ee)
     say = _say("bench loop", progress)
-
-    variants = {}
-    name = "recorded" if record else "controller"
+    segments = {n: [] for n in VARIANTS}
+    steal = {n: 0 for n in VARIANTS}
+    wall = {n: 0.0 for n in VARIANTS}
     load1 = os.getloadavg()[0]
-    say(f"{name} loop ({method}, scripted figure8{', MCAP + Rerun recording' if record else ''}) at "
-        f"{rate_hz:g} Hz for {duration_s:g} s (load {load1:.2f}) ...")
-    if record:
-        with tempfile.TemporaryDirectory(prefix="teleop-bench-loop-") as tmp:
-            out = Path(tmp) / "run"
-            cpu0 = _children_cpu_s()
-            s = run_live(cfg, out_dir=out)
-            writer_cpu_s = _children_cpu_s() - cpu0  # the writer is joined by Recorder.stop()
-            sizes = _file_sizes(out)
-    else:
-        s = run_live(cfg, out_dir=None)
-    v = variants[name] = {
-        "ticks": s["ticks"], "deadlines": s["deadlines"], "missed_deadlines": s["missed_deadlines"],
-        "lateness_us": {k: _nan_none(x) for k, x in s["lateness_us"].items()},
-        "compute_us": {k: _nan_none(x) for k, x in s["compute_us"].items()},
-        "scheduler": s["scheduler"], "affinity": s["affinity"], "memory_locked": s["memory_locked"],
-        "realtime_fallback": s["realtime_fallback"], "stopped_by": s["stopped_by"],
-        "load1_before": load1, "tracking_error_m": s["tracking_error_m"], "status_counts": s["status_counts"],
-        "source": s["source"]}
-    say(f"{name} loop: {s['ticks']} ticks of {s['deadlines']} deadlines, {s['missed_deadlines']} missed, "
-        f"lateness p99.9 {s['lateness_us']['p99.9']:.1f} us")
-    if record:
-        rec = s.get("record") or {}
-        rows = int(rec.get("rows") or 0)
-        v["record"] = {"rows": rec.get("rows"), "written": rec.get("written"), "drops": rec.get("drops"),
-                       "lost": rec.get("lost"), "sink_errors": rec.get("sink_errors"), "sinks": rec.get("sinks"),
-                       "bytes": sizes, "bytes_per_tick": {f: b / rows for f, b in sizes.items()} if rows else {},
-                       "writer_cpu_s": writer_cpu_s, "errors": s.get("errors", [])}
-        say(f"recorded: {rec.get('rows')} rows put, {rec.get('written')} written, {rec.get('drops')} dropped, "
-            f"{rec.get('lost')} lost")
-
-    variants["empty"] = _empty_loop(cfg, rate_hz, duration_s, say)
-    for v in variants.values():
-        v["goal_met"] = _loop_goal(v["missed_deadlines"], v["lateness_us"]["p99.9"])
-        if "record" in v:
-            v["goal_met"] = v["goal_met"] and _record_goal(v["record"])
-
-    goal = {"missed_deadlines": LOOP_GOAL_MISSED, "lateness_p999_us_max": LOOP_GOAL_P999_US}
-    if record:
-        goal["dropped_records"] = LOOP_GOAL_DROPS
-    return {"benchmark": "loop", "rate_hz": float(rate_hz), "duration_s": float(duration_s), "method": method,
-            "robot": str(cfg.robot.urdf), "ee": resolve_robot(cfg.robot.urdf, cfg.robot.ee or None)[1],
+    for i in range(rotations):
+        order = VARIANTS[i % 3:] + VARIANTS[:i % 3]
+        say(f"rotation {i + 1}/{rotations}: {', '.join(order)}, {seg:g} s each at {rate_hz:g} Hz "
+            f"(load {os.getloadavg()[0]:.2f})")
+        for name in order:
+            s0, t0 = _steal_ticks(), time.monotonic()
+            segments[name].append(_floor(cfg, rate_hz, seg) if name == "floor" else _live(cfg, name, record))
+            s1 = _steal_ticks()
+            wall[name] += time.monotonic() - t0
+            steal[name] = None if s0 is None or s1 is None or steal[name] is None else steal[name] + s1 - s0
+    hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    variants = {n: _pool(segments[n], steal[n], hz, wall[n]) for n in VARIANTS}
+    for n, v in variants.items():
+        say(f"{n}: {v['ticks']} ticks of {v['deadlines']} deadlines, {v['missed_deadlines']} missed, compute p50 "
+            f"{v['compute_us']['p50']} us")
+    return {"benchmark": "loop", "rate_hz": float(rate_hz), "duration_s": float(duration_s), "rotations": rotations,
+            "method": method, "robot": str(cfg.robot.urdf), "ee": resolve_robot(cfg.robot.urdf, cfg.robot.ee or None)[1],
             "source": "scripted figure8", "record": bool(record),
             "record_settings": {k: getattr(cfg.record, k) for k in ("mcap", "rerun", "tf_every", "ring_rows",
                                                                     "flush_s")} if record else None,
             "spin_margin_s": cfg.loop.spin_margin_s, "realtime_requested": cfg.loop.realtime,
-            "cpu_requested": cfg.loop.cpu, "goal": goal, "machine": machine_info(), "variants": variants}
+            "cpu_requested": cfg.loop.cpu, "load1_before": load1, "goal": _goals(variants, rate_hz, record),
+            "machine": machine_info(), "variants": variants}
 
 
 def _mb(b) -> str:
@@ -143,7 +207,7 @@ def _mb(b) -> str:
 
 
 def format_loop_table(d: dict) -> str:
-    """A text table of a bench_loop result: one row per variant, times in us (and, recording, the records)."""
+    """A text table of a bench_loop result: one row per variant, times in us, steal, and the goals."""
     m, v = d["machine"], d["machine"]["versions"]
 
     def f(x, fmt="{:.1f}"):
@@ -152,29 +216,32 @@ def format_loop_table(d: dict) -> str:
     g = d["goal"]
     rs = d.get("record_settings")
     lines = [
-        f"Loop benchmark: {d['rate_hz']:g} Hz for {d['duration_s']:g} s per variant, method {d['method']}, "
-        f"source {d['source']}, spin margin {1e6 * d['spin_margin_s']:g} us, loop.realtime "
+        f"Loop benchmark: {d['rate_hz']:g} Hz, {d['duration_s']:g} s per variant in {d['rotations']} rotations, "
+        f"method {d['method']}, source {d['source']}, spin margin {1e6 * d['spin_margin_s']:g} us, loop.realtime "
         f"{str(d['realtime_requested']).lower()}, loop.cpu {d['cpu_requested']}"
         + (f", recording MCAP + Rerun (tf_every {rs['tf_every']}, ring {rs['ring_rows']} rows, flush "
-           f"{rs['flush_s']:g} s)" if rs else "")
-        + f"; goal: {g['missed_deadlines']} missed deadlines and wake lateness p99.9 <= "
-          f"{g['lateness_p999_us_max']:g} us"
-        + (f" and {g['dropped_records']} dropped records" if "dropped_records" in g else ""),
+           f"{rs['flush_s']:g} s)" if rs else ""),
         f"machine: {m['cpu']} x{m['cpu_count']}, {m['platform']}; python {m['python']}, numpy {v['numpy']}, "
-        f"pin {v['pin']}",
+        f"pin {v['pin']}; load1 before {d['load1_before']:.2f}",
         "",
-        f"{'variant':<11} {'ticks':>7} {'deadlines':>9} {'missed':>7} {'late p50':>9} {'p99':>7} {'p99.9':>7} "
-        f"{'max':>8} {'compute p50':>12} {'p99':>7} {'load1':>6}  {'goal':<6} scheduler, affinity, memory",
+        f"{'variant':<8} {'ticks':>7} {'deadlines':>9} {'missed':>7} {'late p50':>9} {'p99':>7} {'p99.9':>7} "
+        f"{'max':>8} {'compute p50':>12} {'p99':>7} {'max':>8} {'steal ms':>9}  scheduler, affinity, memory",
     ]
     for name, r in d["variants"].items():
         la, co = r["lateness_us"], r["compute_us"]
-        lines.append(f"{name:<11} {r['ticks']:>7} {r['deadlines']:>9} {r['missed_deadlines']:>7} "
+        lines.append(f"{name:<8} {r['ticks']:>7} {r['deadlines']:>9} {r['missed_deadlines']:>7} "
                      f"{f(la['p50']):>9} {f(la['p99']):>7} {f(la['p99.9']):>7} {f(la['max']):>8} "
-                     f"{f(co['p50']):>12} {f(co['p99']):>7} {r['load1_before']:>6.2f}  "
-                     f"{'met' if r['goal_met'] else 'MISSED':<6} {r['scheduler']}, {r['affinity']}, "
-                     f"{'locked' if r.get('memory_locked') else 'not locked'}")
-    lines.append("late: wake time - deadline, us; compute: wake to end of tick, us; load1: 1-min load average "
-                 "before the variant")
+                     f"{f(co['p50']):>12} {f(co['p99']):>7} {f(co['max']):>8} {f(r['steal_ms'], '{:.0f}'):>9}  "
+                     f"{r['scheduler']}, {r['affinity']}, {'locked' if r.get('memory_locked') else 'not locked'}")
+    lines.append("late: wake time - deadline; compute: wake to the end of the tick (the row written); us. p50: the "
+                 "median of the rotations' segments; p99, p99.9, max: the worst segment's. steal: the host's, "
+                 "/proc/stat, over the variant's segments")
+    c50, c99 = g["compute_p50_us_max"], g["compute_p99_us_max"]
+    lines.append(f"goal (native): compute p50 <= {f(c50, '{:g}')} us and p99 <= {f(c99, '{:g}')} us: "
+                 f"{'met' if g['compute_met'] else 'MISSED'}; missed deadlines <= floor + 3 sqrt(floor) + 3 = "
+                 f"{g['missed_max']:.1f}: {'met' if g['missed_met'] else 'MISSED'}"
+                 + (f"; {g['dropped_records']} dropped records: {'met' if g['record_met'] else 'MISSED'}"
+                    if "record_met" in g else ""))
     for name, r in d["variants"].items():
         if r.get("realtime_fallback"):
             lines.append(f"{name}: real time not obtained: {r['realtime_fallback']}")
@@ -182,17 +249,12 @@ def format_loop_table(d: dict) -> str:
         rec = r.get("record")
         if rec is None:
             continue
-        files = "; ".join(f"{fn} {_mb(b)} ({rec['bytes_per_tick'].get(fn, float('nan')):.0f} B/tick)"
-                          for fn, b in rec["bytes"].items())
-        sinks = ", ".join(f"{x['sink']} {x['rows']} rows, {x['lost']} lost" + (f", FAILED {x['error']}"
-                                                                              if x.get("error") else "")
-                          for x in rec.get("sinks") or [])
+        files = "; ".join(f"{fn} {_mb(b)}" for fn, b in rec["bytes"].items())
         cpu = rec.get("writer_cpu_s")
         share = f" ({100 * cpu / d['duration_s']:.0f} % of a core)" if cpu is not None else ""
-        lines.append(f"{name}: {rec['rows']} rows put, {rec['written']} written by the writer, {rec['drops']} "
-                     f"dropped, {rec['lost']} lost, {rec['sink_errors']} sink errors ({sinks}); {files}; writer "
+        lines.append(f"{name}: recorded: {rec['rows']} rows put, {rec['written']} written by the writer, "
+                     f"{rec['drops']} dropped, {rec['lost']} lost, {rec['sink_errors']} sink errors; {files}; writer "
                      f"process CPU {f(cpu)} s{share}")
         for err in rec.get("errors") or []:
             lines.append(f"{name}: error: {err}")
     return "\n".join(lines)
-

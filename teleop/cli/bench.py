@@ -44,7 +44,8 @@ def cmd_bench(args) -> int:
             raise TeleopError(f"bench loop runs one method, got --methods {args.methods!r}")
         res = bench.bench_loop(duration_s=60.0 if args.duration is None else args.duration, rate_hz=args.rate,
                                method=methods[0] if methods else "dls", record=args.record,
-                               realtime=args.realtime, cpu=args.cpu, urdf=args.robot, ee=args.ee)
+                               realtime=args.realtime, cpu=args.cpu, urdf=args.robot, ee=args.ee,
+                               rotations=args.rotations)
         _emit(args, res, bench.format_loop_table(res))
         return 0
     if args.what == "record":
@@ -126,6 +127,8 @@ def add_parser(sub) -> None:
                         "--realtime alone = true: required, exit 2 when refused; false: none)")
     s.add_argument("--cpu", default="auto", help="loop: loop.cpu, the loop thread's CPU (default auto: the last one "
                                                  "with real time on; -1: no pinning)")
+    s.add_argument("--rotations", type=int, default=6,
+                   help="loop: rounds in which native, python and floor take turns (default 6), --duration split evenly")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--methods", help="comma-separated; ik: methods, placo and/or trac-ik, or all (default: solve()'s "
                                      "dls, placo, and trac-ik when installed; all: every method that fits too); "

@@ -205,6 +205,7 @@ class FixedRateLoop:
         self.memory_locked: bool | None = None  # process memory locked during the last start()..stop()
         self.fallback_reason: str | None = None  # why realtime/cpu was not obtained, if it was not
         self._prev_sched = self._prev_affinity = None
+        self._tid = 0  # the thread whose scheduling start() sets: 0 = the calling one (NativeLoop: its thread's id)
         self._munlock = False
         self._gc_active = self._gc_unfreeze = self._gc_was_enabled = False
         self._reset()
@@ -293,10 +294,10 @@ class FixedRateLoop:
     def _release_os(self) -> None:
         if self._prev_sched is not None:
             with suppress(OSError):
-                os.sched_setscheduler(0, *self._prev_sched)
+                os.sched_setscheduler(self._tid, *self._prev_sched)
         if self._prev_affinity is not None:
             with suppress(OSError):
-                os.sched_setaffinity(0, self._prev_affinity)
+                os.sched_setaffinity(self._tid, self._prev_affinity)
         if self._munlock:
             _mlock_call("munlockall")
         self._prev_sched = self._prev_affinity = None
@@ -309,12 +310,12 @@ class FixedRateLoop:
         reasons, notes = [], []
         if want:
             try:
-                prev = (os.sched_getscheduler(0), os.sched_getparam(0))
+                prev = (os.sched_getscheduler(self._tid), os.sched_getparam(self._tid))
                 fifo = os.SCHED_FIFO
                 lo, hi = os.sched_get_priority_min(fifo), os.sched_get_priority_max(fifo)
                 prio = min(max(self.priority, lo), hi)
                 try:
-                    os.sched_setscheduler(0, fifo | _RESET_ON_FORK, os.sched_param(prio))
+                    os.sched_setscheduler(self._tid, fifo | _RESET_ON_FORK, os.sched_param(prio))
                 except OSError as exc:
                     reasons.append(f"SCHED_FIFO at priority {prio} refused ({exc.strerror or exc}; it needs "
                                    f"CAP_SYS_NICE or RLIMIT_RTPRIO >= {prio}, which is {_limit('RLIMIT_RTPRIO')})")
@@ -343,20 +344,20 @@ class FixedRateLoop:
             cpu = None
             if want:
                 try:
-                    cpu = max(os.sched_getaffinity(0))
+                    cpu = max(os.sched_getaffinity(self._tid))
                 except (OSError, AttributeError) as exc:
                     reasons.append(f"affinity unavailable ({exc!r})")
         if cpu is not None:
             try:
-                prev_aff = os.sched_getaffinity(0)
-                os.sched_setaffinity(0, {cpu})
+                prev_aff = os.sched_getaffinity(self._tid)
+                os.sched_setaffinity(self._tid, {cpu})
                 self._prev_affinity = prev_aff
             except (OSError, AttributeError) as exc:
                 reasons.append(f"affinity {{{cpu}}} refused ({getattr(exc, 'strerror', None) or exc!r})")
         with suppress(OSError, AttributeError):
-            self.scheduler = policy_name(os.sched_getscheduler(0))
+            self.scheduler = policy_name(os.sched_getscheduler(self._tid))
         with suppress(OSError, AttributeError):
-            self.affinity = sorted(os.sched_getaffinity(0))
+            self.affinity = sorted(os.sched_getaffinity(self._tid))
         if self.scheduler == "SCHED_FIFO":
             self.spin_s = min(self.spin_margin_s, FIFO_SPIN_FRACTION * self._period)
         self.fallback_reason = "; ".join(reasons + notes) or None
@@ -471,18 +472,20 @@ class FixedRateLoop:
 
     def stats(self) -> LoopStats:
         """Statistics summary (computed now; allocates, so call it outside the loop)."""
-
-        def summary(arr: np.ndarray, n: int, mx: float) -> tuple[int, float, float, float, float]:
-            m = min(n, self._history)
-            if m == 0:
-                return 0, math.nan, math.nan, math.nan, math.nan
-            p = np.percentile(arr[:m], (50.0, 99.0, 99.9)) * 1e6
-            return m, float(p[0]), float(p[1]), float(p[2]), mx * 1e6
-
-        late = summary(self._late, self._n_late, self._late_max)
-        comp = summary(self._comp, self._n_comp, self._comp_max)
+        m_late, m_comp = min(self._n_late, self._history), min(self._n_comp, self._history)
         return LoopStats(
             self._frequency, self.executed_ticks, self.deadline_index, self.missed_deadlines,
-            *late, *comp, self.gc_collections, self.scheduler,
+            *sample_summary(self._late[:m_late], self._n_late, self._late_max),
+            *sample_summary(self._comp[:m_comp], self._n_comp, self._comp_max), self.gc_collections, self.scheduler,
             None if self.affinity is None else list(self.affinity), self.memory_locked, self.fallback_reason,
         )
+
+
+def sample_summary(kept: np.ndarray, n: int, mx: float) -> tuple[int, float, float, float, float]:
+    """(samples, p50, p99, p99.9, max) in µs of a statistic's kept samples (s; numpy "linear" percentiles), n the
+    samples taken, mx their maximum (s); NaN when there is none. LoopStats's lateness and compute fields."""
+    m = min(n, len(kept))
+    if m == 0:
+        return 0, math.nan, math.nan, math.nan, math.nan
+    p = np.percentile(kept[:m], (50.0, 99.0, 99.9)) * 1e6
+    return m, float(p[0]), float(p[1]), float(p[2]), mx * 1e6

@@ -138,6 +138,16 @@ class Recorder:
         self._head = head
         return True
 
+    def ring_arrays(self) -> tuple:
+        """(header, seq, slots, HEAD, TAIL, DROPS, next head): the ring for a producer outside Python (the native
+        loop, teleop.control.native_loop.NativeLoop.attach_ring), which follows put()'s protocol; call
+        producer_done() after it stopped, before put() is used again."""
+        return self._hdr, self._seq, self._slots, HEAD, TAIL, DROPS, self._head
+
+    def producer_done(self) -> None:
+        """The outside producer stopped: put() continues from the HEAD it published."""
+        self._head = int(self._hdr[HEAD])
+
     def _check(self, row) -> None:
         if not isinstance(row, (np.ndarray, np.void)) or row.ndim != 0 or row.dtype != self.dtype:
             raise TypeError(f"put() takes a 0-d row of the recorder's dtype, got "

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ipaddress
 import os
 import math
+import select
 import socket
 import struct
 import sys
@@ -142,6 +143,15 @@ class UdpSource:
         if newest is not None:
             c.returned += 1
         return newest
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until a datagram is queued or timeout_s passes (the native loop's feeder thread). True: one is."""
+        if self._closed:
+            return False
+        try:
+            return bool(select.select([self._sock], [], [], timeout_s)[0])
+        except (OSError, ValueError):  # closed under us
+            return False
 
     def _allowed(self, addr) -> bool:
         try:

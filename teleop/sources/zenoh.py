@@ -28,6 +28,7 @@ or zenoh's own access control.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import deque
 
@@ -61,6 +62,7 @@ class ZenohSource:
         self._clock = clock
         self._stamp = clock is time.monotonic
         self._queue: deque = deque(maxlen=max_per_poll)
+        self._ready = threading.Event()  # set by the callback: wait() returns
         self._arrived = 0  # written by the callback only
         self._popped = 0  # arrival number of the last payload poll() took
         self.last_poll_s = math.nan
@@ -106,6 +108,13 @@ class ZenohSource:
         data = payload.to_bytes() if n <= MAX_DATAGRAM_BYTES else n  # an oversized one: its length only
         self._arrived += 1
         self._queue.append((self._arrived, t, data))
+        self._ready.set()
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until a payload arrived or timeout_s passes (the native loop's feeder thread). True: one did."""
+        ok = self._ready.wait(timeout_s)
+        self._ready.clear()  # before the poll that follows: a payload after this sets it again
+        return ok
 
     def poll(self) -> Target | None:
         """Take up to max_per_poll queued payloads; return the newest accepted one, or None. Never blocks."""

@@ -81,6 +81,18 @@ def _threads(pid: int) -> dict[int, tuple[str, set[int]]]:
     return out
 
 
+def _thread_named(pid: int, name: str) -> int | None:
+    """The id of process pid's thread called `name` (/proc/PID/task/TID/comm), or None."""
+    for tid in map(int, os.listdir(f"/proc/{pid}/task")):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/comm") as fh:
+                if fh.read().strip() == name:
+                    return tid
+        except OSError:
+            pass
+    return None
+
+
 def _children(pid: int) -> list[int]:
     """Every descendant process of pid, from /proc/*/stat."""
     parent = {}
@@ -228,13 +240,13 @@ def test_fifo_spin_margin_is_bounded_so_the_loop_sleeps():
 
 
 def test_bench_loop_realtime_flags(capsys):
-    assert main(["bench", "loop", "--duration", "0.05", "--realtime", "false", "--cpu", "-1", "--json"]) == 0
+    assert main(["bench", "loop", "--duration", "0.05", "--rotations", "1", "--realtime", "false", "--cpu", "-1", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["realtime_requested"] is False and d["cpu_requested"] == -1
     assert all(v["scheduler"] == "SCHED_OTHER" and v["memory_locked"] is False and v["realtime_fallback"] is None
                for v in d["variants"].values())
     granted = fifo_granted() and mlock_granted()
-    assert main(["bench", "loop", "--duration", "0.05", "--realtime", "--json"]) == (0 if granted else 2)
+    assert main(["bench", "loop", "--duration", "0.05", "--rotations", "1", "--realtime", "--json"]) == (0 if granted else 2)
     out = capsys.readouterr().out
     if granted:
         d = json.loads(out)
@@ -247,8 +259,8 @@ def test_bench_loop_realtime_flags(capsys):
 
 # ----------------------------------------------------------------------------------------- in processes
 def test_demo_loop_thread_is_fifo_writer_sender_and_helpers_are_other(tmp_path):
-    """`teleop demo` (the defaults: loop.realtime = "auto") while it runs: its loop thread SCHED_FIFO, pinned to
-    the last CPU, memory locked; every other thread, the writer process and the sender process SCHED_OTHER and
+    """`teleop demo` (the defaults: loop.realtime = "auto") while it runs: its loop thread (the native one,
+    "teleop-loop") SCHED_FIFO, pinned to the last CPU, memory locked; every other thread (the main one included), the writer process and the sender process SCHED_OTHER and
     not pinned."""
     allowed = os.sched_getaffinity(0)
     proc = subprocess.Popen(TELEOP + ["demo", "--duration", "4"], cwd=tmp_path, stdout=subprocess.PIPE,
@@ -256,13 +268,15 @@ def test_demo_loop_thread_is_fifo_writer_sender_and_helpers_are_other(tmp_path):
     try:
         _wait_line(proc.stdout, "first tick done")
         main_threads = _threads(proc.pid)
+        loop_tid = _thread_named(proc.pid, "teleop-loop")  # the native loop thread (docs/ARCHITECTURE.md)
         locked_kb = _kb("VmLck", proc.pid)
         kids = {pid: (_cmdline(pid), _threads(pid)) for pid in _children(proc.pid)}
     finally:
         out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     fifo, mlock = fifo_granted(), mlock_granted()
-    loop_policy, loop_affinity = main_threads.pop(proc.pid)  # the loop runs in the main thread
+    assert loop_tid is not None and loop_tid != proc.pid  # the loop runs on its own thread, not the main one
+    loop_policy, loop_affinity = main_threads.pop(loop_tid)
     assert (loop_policy == "SCHED_FIFO") == fifo and loop_affinity == {max(allowed)}
     assert (locked_kb > 0) == mlock
     assert {p for p, _ in main_threads.values()} <= {"SCHED_OTHER"}  # e.g. OpenBLAS's (none on one CPU)

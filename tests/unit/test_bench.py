@@ -21,10 +21,10 @@ def _lanes(methods):
 
 TICK_KEYS = {"benchmark", "robot", "ee", "nq", "nv", "dt_s", "ticks", "warmup", "seed", "settle_s", "interleave",
              "target", "controller", "placo", "timer", "machine", "methods"}
-LOOP_KEYS = {"benchmark", "rate_hz", "duration_s", "method", "source", "spin_margin_s", "goal", "machine",
-             "variants"}
+LOOP_KEYS = {"benchmark", "rate_hz", "duration_s", "rotations", "method", "source", "spin_margin_s", "goal",
+             "machine", "variants", "load1_before"}
 VARIANT_KEYS = {"ticks", "deadlines", "missed_deadlines", "lateness_us", "compute_us", "scheduler", "affinity",
-                "load1_before", "goal_met"}
+                "steal_ms", "segments"}
 
 
 def test_bench_tick_structure_and_counts(arm7):
@@ -86,27 +86,38 @@ def test_bench_tick_refuses_methods_that_do_not_fit(arm7):
 
 
 def test_bench_loop_structure_and_counts():
-    d = bench.bench_loop(duration_s=0.2, realtime=False, progress=False)
-    assert LOOP_KEYS <= set(d) and d["benchmark"] == "loop" and d["method"] == "dls"
-    assert list(d["variants"]) == ["controller", "empty"]
+    """Three variants interleaved in rotations (native, python, floor), each over the same total duration: the
+    counts add up per variant, the live variants ran on the loop they name, and the goal is judged as documented
+    (missed <= floor + 3 sqrt(floor) + 3; compute p50 / p99 at 1 kHz within 10 / 30 us)."""
+    d = bench.bench_loop(duration_s=0.3, realtime=False, rotations=3, progress=False)
+    assert LOOP_KEYS <= set(d) and d["benchmark"] == "loop" and d["method"] == "dls" and d["rotations"] == 3
+    assert list(d["variants"]) == ["native", "python", "floor"]
     for v in d["variants"].values():
-        assert VARIANT_KEYS <= set(v)
-        assert v["deadlines"] == 200  # 0.2 s at 1 kHz: deadlines 0 .. 199
+        assert VARIANT_KEYS <= set(v) and v["segments"] == 3
+        assert v["deadlines"] == 300  # 3 segments of 0.1 s at 1 kHz: deadlines 0 .. 99 each
         assert v["ticks"] + v["missed_deadlines"] == v["deadlines"]
         assert set(v["lateness_us"]) == {"p50", "p99", "p99.9", "max"}
-        assert v["goal_met"] == (v["missed_deadlines"] == 0 and v["lateness_us"]["p99.9"] <= 100.0)
-    assert sum(d["variants"]["controller"]["status_counts"].values()) == d["variants"]["controller"]["ticks"]
+    nat, py = d["variants"]["native"], d["variants"]["python"]
+    assert nat["loop"] == "native" and py["loop"] == "python"
+    assert sum(nat["status_counts"].values()) == nat["ticks"] and sum(py["status_counts"].values()) == py["ticks"]
+    g = d["goal"]
+    floor = d["variants"]["floor"]["missed_deadlines"]
+    assert g["missed_max"] == floor + 3 * floor ** 0.5 + 3 and g["missed_met"] == (nat["missed_deadlines"] <= g["missed_max"])
+    assert g["compute_met"] == (nat["compute_us"]["p50"] <= 10.0 and nat["compute_us"]["p99"] <= 30.0)
     json.dumps(d, allow_nan=False)
-    assert "controller" in bench.format_loop_table(d) and "empty" in bench.format_loop_table(d)
+    table = bench.format_loop_table(d)
+    assert all(n in table for n in ("native", "python", "floor", "goal (native)"))
     with pytest.raises(InputError):
         bench.bench_loop(duration_s=0.0, progress=False)
+    with pytest.raises(InputError):
+        bench.bench_loop(duration_s=1.0, rotations=0, progress=False)
 
 
 def test_cli_bench_tick_and_loop(capsys):
     assert main(["bench", "tick", "--ticks", "20", "--warmup", "0", "--methods", "dls", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert list(d["methods"]) == _lanes(["dls"]) + ["placo"] and d["ticks"] == 20
-    assert main(["bench", "loop", "--duration", "0.05", *NO_RT_FLAG, "--json"]) == 0
+    assert main(["bench", "loop", "--duration", "0.05", "--rotations", "1", *NO_RT_FLAG, "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert all(v["ticks"] + v["missed_deadlines"] == v["deadlines"] for v in d["variants"].values())
     assert main(["bench", "loop", "--duration", "0.05", "--methods", "dls,pinv"]) == 2
@@ -168,26 +179,27 @@ def test_bench_record_structure_and_counts():
 
 
 def test_bench_loop_records_every_tick():
-    d = bench.bench_loop(duration_s=0.2, record=True, realtime=False, progress=False)
-    assert list(d["variants"]) == ["recorded", "empty"] and d["record"] is True
+    d = bench.bench_loop(duration_s=0.2, record=True, realtime=False, rotations=1, progress=False)
+    assert list(d["variants"]) == ["native", "python", "floor"] and d["record"] is True
     assert d["goal"]["dropped_records"] == 0
-    v = d["variants"]["recorded"]
-    rec = v["record"]
-    assert rec["rows"] == v["ticks"] and rec["written"] == rec["rows"] and rec["drops"] == 0 and rec["lost"] == 0
-    assert set(rec["bytes"]) == {"run.mcap", "run.rrd"} and rec["writer_cpu_s"] >= 0
-    assert all(x["rows"] == rec["rows"] for x in rec["sinks"])
-    assert v["goal_met"] == (v["missed_deadlines"] == 0 and v["lateness_us"]["p99.9"] <= 100.0)
+    for name in ("native", "python"):
+        v = d["variants"][name]
+        rec = v["record"]
+        assert rec["rows"] == v["ticks"] and rec["written"] == rec["rows"] and rec["drops"] == 0 and rec["lost"] == 0
+        assert set(rec["bytes"]) == {"run.mcap", "run.rrd"} and rec["writer_cpu_s"] >= 0
+    assert "record" not in d["variants"]["floor"]
+    assert d["goal"]["record_met"] is True
     json.dumps(d, allow_nan=False)
-    assert "recorded:" in bench.format_loop_table(d) and "dropped records" in bench.format_loop_table(d)
+    assert "native: recorded:" in bench.format_loop_table(d) and "dropped records" in bench.format_loop_table(d)
 
 
 def test_cli_bench_record_and_loop_record(capsys):
     assert main(["bench", "record", "--puts", "50", "--paced-puts", "5", "--rows", "60", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["put"]["drops"] == 0 and len(d["writers"]) == 3 * len(bench.RECORD_BATCHES)
-    assert main(["bench", "loop", "--record", "--duration", "0.05", *NO_RT_FLAG, "--json"]) == 0
+    assert main(["bench", "loop", "--record", "--duration", "0.05", "--rotations", "1", *NO_RT_FLAG, "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
-    assert d["variants"]["recorded"]["record"]["written"] == d["variants"]["recorded"]["ticks"]
+    assert d["variants"]["native"]["record"]["written"] == d["variants"]["native"]["ticks"]
     assert main(["bench", "record", "--puts", "5", "--methods", "dls,pinv"]) == 2
 
 

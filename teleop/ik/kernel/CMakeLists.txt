@@ -46,13 +46,13 @@ get_filename_component(CMEEL_LIB "${PINOCCHIO_PARSERS}" DIRECTORY)
 message(STATUS "teleop kernel: pinocchio ${PINOCCHIO_INCLUDE}, eigen ${EIGEN_INCLUDE}, libs ${CMEEL_LIB}")
 
 # The sources (laid out as Pinocchio is): the algorithms in headers (common.hpp, stepper.hpp, robot.hpp,
-# controller.hpp, solver.hpp, sim_arm.hpp, pipeline.hpp, shaping.hpp), the bindings one file per area, module.cpp
+# controller.hpp, solver.hpp, sim_arm.hpp, pipeline.hpp, loop.hpp, shaping.hpp), the bindings one file per area, module.cpp
 # calling them. The files on Pinocchio's headers compile as ONE translation unit (a unity build, TELEOP_KERNEL_UNITY):
 # each separately would parse and instantiate Pinocchio again, a slower full build on 2 cores. module.cpp comes
 # first (it defines numpy's C API table, common.hpp). shaping_bind.cpp and frames.cpp have no Pinocchio headers
 # and stay their own units, built beside it.
 set(TELEOP_KERNEL_SOURCES module.cpp bind_step.cpp bind_robot.cpp bind_controller.cpp bind_pipeline.cpp
-    bind_solver.cpp)
+    bind_solver.cpp bind_loop.cpp)
 option(TELEOP_KERNEL_UNITY "compile the kernel's Pinocchio files as one translation unit" ON)
 # NOMINSIZE: nanobind_add_module would compile with -Os otherwise (2-3 x slower).
 nanobind_add_module(_kernel NOMINSIZE ${TELEOP_KERNEL_SOURCES} shaping_bind.cpp frames.cpp)
@@ -64,7 +64,8 @@ target_include_directories(_kernel SYSTEM PRIVATE ${NUMPY_INCLUDE} ${PINOCCHIO_I
                            ${PINOCCHIO_INCLUDE}/urdfdom)
 target_compile_definitions(_kernel PRIVATE BOOST_MPL_LIMIT_LIST_SIZE=30 BOOST_MPL_LIMIT_VECTOR_SIZE=30
                            PINOCCHIO_WITH_URDFDOM)
-target_link_libraries(_kernel PRIVATE ${PINOCCHIO_PARSERS})
+find_package(Threads REQUIRED)  # the native loop thread (loop.hpp)
+target_link_libraries(_kernel PRIVATE ${PINOCCHIO_PARSERS} Threads::Threads)
 # The runtime libraries live in the installed pin wheel's cmeel prefix, next to teleop in site-packages:
 # an rpath relative to the module, so it imports without `import pinocchio` first.
 file(RELATIVE_PATH _up "/x/teleop/ik/kernel" "/x")

@@ -14,15 +14,16 @@ kernel mirrors it operation for operation, except where the maths is computed an
 tests/equivalence/test_kernel.py checks every method per call on identical inputs, and the tick and the solve end to end.
 Beside the IK: the compiled shaping (shaping.hpp, shaping_bind.cpp), the whole replay/live chain (Pipeline,
 SimArm, the log row), and for the logs (frames.cpp) the MCAP sink's frame assembler (FrameEncoder) and a
-CRC-32 by carry-less multiplication (crc32, CRC32_CLMUL), each held to its Python/zlib reference by tests.
+CRC-32 by carry-less multiplication (crc32, CRC32_CLMUL), each held to its Python/zlib reference by tests; and the
+native loop thread (NativeLoop, loop.hpp: the live run's cycle without the GIL, teleop.control.native_loop).
 
 Choosing the path: ``resolve("auto" | "on" | "off")``. The environment variable TELEOP_NO_KERNEL=1 hides the
 compiled module (the numpy path then runs, as after a failed build). "auto" takes the kernel when it imports and otherwise
 says once, on stderr, that the numpy path is used; "on" insists (a clear error when it is missing).
 
 The package's TELEOP_* switches are read here and nowhere else: TELEOP_NO_KERNEL once, at import (NO_KERNEL: it
-decides whether the module loads); the three that take the Python or numpy path of a part that the kernel also
-runs, when that part is set up (replay_python(), pipeline_python(), mcap_numpy(): a run, or a test, may set them
+decides whether the module loads); the four that take the Python or numpy path of a part that the kernel also
+runs, when that part is set up (replay_python(), pipeline_python(), loop_python(), mcap_numpy(): a run, or a test, may set them
 after this module is imported).
 """
 
@@ -49,6 +50,12 @@ def replay_python() -> bool:
 def pipeline_python() -> bool:
     """TELEOP_PIPELINE_PYTHON=1: teleop.control.pipeline.make_pipeline never takes the compiled Pipeline."""
     return os.environ.get("TELEOP_PIPELINE_PYTHON") == "1"
+
+
+def loop_python() -> bool:
+    """TELEOP_LOOP_PYTHON=1: `teleop run` ticks in the Python FixedRateLoop (the reference), not the native loop
+    thread (teleop.control.native_loop)."""
+    return os.environ.get("TELEOP_LOOP_PYTHON") == "1"
 
 
 def mcap_numpy() -> bool:

@@ -3,7 +3,7 @@
 // code in teleop/ik and teleop/control is the readable reference; tests/test_kernel.py holds the two together.
 //
 // Laid out as Pinocchio is: the algorithms in headers (common.hpp, stepper.hpp, robot.hpp, controller.hpp,
-// solver.hpp, sim_arm.hpp, pipeline.hpp, shaping.hpp), their Python bindings one file per area (bind_*.cpp,
+// solver.hpp, sim_arm.hpp, pipeline.hpp, loop.hpp, shaping.hpp), their Python bindings one file per area (bind_*.cpp,
 // shaping_bind.cpp, frames.cpp), and this file, which only calls the bind functions. CMakeLists.txt compiles the
 // Pinocchio files as one unity translation unit (this file first: it defines numpy's API table).
 #define TELEOP_KERNEL_IMPORT_ARRAY
@@ -16,6 +16,7 @@ void bind_robot(nb::module_ &m);       // bind_robot.cpp: the robot and its task
 void bind_controller(nb::module_ &m);  // bind_controller.cpp: the controller tick (controller.hpp)
 void bind_pipeline(nb::module_ &m);    // bind_pipeline.cpp: the whole chain and its log rows (pipeline.hpp)
 void bind_solver(nb::module_ &m);      // bind_solver.cpp: the offline solve (solver.hpp)
+void bind_loop(nb::module_ &m);        // bind_loop.cpp: the native loop thread (loop.hpp)
 
 NB_MODULE(_kernel, m) {
   if (_import_array() < 0) throw nb::python_error();
@@ -27,4 +28,5 @@ NB_MODULE(_kernel, m) {
   bind_controller(m);
   bind_pipeline(m);
   bind_solver(m);
+  bind_loop(m);
 }
