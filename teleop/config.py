@@ -251,7 +251,7 @@ def _cross(values: dict, origin: dict) -> None:
 
 
 def _cross_zenoh(v: dict, require) -> None:
-    from teleop.zenoh_net import check_key, split_endpoints
+    from teleop.net.session import check_key, split_endpoints
 
     for key, wild in (("zenoh.target_key", False), ("zenoh.state_prefix", False)):
         try:

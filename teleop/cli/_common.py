@@ -43,7 +43,7 @@ def _zenoh_flags(s) -> None:
 
 def _zenoh_endpoints(args):
     """--connect / --listen / --scouting of `stream` and `watch` (zenoh only)."""
-    from teleop.zenoh_net import Endpoints
+    from teleop.net.session import Endpoints
 
     return Endpoints.client_side(args.connect, args.listen, args.scouting)
 

@@ -53,7 +53,7 @@ def _check_serve_ports(host: str, ports) -> None:
 
 def cmd_run(args) -> int:
     from teleop.runner import Run, format_summary, publishes_state, run
-    from teleop.zenoh_net import state_prefix
+    from teleop.net.session import state_prefix
 
     if args.serve and args.viewer:
         raise TeleopError("--viewer and --serve: choose one (the native viewer or the web viewer)")

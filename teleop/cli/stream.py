@@ -12,12 +12,12 @@ def cmd_stream(args) -> int:
         raise TeleopError("--connect, --listen and --scouting are for --to zenoh:KEY")
     endpoints = _zenoh_endpoints(args) if zen else None
     if args.keyboard:
-        from teleop.keyboard import run_keyboard
+        from teleop.net.keyboard import run_keyboard
 
         res = run_keyboard(args.to, rate_hz=args.rate, mode=args.mode, endpoints=endpoints)
         _emit(args, res, f"\nsent {res['sent']} targets, session {res['session']}")
         return 0
-    from teleop.sender import stream_scenario, stream_trajectory
+    from teleop.net.sender import stream_scenario, stream_trajectory
     from teleop.sources.scripted import make_trajectory
 
     if args.scenario:

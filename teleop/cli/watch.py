@@ -8,7 +8,7 @@ from teleop.cli._common import _emit, _zenoh_endpoints, _zenoh_flags
 
 
 def cmd_watch(args) -> int:
-    from teleop.watch import check_url, format_watch, watch
+    from teleop.net.watch import check_url, format_watch, watch
 
     res = watch(check_url(args.prefix), _zenoh_endpoints(args), duration_s=args.duration or None,
                 raw=sys.stdout if args.raw else None, out=sys.stderr if (args.raw or args.json) else sys.stdout,

@@ -10,7 +10,7 @@ statistics between two published rows (worst status, largest lateness and comput
 carried in the next one, so a supervisor misses nothing that the decimation skipped. close() publishes
 the last row once more with "final": true (the run has ended).
 
-The writer's zenoh session is a client of the run's own session (teleop.zenoh_net.ZenohNode), over a
+The writer's zenoh session is a client of the run's own session (teleop.net.session.ZenohNode), over a
 private unix socket: the run's session routes the state to everyone connected to it. Publishing never
 blocks (congestion control "drop": a slow network loses states, never holds the writer) and never raises
 into the recorder: a failed put is counted in `errors`; only a session that cannot be opened fails the
@@ -73,7 +73,7 @@ class ZenohStateSink:
     def __init__(self, run_dir, meta: dict, connect: str, key: str, every: int = 10, run_id: str | None = None):
         import zenoh
 
-        from teleop.zenoh_net import Endpoints, check_key, zenoh_config
+        from teleop.net.session import Endpoints, check_key, zenoh_config
 
         self.key = check_key(key, "state key")
         self.every = max(1, int(every))

@@ -34,14 +34,14 @@ from collections import deque
 from teleop.errors import InputError, TeleopError
 from teleop.target import Target
 from teleop.stream import MAX_DATAGRAM_BYTES, MAX_POSITION_M, SessionGate, StreamCounters, admit_payload
-from teleop.zenoh_net import Endpoints, check_key, open_session, parse_zenoh_url
+from teleop.net.session import Endpoints, check_key, open_session, parse_zenoh_url
 
 
 class ZenohSource:
     """Newest valid target from the payloads published on `key` since the last poll.
 
     key: the key expression (no wildcards), e.g. "teleop/arm/target".
-    session: an open zenoh.Session (the run's, teleop.zenoh_net.ZenohNode.session); close() undeclares the
+    session: an open zenoh.Session (the run's, teleop.net.session.ZenohNode.session); close() undeclares the
       subscriber and leaves the session to its owner. ZenohSource.open(key, endpoints) opens its own.
     max_per_poll: the receive buffer (newest payloads kept) and the most read per poll().
     clock, session_id (pin one sender session id; others are "wrong-session"), max_position_m (the position

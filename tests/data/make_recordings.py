@@ -6,7 +6,7 @@
 Each is a `teleop run` of a reference scenario (configs/scenarios/NAME.toml) for DURATION_S, MCAP only:
     teleop run --config configs/scenarios/NAME.toml --duration 0.6 --out tests/data/NAME --set record.rerun=false
 lossy_30hz listens on UDP (a free port instead of the scenario's, via --set source.url=...) and is fed, from the
-first tick on, by teleop.sender.stream_trajectory in this process: the scenario's documented stream (a 0.05 m
+first tick on, by teleop.net.sender.stream_trajectory in this process: the scenario's documented stream (a 0.05 m
 circle, period 4 s, relative mode, 30 Hz, 20 % loss, +-3 ms jitter, seed 1), as `teleop stream` sends it.
 0.6 s at 1 kHz is about 270 KB of MCAP. tests/unit/test_scenarios.py replays every folder here bit for bit.
 They run on the compiled kernel (ik.kernel = "auto", the default; the fingerprint says ik_kernel "compiled"): its
@@ -45,7 +45,7 @@ def record(name: str, out: Path, duration_s: float = DURATION_S, extra=()) -> su
                     str(duration_s), "--out", str(out), "--set", "record.rerun=false", *extra]
     if name != "lossy_30hz":
         return subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
-    from teleop.sender import stream_trajectory
+    from teleop.net.sender import stream_trajectory
     from teleop.sources.scripted import make_trajectory
 
     url = f"udp://127.0.0.1:{_free_port()}"

@@ -20,7 +20,7 @@ import pinocchio as pin
 import pytest
 
 from teleop.errors import InputError
-from teleop.keyboard import KeyState, apply_key, format_status, quat_to_rpy, run_keyboard, split_keys
+from teleop.net.keyboard import KeyState, apply_key, format_status, quat_to_rpy, run_keyboard, split_keys
 from teleop.sources.udp import UdpSource
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -159,7 +159,7 @@ def test_not_a_tty_is_an_input_error_and_sends_nothing():
 
 
 def test_stdin_not_a_tty_in_a_subprocess_is_an_input_error():
-    code = ("import sys\nfrom teleop.errors import InputError\nfrom teleop.keyboard import run_keyboard\n"
+    code = ("import sys\nfrom teleop.errors import InputError\nfrom teleop.net.keyboard import run_keyboard\n"
             "try:\n    run_keyboard('udp://127.0.0.1:9', max_duration_s=1.0)\n"
             "except InputError as e:\n    print('INPUTERROR', e)\n    sys.exit(2)\n")
     proc = subprocess.run([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
@@ -260,7 +260,7 @@ def _child_code(port: int, **extra) -> str:
     kwargs = dict(rate_hz=60.0, step_m=STEP_M, step_rad=STEP_RAD, start_position=START_P,
                   start_quat_xyzw=START_Q, mode="relative", max_duration_s=30.0) | extra
     args = ", ".join(f"{k}={v!r}" for k, v in kwargs.items())
-    return ("import json, sys\nfrom teleop.keyboard import run_keyboard\n"
+    return ("import json, sys\nfrom teleop.net.keyboard import run_keyboard\n"
             f"r = run_keyboard('udp://127.0.0.1:{port}', {args})\n"
             "sys.stdout.write('RESULT ' + json.dumps(r) + '\\n')\n")
 

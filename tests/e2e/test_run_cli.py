@@ -11,7 +11,7 @@ import pytest
 
 from conftest import NO_RT
 from helpers import TELEOP, free_udp_port
-from teleop.sender import UdpSender
+from teleop.net.sender import UdpSender
 
 
 

@@ -24,11 +24,11 @@ from teleop.schema import empty_row
 from teleop.record.zenoh_sink import ZenohStateSink, decode_state
 from teleop.record.log import load_log
 from teleop.robot import Robot
-from teleop.sender import UdpSender, ZenohSender
+from teleop.net.sender import UdpSender, ZenohSender
 from teleop.sources.udp import UdpSource
 from teleop.sources.zenoh import ZenohSource
 from teleop.stream import MAX_DATAGRAM_BYTES, REJECT_REASONS
-from teleop.zenoh_net import (Endpoints, ZenohNode, check_key, endpoint_is_local, open_session, parse_zenoh_url,
+from teleop.net.session import (Endpoints, ZenohNode, check_key, endpoint_is_local, open_session, parse_zenoh_url,
                               split_endpoints, state_prefix)
 
 
@@ -289,7 +289,7 @@ def test_keyboard_mode_streams_over_zenoh(net, src):
     from test_keyboard import START_P, STEP_M, WAIT_S, PtyChild, Receiver, _result
 
     connect = net[1].connect
-    code = ("import json, sys\nfrom teleop.keyboard import run_keyboard\nfrom teleop.zenoh_net import Endpoints\n"
+    code = ("import json, sys\nfrom teleop.net.keyboard import run_keyboard\nfrom teleop.net.session import Endpoints\n"
             f"r = run_keyboard('zenoh:teleop/t/target', endpoints=Endpoints(connect={connect!r}), "
             f"start_position={START_P!r}, step_m={STEP_M!r}, max_duration_s=30.0)\n"
             "sys.stdout.write('RESULT ' + json.dumps(r) + '\\n')\n")

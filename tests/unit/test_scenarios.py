@@ -328,7 +328,7 @@ def test_teleop_stream_replays_the_noisy_scenario(name):
     import socket
 
     from teleop.runner import scripted_options
-    from teleop.sender import stream_scenario
+    from teleop.net.sender import stream_scenario
     from teleop.stream import decode_datagram
 
     cfg = _cfg(name)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from teleop.errors import InputError, TeleopError
-from teleop.sender import StreamStats, UdpSender, stream_trajectory
+from teleop.net.sender import StreamStats, UdpSender, stream_trajectory
 from teleop.sources.scripted import make_trajectory
 from teleop.sources.udp import UdpSource
 from teleop.stream import MAX_DATAGRAM_BYTES, REJECT_REASONS

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 from teleop.errors import TeleopError
 from teleop.record.zenoh_sink import decode_state
-from teleop.zenoh_net import STATE_SUFFIX, Endpoints, check_key, open_session, parse_zenoh_url
+from teleop.net.session import STATE_SUFFIX, Endpoints, check_key, open_session, parse_zenoh_url
 
 RATE_WINDOW_S = 2.0  # rates are measured over the states received in this last window
 

@@ -50,7 +50,7 @@ import numpy as np
 
 from teleop.errors import InputError
 from teleop.pose import quat_mul
-from teleop.sender import make_sender
+from teleop.net.sender import make_sender
 from teleop.stream import MODES, QUAT_NORM_TOL
 
 HELP = ("keys: w/s +x/-x  a/d +y/-y  r/f +z/-z  i/k j/l u/o rotate x/y/z  "
