@@ -44,6 +44,7 @@ import threading
 import time
 import tty
 from collections import deque
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -209,6 +210,40 @@ def run_keyboard(url: str, rate_hz: float = 60.0, step_m: float = 0.005, step_ra
     "signal", "eof" or "duration"), position_m and quat_xyzw (the final target).
     Raises InputError on bad arguments or when input_fd is not a terminal.
     """
+    rate_hz, step_m, step_rad, max_duration_s = _checked(rate_hz, step_m, step_rad, mode, max_duration_s)
+    state = KeyState.start(start_position, start_quat_xyzw)
+    fd = _terminal_fd(input_fd)
+    out = sys.stdout if output is None else output
+
+    counts = {"session": None, "sent": 0, "last_seq": None, "keys": 0, "ignored": 0,
+              "engages": 0, "releases": 0, "recentres": 0, "send_errors": 0, "overruns": 0,
+              "duration_s": 0.0, "quit": None}
+    with make_sender(url, endpoints=endpoints) as tx:
+        counts["session"] = tx.session
+        run = _Run(tx, mode, state, counts)
+        with _raw_terminal(fd, out):
+            start = time.monotonic()
+            try:
+                tty.setraw(fd, termios.TCSANOW)
+                _write(out, f"teleop keyboard -> {url} ({mode}, {rate_hz:g} Hz, step {step_m:g} m / "
+                            f"{step_rad:g} rad); released: press space to engage\r\n{HELP}\r\n")
+                counts["quit"] = _loop(run, fd, out, 1.0 / rate_hz, start, max_duration_s, step_m, step_rad)
+            except KeyboardInterrupt:
+                counts["quit"] = "interrupt"
+            except _Stop:
+                counts["quit"] = "signal"
+            finally:
+                try:
+                    run.send(False)  # the operator let go: the last word is always "released"
+                finally:
+                    counts["duration_s"] = time.monotonic() - start
+    counts["position_m"] = list(run.state.position_m)
+    counts["quat_xyzw"] = list(run.state.quat_xyzw)
+    return counts
+
+
+def _checked(rate_hz, step_m, step_rad, mode, max_duration_s):
+    """run_keyboard's numbers, checked (InputError): (rate_hz, step_m, step_rad, max_duration_s)."""
     rate_hz = _positive("rate_hz", rate_hz)
     step_m = _positive("step_m", step_m)
     step_rad = _positive("step_rad", step_rad)
@@ -218,116 +253,124 @@ def run_keyboard(url: str, rate_hz: float = 60.0, step_m: float = 0.005, step_ra
         max_duration_s = float(max_duration_s)
         if not (math.isfinite(max_duration_s) and max_duration_s >= 0):
             raise InputError(f"max_duration_s must be >= 0 or None, got {max_duration_s!r}")
-    state = KeyState.start(start_position, start_quat_xyzw)
-    fd = _terminal_fd(input_fd)
-    out = sys.stdout if output is None else output
+    return rate_hz, step_m, step_rad, max_duration_s
 
-    counts = {"session": None, "sent": 0, "last_seq": None, "keys": 0, "ignored": 0,
-              "engages": 0, "releases": 0, "recentres": 0, "send_errors": 0, "overruns": 0,
-              "duration_s": 0.0, "quit": None}
-    period = 1.0 / rate_hz
-    with make_sender(url, endpoints=endpoints) as tx:
-        counts["session"] = tx.session
-        seq = 0
 
-        def send(s: KeyState, engaged: bool) -> None:
-            nonlocal seq
-            try:
-                tx.send_target(seq, time.monotonic(), s.position_m, s.quat_xyzw, mode=mode,
-                               engaged=engaged)
-            except OSError:
-                counts["send_errors"] += 1
+class _Run:
+    """One keyboard run's sending side: the sender, the next seq, the counters and the keys' current state."""
+
+    def __init__(self, tx, mode: str, state: KeyState, counts: dict):
+        self.tx, self.mode, self.state, self.counts = tx, mode, state, counts
+        self.seq = 0
+
+    def send(self, engaged: bool) -> None:
+        """Send the current target (an OSError on send is counted; the run goes on)."""
+        s = self.state
+        try:
+            self.tx.send_target(self.seq, time.monotonic(), s.position_m, s.quat_xyzw, mode=self.mode,
+                                engaged=engaged)
+        except OSError:
+            self.counts["send_errors"] += 1
+        else:
+            self.counts["sent"] += 1
+            self.counts["last_seq"] = self.seq
+        self.seq += 1
+
+    def keys(self, data: bytes, step_m: float, step_rad: float) -> bool:
+        """Apply the keys read off the terminal, one at a time, counted; True when one of them quits."""
+        c = self.counts
+        keys, ignored = split_keys(data)
+        c["ignored"] += ignored
+        for key in keys:
+            new = apply_key(self.state, key, step_m, step_rad)
+            if key.lower() in KEYS:
+                c["keys"] += 1
             else:
-                counts["sent"] += 1
-                counts["last_seq"] = seq
-            seq += 1
+                c["ignored"] += 1
+            if new.engaged != self.state.engaged:
+                c["engages" if new.engaged else "releases"] += 1
+            if key.lower() == "c":
+                c["recentres"] += 1
+            self.state = new
+            if self.state.quit:
+                return True
+        return False
 
+
+@contextmanager
+def _raw_terminal(fd: int, out):
+    """Around the run: the terminal's mode read (InputError if it cannot be), SIGTERM / SIGHUP as _Stop; on every
+    way out the mode and the handlers restored and the status line ended."""
+    try:
+        old_attrs = termios.tcgetattr(fd)
+    except termios.error as exc:
+        raise InputError(f"cannot read the terminal mode of fd {fd}: {exc}") from None
+    old_handlers = _install_stop_handlers()
+    try:
+        yield
+    finally:
         try:
-            old_attrs = termios.tcgetattr(fd)
-        except termios.error as exc:
-            raise InputError(f"cannot read the terminal mode of fd {fd}: {exc}") from None
-        old_handlers = _install_stop_handlers()
-        start = time.monotonic()
+            termios.tcsetattr(fd, termios.TCSADRAIN, old_attrs)
+        except termios.error:  # the terminal is gone (hang-up): nothing to restore
+            pass
+        _restore_handlers(old_handlers)
         try:
-            tty.setraw(fd, termios.TCSANOW)
-            _write(out, f"teleop keyboard -> {url} ({mode}, {rate_hz:g} Hz, step {step_m:g} m / "
-                        f"{step_rad:g} rad); released: press space to engage\r\n{HELP}\r\n")
-            sends: deque[float] = deque()
-            last_status, last_shown, status_width = -math.inf, None, 0
-            due = start
-            while True:
-                now = time.monotonic()
-                if max_duration_s is not None and now - start >= max_duration_s:
-                    counts["quit"] = "duration"
-                    break
-                if now >= due:  # a tick: send the current target
-                    send(state, state.engaged)
-                    sends.append(now)
-                    while sends and sends[0] <= now - 1.0:
-                        sends.popleft()
-                    due += period
-                    if due < now - period:  # far behind (suspended?): resync, no burst
-                        counts["overruns"] += 1
-                        due = now + period
-                    shown = (state.position_m, state.quat_xyzw, state.engaged)
-                    if shown != last_shown or now - last_status >= STATUS_INTERVAL_S:
-                        text = format_status(state, counts["last_seq"], _measured_rate(sends, now))
-                        pad = " " * max(0, status_width - len(text))
-                        _write(out, "\r" + text + pad)
-                        last_status, last_shown, status_width = now, shown, len(text)
-                    continue
-                timeout = due - now
-                if max_duration_s is not None:
-                    timeout = min(timeout, max(0.0, start + max_duration_s - now))
-                ready, _, _ = select.select([fd], [], [], timeout)
-                if not ready:
-                    continue
-                try:
-                    data = os.read(fd, 1024)
-                except OSError:  # EIO: the terminal hung up
-                    data = b""
-                if not data:
-                    counts["quit"] = "eof"
-                    break
-                keys, ignored = split_keys(data)
-                counts["ignored"] += ignored
-                for key in keys:
-                    new = apply_key(state, key, step_m, step_rad)
-                    if key.lower() in KEYS:
-                        counts["keys"] += 1
-                    else:
-                        counts["ignored"] += 1
-                    if new.engaged != state.engaged:
-                        counts["engages" if new.engaged else "releases"] += 1
-                    if key.lower() == "c":
-                        counts["recentres"] += 1
-                    state = new
-                    if state.quit:
-                        break
-                if state.quit:
-                    counts["quit"] = "key"
-                    break
-        except KeyboardInterrupt:
-            counts["quit"] = "interrupt"
-        except _Stop:
-            counts["quit"] = "signal"
-        finally:
-            try:
-                send(state, False)  # the operator let go: the last word is always "released"
-            finally:
-                counts["duration_s"] = time.monotonic() - start
-                try:
-                    termios.tcsetattr(fd, termios.TCSADRAIN, old_attrs)
-                except termios.error:  # the terminal is gone (hang-up): nothing to restore
-                    pass
-                _restore_handlers(old_handlers)
-                try:
-                    _write(out, "\r\n")
-                except (OSError, ValueError):
-                    pass
-    counts["position_m"] = list(state.position_m)
-    counts["quat_xyzw"] = list(state.quat_xyzw)
-    return counts
+            _write(out, "\r\n")
+        except (OSError, ValueError):
+            pass
+
+
+def _loop(run: _Run, fd: int, out, period: float, start: float, max_duration_s, step_m: float,
+          step_rad: float) -> str:
+    """Send at every tick, read keys between ticks, until a quit: returns why ("duration", "eof" or "key")."""
+    sends: deque[float] = deque()
+    status = _StatusLine(out)
+    due = start
+    while True:
+        now = time.monotonic()
+        if max_duration_s is not None and now - start >= max_duration_s:
+            return "duration"
+        if now >= due:  # a tick: send the current target
+            run.send(run.state.engaged)
+            sends.append(now)
+            while sends and sends[0] <= now - 1.0:
+                sends.popleft()
+            due += period
+            if due < now - period:  # far behind (suspended?): resync, no burst
+                run.counts["overruns"] += 1
+                due = now + period
+            status.show(run.state, run.counts["last_seq"], sends, now)
+            continue
+        timeout = due - now
+        if max_duration_s is not None:
+            timeout = min(timeout, max(0.0, start + max_duration_s - now))
+        ready, _, _ = select.select([fd], [], [], timeout)
+        if not ready:
+            continue
+        try:
+            data = os.read(fd, 1024)
+        except OSError:  # EIO: the terminal hung up
+            data = b""
+        if not data:
+            return "eof"
+        if run.keys(data, step_m, step_rad):
+            return "key"
+
+
+class _StatusLine:
+    """The status line, rewritten in place when the target changes, else every STATUS_INTERVAL_S."""
+
+    def __init__(self, out):
+        self.out = out
+        self.last_t, self.last_shown, self.width = -math.inf, None, 0
+
+    def show(self, state: KeyState, last_seq, sends: deque, now: float) -> None:
+        shown = (state.position_m, state.quat_xyzw, state.engaged)
+        if shown != self.last_shown or now - self.last_t >= STATUS_INTERVAL_S:
+            text = format_status(state, last_seq, _measured_rate(sends, now))
+            pad = " " * max(0, self.width - len(text))
+            _write(self.out, "\r" + text + pad)
+            self.last_t, self.last_shown, self.width = now, shown, len(text)
 
 
 def _measured_rate(sends: deque, now: float) -> float:
