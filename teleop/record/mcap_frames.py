@@ -35,6 +35,28 @@ def frame_encoder(sink, which: str):
     per slot a payload template (the codec's constant bytes) and copy operations from the row's fields
     (or, for /tf, from its transforms computed in numpy); None for the numpy encoder ("numpy", or "auto"
     without the kernel or with TELEOP_MCAP_NUMPY=1). Both write the same bytes (tests/unit/test_mcap_frames.py)."""
+    K = _compiled_kernel(which)
+    if K is None:
+        return None
+    ops = {name: i for i, name in enumerate(K.FRAME_OPS)}
+    rf = sink.dtype.fields
+    fe = K.FrameEncoder(sink.dtype.itemsize, rf["stamp_ns"][1], rf["tick"][1], rf["has_target"][1],
+                        rf["session"][1], rf["session"][0].itemsize, sink.tf_every)
+    whens = {name: i for i, name in enumerate(K.FRAME_WHEN)}  # always / target / tf
+    when = {"/target_pose": whens["target"], "/teleop/input": whens["target"], "/tf": whens["tf"]}
+    for topic, _, _ in sink._slots:
+        c = sink.codecs[topic]
+        if isinstance(c, cdr.InputCodec):
+            variants = [(c._codec(nb).template.tobytes(), _program(sink, ops, c._codec(nb), topic, nb))
+                        for nb in range(c.max_session_bytes + 1)]
+        else:
+            variants = [(c.template.tobytes(), _program(sink, ops, c, topic))]
+        fe.add_slot(when.get(topic, whens["always"]), sink._channel_ids[topic], isinstance(c, cdr.InputCodec), variants)
+    return fe
+
+
+def _compiled_kernel(which: str):
+    """The compiled kernel's module when it assembles the frames, None for the numpy encoder."""
     if which not in ("auto", "numpy", "compiled"):
         raise ValueError(f"McapSink: encoder must be 'auto', 'numpy' or 'compiled', not {which!r}")
     if which == "numpy":
@@ -48,95 +70,104 @@ def frame_encoder(sink, which: str):
         if which == "compiled":
             raise ValueError("McapSink: encoder='compiled' needs the C++ kernel (teleop.ik.kernel)")
         return None
-    K = kernel_mod._kernel
-    ops = {name: i for i, name in enumerate(K.FRAME_OPS)}
-    rf = sink.dtype.fields
-    fe = K.FrameEncoder(sink.dtype.itemsize, rf["stamp_ns"][1], rf["tick"][1], rf["has_target"][1],
-                        rf["session"][1], rf["session"][0].itemsize, sink.tf_every)
-    pos_iq, cont = sink._pos_iq, set(int(k) for k in sink._pos_cont)
-    m = len(sink.links.edges)
+    return kernel_mod._kernel
 
-    def program(codec: cdr.Codec, topic: str, nb: int | None = None) -> list[list[int]]:
-        """The codec's fields as operations; every field must be accounted for."""
-        out: list[list[int]] = []
-        done: set[str] = set()
 
-        def row(field: str, name: str, byte0: int = 0, nbytes: int | None = None) -> None:
-            """COPY of the row field's bytes [byte0, byte0 + nbytes) to the codec field `name`."""
-            fdt, off = codec.dtype.fields[name][:2]
-            rdt, roff = rf[field][:2]
-            nbytes = fdt.itemsize if nbytes is None else nbytes
-            if fdt.base != rdt.base or nbytes != fdt.itemsize or byte0 + nbytes > rdt.itemsize:
-                raise ValueError(f"McapSink: {topic}.{name} ({fdt}) cannot be copied from the row's {field} ({rdt})")
-            out.append([ops["copy"], roff + byte0, off, nbytes])
-            done.add(name)
+def _program(sink, ops: dict[str, int], codec: cdr.Codec, topic: str, nb: int | None = None) -> list[list[int]]:
+    """The codec's fields as operations; every field must be accounted for. nb: /teleop/input's session bytes."""
+    p = _Program(sink, ops, codec, topic)
+    p.stamps()
+    if topic == "/teleop/tick":
+        p.tick()
+    elif topic in ("/joint_states", "/joint_command"):
+        p.joints("q" if topic == "/joint_states" else "q_cmd")
+    elif topic in ("/ee_pose", "/reference_pose", "/target_pose"):
+        pre = {"/ee_pose": "ee", "/reference_pose": "ref", "/target_pose": "target"}[topic]
+        p.row(pre + "_p", "p")
+        p.row(pre + "_quat", "q")
+    elif topic == "/ik/error":
+        p.row("err", "linear", 0, 24)
+        p.row("err", "angular", 24, 24)
+    elif topic == "/tf":
+        for i in range(len(sink.links.edges)):
+            p.op("side", 56 * i, f"{i}_t", 24)
+            p.op("side", 56 * i + 24, f"{i}_q", 32)
+    elif topic == "/teleop/input":
+        p.input(nb)
+    missing = set(codec.dtype.names) - p.done
+    if missing:
+        raise ValueError(f"McapSink: {topic}: no source for {sorted(missing)}")
+    return _merge_copies(p.out)
 
-        def op(kind: str, src: int, name: str, n: int = 0, also: tuple = ()) -> None:
-            out.append([ops[kind], src, codec.dtype.fields[name][1], n])
-            done.update((name,) + also)
 
-        names = codec.dtype.names
-        for name in names:
+class _Program:
+    """One slot's operations as they are built: `out` (kind, source, destination, bytes), `done` (the codec's
+    fields accounted for)."""
+
+    def __init__(self, sink, ops: dict[str, int], codec: cdr.Codec, topic: str):
+        self.sink, self.ops, self.codec, self.topic = sink, ops, codec, topic
+        self.rf = sink.dtype.fields
+        self.names = codec.dtype.names
+        self.out: list[list[int]] = []
+        self.done: set[str] = set()
+
+    def row(self, field: str, name: str, byte0: int = 0, nbytes: int | None = None) -> None:
+        """COPY of the row field's bytes [byte0, byte0 + nbytes) to the codec field `name`."""
+        fdt, off = self.codec.dtype.fields[name][:2]
+        rdt, roff = self.rf[field][:2]
+        nbytes = fdt.itemsize if nbytes is None else nbytes
+        if fdt.base != rdt.base or nbytes != fdt.itemsize or byte0 + nbytes > rdt.itemsize:
+            raise ValueError(f"McapSink: {self.topic}.{name} ({fdt}) cannot be copied from the row's {field} ({rdt})")
+        self.out.append([self.ops["copy"], roff + byte0, off, nbytes])
+        self.done.add(name)
+
+    def op(self, kind: str, src: int, name: str, n: int = 0, also: tuple = ()) -> None:
+        self.out.append([self.ops[kind], src, self.codec.dtype.fields[name][1], n])
+        self.done.update((name,) + also)
+
+    def stamps(self) -> None:
+        """Every stamp (a field NAMEsec followed by NAMEnanosec) from the row's stamp_ns."""
+        fields = self.codec.dtype.fields
+        for name in self.names:
             if name.endswith("sec") and not name.endswith("nanosec"):  # a stamp: sec, nanosec follow
                 pre = name[:-3]
-                if codec.dtype.fields[pre + "nanosec"][1] != codec.dtype.fields[name][1] + 4:
-                    raise ValueError(f"McapSink: {topic}: {pre}nanosec does not follow {name}")
-                op("stamp", rf["stamp_ns"][1], name, also=(pre + "nanosec",))
-        if topic == "/teleop/tick":
-            for name in names:
-                if name in done:
-                    continue
-                if name == "has_target":
-                    op("nonzero", rf["has_target"][1], name)
-                else:
-                    row({"goal_q": "goal_quat"}.get(name, name), name)
-        elif topic in ("/joint_states", "/joint_command"):
-            src = "q" if topic == "/joint_states" else "q_cmd"
-            if "position" in names:
-                p_off = codec.dtype.fields["position"][1]
-                for k, iq in enumerate(pos_iq):
-                    if k in cont:  # the angle, from the extra row (numpy's arctan2 is not libm's)
-                        e = 8 * (len(cont) * (src == "q_cmd") + sorted(cont).index(k))
-                        out.append([ops["extra"], e, p_off + 8 * k, 8])
-                    else:
-                        out.append([ops["copy"], rf[src][1] + 8 * int(iq), p_off + 8 * k, 8])
-                done.add("position")
-            if "velocity" in names:
-                row("v_cmd", "velocity")
-        elif topic in ("/ee_pose", "/reference_pose", "/target_pose"):
-            pre = {"/ee_pose": "ee", "/reference_pose": "ref", "/target_pose": "target"}[topic]
-            row(pre + "_p", "p")
-            row(pre + "_quat", "q")
-        elif topic == "/ik/error":
-            row("err", "linear", 0, 24)
-            row("err", "angular", 24, 24)
-        elif topic == "/tf":
-            for i in range(m):
-                op("side", 56 * i, f"{i}_t", 24)
-                op("side", 56 * i + 24, f"{i}_q", 32)
-        elif topic == "/teleop/input":
-            if nb:
-                op("session", 0, "session", nb)
-            for name, field in (("seq", "seq"), ("recv_s", "recv_s"), ("recv_tick", "tick"),
-                                ("mode", "target_mode"), ("p", "target_p"), ("q", "target_quat")):
-                row(field, name)
-            op("nonzero", rf["engaged"][1], "engaged")
-        missing = set(names) - done
-        if missing:
-            raise ValueError(f"McapSink: {topic}: no source for {sorted(missing)}")
-        return _merge_copies(out)
+                if fields[pre + "nanosec"][1] != fields[name][1] + 4:
+                    raise ValueError(f"McapSink: {self.topic}: {pre}nanosec does not follow {name}")
+                self.op("stamp", self.rf["stamp_ns"][1], name, also=(pre + "nanosec",))
 
-    whens = {name: i for i, name in enumerate(K.FRAME_WHEN)}  # always / target / tf
-    when = {"/target_pose": whens["target"], "/teleop/input": whens["target"], "/tf": whens["tf"]}
-    for topic, _, _ in sink._slots:
-        c = sink.codecs[topic]
-        if isinstance(c, cdr.InputCodec):
-            variants = [(c._codec(nb).template.tobytes(), program(c._codec(nb), topic, nb))
-                        for nb in range(c.max_session_bytes + 1)]
-        else:
-            variants = [(c.template.tobytes(), program(c, topic))]
-        fe.add_slot(when.get(topic, whens["always"]), sink._channel_ids[topic], isinstance(c, cdr.InputCodec), variants)
-    return fe
+    def tick(self) -> None:
+        """/teleop/tick: the row's fields of the same names (goal_q from goal_quat), has_target as a flag."""
+        for name in self.names:
+            if name in self.done:
+                continue
+            if name == "has_target":
+                self.op("nonzero", self.rf["has_target"][1], name)
+            else:
+                self.row({"goal_q": "goal_quat"}.get(name, name), name)
+
+    def joints(self, src: str) -> None:
+        """/joint_states (src "q"), /joint_command ("q_cmd", with v_cmd): one position per joint."""
+        sink, cont = self.sink, set(int(k) for k in self.sink._pos_cont)
+        if "position" in self.names:
+            p_off = self.codec.dtype.fields["position"][1]
+            for k, iq in enumerate(sink._pos_iq):
+                if k in cont:  # the angle, from the extra row (numpy's arctan2 is not libm's)
+                    e = 8 * (len(cont) * (src == "q_cmd") + sorted(cont).index(k))
+                    self.out.append([self.ops["extra"], e, p_off + 8 * k, 8])
+                else:
+                    self.out.append([self.ops["copy"], self.rf[src][1] + 8 * int(iq), p_off + 8 * k, 8])
+            self.done.add("position")
+        if "velocity" in self.names:
+            self.row("v_cmd", "velocity")
+
+    def input(self, nb: int | None) -> None:
+        """/teleop/input: the session's nb bytes, the input's fields, engaged as a flag."""
+        if nb:
+            self.op("session", 0, "session", nb)
+        for name, field in (("seq", "seq"), ("recv_s", "recv_s"), ("recv_tick", "tick"),
+                            ("mode", "target_mode"), ("p", "target_p"), ("q", "target_quat")):
+            self.row(field, name)
+        self.op("nonzero", self.rf["engaged"][1], "engaged")
 
 
 def encode_numpy(sink, rows: np.ndarray, base: int = 0) -> tuple[bytes, dict[str, tuple[np.ndarray, np.ndarray]], int]:
