@@ -95,6 +95,18 @@ REQUIRED_META = ("urdf_text", "joint_names", "nq", "nv", "ee_frame", "rate_hz", 
                  "seeds", "t0_unix_ns")
 
 
+def _compressor(kind: str, given):
+    """The chunks' compress function for kind ("zstd", "lz4"; None for "", uncompressed)."""
+    if kind == ZSTD:
+        return zstandard.ZstdCompressor(level=1).compress
+    if kind == LZ4:
+        import lz4.frame
+        return lz4.frame.compress
+    if kind == NONE:
+        return None
+    raise ValueError(f"McapSink: compression must be 'zstd', 'lz4' or None, not {given!r}")
+
+
 # ------------------------------------------------------------------------------------------- sink
 class McapSink:
     """Writes batches of rows to an MCAP file (see the module docstring for channels and metadata)."""
@@ -114,16 +126,28 @@ class McapSink:
         self.chunk_rows = max(1, int(chunk_rows))
         self.fsync = fsync
         self.compression = compression or ""
-        if self.compression == ZSTD:
-            self._compress = zstandard.ZstdCompressor(level=1).compress
-        elif self.compression == LZ4:
-            import lz4.frame
-            self._compress = lz4.frame.compress
-        elif self.compression == NONE:
-            self._compress = None
-        else:
-            raise ValueError(f"McapSink: compression must be 'zstd', 'lz4' or None, not {compression!r}")
+        self._compress = _compressor(self.compression, compression)
+        self._model_setup(meta)
+        self.codecs = self._make_codecs()
+        self._frame_setup()
+        self._frames = frame_encoder(self, encoder)
+        self._frame_buf: np.ndarray | None = None  # the compiled encoder's output, one chunk's (see _emit)
+        self.encoder = "numpy" if self._frames is None else "compiled"
+        self.path = Path(run_dir) / filename
+        self._state_setup()
 
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            self._start()
+        except OSError as exc:
+            os.close(self._fd)
+            raise OSError(exc.errno, f"{self.path}: cannot write the MCAP log: {exc.strerror}") from exc
+
+    # ------------------------------------------------------------------ setup
+    def _model_setup(self, meta: dict) -> None:
+        """The robot from meta's URDF (checked against meta's joints), its row dtype, the /tf links, the error
+        frame and the JointState positions' sources (q index per joint, the continuous joints)."""
         urdf = meta["urdf_text"]
         self.robot = Robot.from_urdf_string(urdf, meta["ee_frame"], freeze=tuple(meta.get("freeze", ())))
         nq, nv = int(meta["nq"]), int(meta["nv"])
@@ -137,14 +161,16 @@ class McapSink:
         # the pose task's error is in the end-effector frame; position/planar tasks' in world axes
         self.task = str(meta.get("task", "pose"))
         self.error_frame = meta["ee_frame"] if self.task in EE_FRAME_TASKS else self.root
-        names = self.robot.joint_names
         m = self.robot.model
         self._pos_iq = np.array([m.joints[j].idx_q for j in range(1, m.njoints)], int)
         self._pos_cont = np.array([k for k, j in enumerate(range(1, m.njoints)) if m.joints[j].nq == 2], int)
-        if len(names) != nv:
+        if len(self.robot.joint_names) != nv:
             raise ValueError("McapSink: only one-degree-of-freedom joints are supported")
 
-        self.codecs = {
+    def _make_codecs(self) -> dict[str, cdr.Codec]:
+        """Each channel's CDR codec."""
+        names = self.robot.joint_names
+        return {
             "/teleop/tick": cdr.TickCodec(self.root),
             "/joint_states": cdr.JointStateCodec(names),
             "/joint_command": cdr.JointStateCodec(names, with_velocity=True),
@@ -156,13 +182,9 @@ class McapSink:
             "/tf": cdr.TFMessageCodec(self.links.edges),
             "/tf_static": cdr.TFMessageCodec(self.links.static_edges),
         }
-        self._frame_setup()
-        self._frames = frame_encoder(self, encoder)
-        self._frame_buf: np.ndarray | None = None  # the compiled encoder's output, one chunk's (see _emit)
-        self.encoder = "numpy" if self._frames is None else "compiled"
 
-        # state
-        self.path = Path(run_dir) / filename
+    def _state_setup(self) -> None:
+        """The counters, the rows pending, the indexes and the file offsets of a sink that has written nothing."""
         self.rows_written = 0
         self.rows_lost = 0
         self.messages_written = 0
@@ -184,15 +206,6 @@ class McapSink:
         self._offset = 0
         self._good_offset = 0
 
-        Path(run_dir).mkdir(parents=True, exist_ok=True)
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        try:
-            self._start()
-        except OSError as exc:
-            os.close(self._fd)
-            raise OSError(exc.errno, f"{self.path}: cannot write the MCAP log: {exc.strerror}") from exc
-
-    # ------------------------------------------------------------------ setup
     def _frame_setup(self) -> None:
         """Slots of the per-tick frame: each a Message record (31-byte header + CDR) at a fixed offset."""
         self._schema_ids: dict[str, int] = {}
