@@ -4,7 +4,7 @@ The public names (``__all__``), imported on first use so that ``import teleop`` 
 cheap: the robot model (Robot, load_preset), the offline IK (solve, IKResult), the live chain (ShapingConfig,
 Controller, ControllerParams, Status, Pipeline, SimulatedArm, FixedRateLoop, Target, Config, run), the logs
 (Recorder, load_log, Log) and the errors. Each subpackage exports its own: teleop.ik, teleop.control,
-teleop.record, teleop.sources.
+teleop.record, teleop.sources, teleop.net.
 
 Replaying and comparing are ``teleop.replay.replay(log)`` and ``teleop.compare.compare(...)``: their modules bear
 the functions' names, so the functions are not exported here (an import of the module would rebind the name).

@@ -14,7 +14,8 @@ import sys
 
 import pytest
 
-PACKAGES = ("teleop", "teleop.ik", "teleop.control", "teleop.record", "teleop.sources", "teleop.bench")
+PACKAGES = ("teleop", "teleop.ik", "teleop.control", "teleop.record", "teleop.sources", "teleop.net",
+            "teleop.bench")
 
 
 @pytest.mark.parametrize("package", PACKAGES)
