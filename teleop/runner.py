@@ -88,7 +88,7 @@ class Run:
     sim: SimulatedArm
     source: object
     q0: np.ndarray
-    net: object = None  # the run's zenoh session (teleop.zenoh_net.ZenohNode) when it uses zenoh
+    net: object = None  # the run's zenoh session (teleop.net.session.ZenohNode) when it uses zenoh
     start: object = None   # teleop.robots.StartPose: q0, and how and why it was chosen
     preset: object = None  # the teleop.robots.Preset of robot.urdf, None for a URDF path
 
@@ -134,7 +134,7 @@ def publishes_state(cfg: Config) -> bool:
 
 def open_zenoh_node(cfg: Config):
     """The run's zenoh session (zenoh.listen / zenoh.connect), the network face of its source and state."""
-    from teleop.zenoh_net import Endpoints, ZenohNode
+    from teleop.net.session import Endpoints, ZenohNode
 
     return ZenohNode(Endpoints.from_config(cfg.zenoh))
 
@@ -181,7 +181,7 @@ def make_recorder(r: "Run", out_dir: Path, live_viewer: bool = False, serve: dic
             kw["serve"] = dict(serve)
         sinks.append(("teleop.record.rerun_sink:RerunSink", kw))
     if r.net is not None and publishes_state(r.cfg):
-        from teleop.zenoh_net import state_prefix
+        from teleop.net.session import state_prefix
 
         zc = r.cfg.zenoh
         sinks.append(("teleop.record.zenoh_sink:ZenohStateSink",

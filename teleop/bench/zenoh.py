@@ -85,8 +85,8 @@ def _send_main(url: str, rate_hz: float, duration_s: float, connect: str | None,
     """The sender process: after SENDER_LEAD_S, relative targets on a small circle, t = monotonic at the send.
     reliable: zenoh puts block while the link is congested instead of dropping (the transport variant, which
     counts every delivery; the live variants keep the operator's drop)."""
-    from teleop.sender import make_sender
-    from teleop.zenoh_net import Endpoints
+    from teleop.net.sender import make_sender
+    from teleop.net.session import Endpoints
 
     ep = Endpoints.client_side((connect,)) if connect else None
     t_launch = time.monotonic()
@@ -108,7 +108,7 @@ def _transport(say) -> dict:
     """Two zenoh sessions (a sender process, this process) over tcp/127.0.0.1, scouting off."""
     import zenoh
 
-    from teleop.zenoh_net import Endpoints, open_session
+    from teleop.net.session import Endpoints, open_session
 
     port = _free_tcp_port()
     z = open_session(Endpoints(listen=(f"tcp/127.0.0.1:{port}",)), who="bench zenoh")

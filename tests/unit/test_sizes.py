@@ -19,7 +19,6 @@ MODULE_LINES, FUNCTION_LINES, CPP_LINES = 600, 80, 900
 ALLOWED: dict[str, str] = {
     "teleop.runner:run": "being split in issue 16 (reports)",
     "teleop.bench.ik:bench_ik": "being split in issue 16 (reports)",
-    "teleop.bench.loop:bench_loop": "being split in issue 16 (reports)",
     "teleop.bench.tick:bench_tick": "being split in issue 16 (reports)",
 }
 
