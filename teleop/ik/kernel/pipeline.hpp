@@ -98,11 +98,14 @@ struct Pipeline {
   Controller *ctl;
   shaping::Shaper shaper;
   SimArm sim;
+  Arm *arm = &sim;  // the arm the chain drives (sim_arm.hpp's interface): the kinematic one unless plugged
   CtlState st;
   RowWriter rows;
   VecX q_start, q_cmd;
   int last_status = 0;
 
+  Pipeline(const Pipeline &) = delete;  // `arm` may point into this object
+  Pipeline &operator=(const Pipeline &) = delete;
   Pipeline(Controller &c, const shaping::Params &sp) : ctl(&c), shaper(sp) {
     sim.robot = &c.robot;
     st = c.initial_state();
@@ -118,7 +121,7 @@ struct Pipeline {
         shaper.reset();
     }
     const shaping::Reference &r = shaper.shape(tg, t);
-    q_start = sim.q;
+    q_start = arm->measured_q();
     int code;
     if (r.kind == shaping::NONE) {
       static const double quat[4] = {0, 0, 0, 1};
@@ -130,7 +133,7 @@ struct Pipeline {
       code = ctl->tick(st, q_start, r.kind, r.age_s, r.new_target, Eigen::Map<const Vec3>(r.p), r.q, rel, r.engaged,
                        new_session, q_cmd);
     }
-    sim.step(q_cmd);
+    arm->step(q_cmd);
     last_status = code;
     return code;
   }

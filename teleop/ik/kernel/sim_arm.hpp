@@ -4,10 +4,20 @@
 #include "common.hpp"
 #include "robot.hpp"
 
+// ------------------------------------------------------------------ the arm interface
+// What the chain (Pipeline, and the native loop that steps it) asks of the arm it drives: the measured
+// configuration at the start of a tick, and one period toward a position command. The kinematic SimArm below is
+// one; a physics arm (MuJoCo's mj_step through its C API: no GIL) is another, plugged in with Pipeline::arm.
+struct Arm {
+  virtual ~Arm() = default;
+  virtual const VecX &measured_q() const = 0;                     // nq, Pinocchio's order
+  virtual void step(const Eigen::Ref<const VecX> &q_command) = 0;  // nq, finite
+};
+
 // ------------------------------------------------------------------ the simulated arm
 // teleop.sim.SimulatedArm.step, operation for operation (its constants are read off the Python object, so
 // the two give the same bits; tests/test_kernel_pipeline.py holds them together).
-struct SimArm {
+struct SimArm final : Arm {
   Robot *robot = nullptr;  // the controller's model: integrate / difference only
   double dt = 0.001, beta = 1.0;
   VecX v_max, neg_v_max, dv, lower, upper, inv_c, adt, lim_lower, lim_upper;
@@ -42,8 +52,10 @@ struct SimArm {
     }
   }
 
+  const VecX &measured_q() const override { return q; }
+
   // one dt toward q_command (nq, finite); q is the new measured configuration
-  void step(const Eigen::Ref<const VecX> &q_command) {
+  void step(const Eigen::Ref<const VecX> &q_command) override {
     const int nv = robot->nv;
     const size_t m = lim_v.size();
     for (Eigen::Index i = 0; i < qc.size(); ++i) qc(i) = std::min(std::max(q_command(i), lower(i)), upper(i));
