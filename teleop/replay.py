@@ -16,7 +16,8 @@ configuration at the start of the tick), q_cmd and v_cmd are compared with the r
 JointState representation (bit for bit), and status, mode, iterations and error norms tick by tick. With
 ``out_dir`` every replayed tick is recorded like a live run (teleop.runner.make_recorder and RowFiller:
 run.mcap and run.rrd with the recorded stamps; lateness and compute NaN), plus config.toml and
-replay.json (the report). The report (a dict, JSON-able apart from ``per_tick``'s numpy arrays):
+replay.json (the report). The report (teleop.replay_report.ReplayReport, read like a dict; its to_json()
+leaves out ``per_tick``'s numpy arrays; the keys are declared there, docs/FORMATS.md "Replay report"):
     ticks, first_tick, last_tick, contiguous, finalized, rate_hz, method {recorded, replayed}
     bit_identical      q, q_cmd, v_cmd, status, ctl_mode, iterations and error norms all equal bit for bit
     max_abs_dq_cmd, max_abs_dq, max_abs_dv_cmd   (rad or m; continuous joints wrapped into (-pi, pi])
@@ -64,10 +65,11 @@ from teleop.errors import ReplayError, TeleopError
 from teleop.record.fingerprint import arithmetic_note, compare_fingerprints
 from teleop.record.log import Log, config_from_dict, flatten_config, joint_layout, joint_positions, load_log
 from teleop.replay_compiled import compiled_pipeline
-from teleop.replay_report import format_report, report_json
+from teleop.replay_report import (ReplayComparison, ReplayMethod, ReplayRecord, ReplayReport, ReplaySide,
+                                  ReplaySpeed, format_report, report_json)
 from teleop.stats import percentile, summary
 
-__all__ = ["Log", "ReplayError", "ReplayMismatch", "format_report", "load_log", "replay", "report_json",
+__all__ = ["Log", "ReplayError", "ReplayMismatch", "ReplayReport", "format_report", "load_log", "replay", "report_json",
            "resolve_config"]
 
 # config keys that do not change what the controller computes in a replay
@@ -399,7 +401,7 @@ def _differences(log: Log, robot, out: _Replayed) -> tuple:
     return dq, dqc, dv, masks
 
 
-def _comparison(log: Log, out: _Replayed, dist: np.ndarray) -> dict:
+def _comparison(log: Log, out: _Replayed, dist: np.ndarray) -> ReplayComparison:
     """The report's "comparison": recorded vs replayed side by side, and the joint-space distance."""
     from teleop.control.controller import Status
 
@@ -409,21 +411,19 @@ def _comparison(log: Log, out: _Replayed, dist: np.ndarray) -> dict:
     rec_goal = np.isfinite(log.goal_p[:, 0])
 
     def side(err_p, err_r, goal, it, stt, md):
-        return {"error_pos_m": _stats(np.where(goal, err_p, np.nan)),
-                "error_rot_rad": _stats(np.where(goal, err_r, np.nan)),
-                "iterations": {"total": int(it.sum()), "mean": float(it.mean()), "max": int(it.max())},
-                "status_counts": _counts(stt, status_names), "ctl_mode_counts": _counts(md, mode_names)}
+        return ReplaySide(error_pos_m=_stats(np.where(goal, err_p, np.nan)),
+                          error_rot_rad=_stats(np.where(goal, err_r, np.nan)),
+                          iterations={"total": int(it.sum()), "mean": float(it.mean()), "max": int(it.max())},
+                          status_counts=_counts(stt, status_names), ctl_mode_counts=_counts(md, mode_names))
 
-    return {
-        "recorded": side(log.err_pos_m, log.err_rot_rad, rec_goal, log.iterations, log.status, log.ctl_mode),
-        "replayed": side(out.err_pos_m, out.err_rot_rad, out.has_goal, out.iterations, out.status, out.ctl_mode),
-        "joint_distance": {"max": float(dist.max()), "mean": float(dist.mean()),
-                           "p99": percentile(dist, 99)},
-    }
+    return ReplayComparison(
+        recorded=side(log.err_pos_m, log.err_rot_rad, rec_goal, log.iterations, log.status, log.ctl_mode),
+        replayed=side(out.err_pos_m, out.err_rot_rad, out.has_goal, out.iterations, out.status, out.ctl_mode),
+        joint_distance={"max": float(dist.max()), "mean": float(dist.mean()), "p99": percentile(dist, 99)})
 
 
-def _report(log: Log, cfg, changes: dict, out: _Replayed, robot, fpc: dict, warnings: list, speed: dict,
-            out_dir: Path | None) -> tuple[dict, dict]:
+def _report(log: Log, cfg, changes: dict, out: _Replayed, robot, fpc: dict, warnings: list, speed: ReplaySpeed,
+            out_dir: Path | None) -> tuple[ReplayReport, dict]:
     """(the report without its record, differences, strict_failed and per_tick entries; the per-tick arrays
     it will hold)."""
     ticks = log.tick
@@ -434,21 +434,19 @@ def _report(log: Log, cfg, changes: dict, out: _Replayed, robot, fpc: dict, warn
         anyd |= m
     identical = not anyd.any()
     dist = np.sqrt((dq ** 2).sum(axis=1))
-    report = {
-        "log": str(log.path), "finalized": log.finalized, "ticks": log.ticks, "first_tick": int(ticks[0]),
-        "last_tick": int(ticks[-1]), "contiguous": log.contiguous, "inputs": log.input_count,
-        "rate_hz": cfg.loop.rate_hz,
-        "method": {"recorded": log.method, "replayed": cfg.ik.method},
-        "bit_identical": bool(identical),
-        "max_abs_dq_cmd": float(dqc.max()), "max_abs_dq": float(dq.max()), "max_abs_dv_cmd": float(dv.max()),
-        "first_diff_tick": _first(anyd, ticks), "fields": fields,
-        "fingerprint": fpc,
-        "what_if": bool(_effective(changes)) or "robot.q0" in changes, "config_changes": changes,
-        "comparison": _comparison(log, out, dist),
-        "warnings": warnings,
-        "speed": speed,
-        "out": None if out_dir is None else str(out_dir),
-    }
+    report = ReplayReport(
+        log=str(log.path), finalized=log.finalized, ticks=log.ticks, first_tick=int(ticks[0]),
+        last_tick=int(ticks[-1]), contiguous=log.contiguous, inputs=log.input_count, rate_hz=cfg.loop.rate_hz,
+        method=ReplayMethod(recorded=log.method, replayed=cfg.ik.method),
+        bit_identical=bool(identical),
+        max_abs_dq_cmd=float(dqc.max()), max_abs_dq=float(dq.max()), max_abs_dv_cmd=float(dv.max()),
+        first_diff_tick=_first(anyd, ticks), fields=fields,
+        fingerprint=fpc,
+        what_if=bool(_effective(changes)) or "robot.q0" in changes, config_changes=changes,
+        comparison=_comparison(log, out, dist),
+        warnings=warnings,
+        speed=speed,
+        out=None if out_dir is None else str(out_dir))
     per_tick = {
         "tick": ticks.copy(), "deadline_s": log.deadline_s.copy(),
         "err_pos_m": {"recorded": log.err_pos_m.copy(), "replayed": out.err_pos_m},
@@ -462,15 +460,15 @@ def _report(log: Log, cfg, changes: dict, out: _Replayed, robot, fpc: dict, warn
     return report, per_tick
 
 
-def _speed(log: Log, wall: float, import_s: float, compiled: bool) -> dict:
+def _speed(log: Log, wall: float, import_s: float, compiled: bool) -> ReplaySpeed:
     duration = float(log.deadline_s[-1] - log.deadline_s[0]) + 1.0 / log.rate_hz  # the recorded span
-    return {"wall_s": wall, "ticks_per_s": log.ticks / wall if wall > 0 else None,
-            "x_realtime": duration / wall if wall > 0 else None,
-            "read_s": log.read_s, "import_s": import_s, "path": "compiled" if compiled else "python",
-            "x_realtime_with_reading": duration / (wall + log.read_s) if wall + log.read_s > 0 else None}
+    return ReplaySpeed(wall_s=wall, ticks_per_s=log.ticks / wall if wall > 0 else None,
+                       x_realtime=duration / wall if wall > 0 else None,
+                       read_s=log.read_s, import_s=import_s, path="compiled" if compiled else "python",
+                       x_realtime_with_reading=duration / (wall + log.read_s) if wall + log.read_s > 0 else None)
 
 
-def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=None) -> dict:
+def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=None) -> ReplayReport:
     """Re-run the log's ticks through shaping, controller and simulated arm in simulated time and compare
     with the recording (see the module docstring for the report). ``log``: a Log or a path."""
     from teleop.config import dump
@@ -498,19 +496,20 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
     speed = _speed(log, wall, import_s, chain.compiled is not None)
     report, per_tick = _report(log, cfg, changes, out, chain.robot, fpc, warnings, speed, out_dir)
     if rec_report is not None:
-        report["record"] = {"written": rec_report.get("written"), "drops": rec_report.get("drops"),
-                            "sink_errors": rec_report.get("sink_errors"),
-                            "files": [str(out_dir / f) for f in ("run.mcap", "run.rrd") if (out_dir / f).exists()]}
+        report.record = ReplayRecord(written=rec_report.get("written"), drops=rec_report.get("drops"),
+                                     sink_errors=rec_report.get("sink_errors"),
+                                     files=[str(out_dir / f) for f in ("run.mcap", "run.rrd")
+                                            if (out_dir / f).exists()])
         if rec_report.get("drops") or rec_report.get("sink_errors"):
             warnings.append(f"the replay's recording lost rows (drops {rec_report.get('drops')}, sink errors "
                             f"{rec_report.get('sink_errors')})")
     diff = _difference_reasons(report)
-    report["differences"] = diff
-    report["strict_failed"] = bool(strict and diff)
+    report.differences = diff
+    report.strict_failed = bool(strict and diff)
     if out_dir is not None:
         dump(cfg, out_dir / "config.toml")
-        (out_dir / "replay.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
-    report["per_tick"] = per_tick
+        (out_dir / "replay.json").write_text(json.dumps(report.to_json(), indent=2, default=str) + "\n")
+    report.per_tick = per_tick
     if strict and diff:
         raise ReplayMismatch(report)
     return report

@@ -6,12 +6,12 @@ CLI), the resolved config and the summary are written to the run folder.
 A controller fault (an exception in the IK part of a tick: the controller halts the arm and keeps the
 traceback, see teleop.control.controller) is printed to stderr once, at the tick it first appears, and
 reported in the summary: ``faults`` (ticks that raised), ``fault`` (the first traceback), ``fault_tick``.
+The summary's keys are declared in teleop.run_summary (RunSummary; format_summary is importable from here).
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import sys
@@ -29,6 +29,7 @@ from teleop.params import pick
 from teleop.pose import pq_from_se3
 from teleop.robot import Robot
 from teleop.robots import demo_amplitude_m, load_preset, start_pose
+from teleop.run_summary import RunSummary, build_summary, format_summary, record_summary  # noqa: F401
 from teleop.sim import SimulatedArm
 from teleop.sources.scripted import ScriptedSource, make_trajectory
 from teleop.sources.udp import UdpSource
@@ -193,63 +194,95 @@ def make_recorder(r: "Run", out_dir: Path, live_viewer: bool = False, serve: dic
                     meta=record_meta(r))
 
 
-def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run | None = None,
-        install_signals: bool = True, live_viewer: bool = False, serve: dict | None = None) -> dict:
-    """Run the live loop for cfg.run.duration_s (0: until Ctrl-C / SIGTERM). Returns the summary.
-    With out_dir, every tick is recorded (MCAP, Rerun) by a writer process, off the hot path; live_viewer also
-    streams to a native Rerun viewer, serve ({"bind", "grpc_port", "web_port"}) to a served web viewer."""
-    from teleop.record.rows import RowFiller
+class Ticker:
+    """One run's tick, the loop's callback: poll, one pipeline step, the log row, and what the summary needs
+    (tracking errors and receive -> applied delays per tick, status counts, mode events, the first fault).
+    The arrays are preallocated for n_max ticks; the tick does no I/O beyond the source's poll."""
 
-    os.umask(os.umask(0) | 0o022)  # log files never group/world writable, whatever umask we were given
-    r = built or Run.build(cfg)
-    rate = cfg.loop.rate_hz
-    duration = cfg.run.duration_s or None
-    n_max = int((duration or 3600.0) * rate) + 2
-    err_p = np.full(n_max, np.nan)
-    err_r = np.full(n_max, np.nan)
-    delays = np.full(n_max, np.nan)
-    status_counts = np.zeros(len(Status), np.int64)
-    events = {"hold": 0, "halt": 0, "resume": 0}
-    stop = {"flag": False, "signal": None}
-    # on the kernel, the whole chain (shaping, tick, simulated arm, the log row) is one C++ call a tick; the
-    # Python Pipeline otherwise (the same bits either way: tests/equivalence/test_kernel_pipeline.py)
-    pipe = make_pipeline(r.controller, r.sim, cfg.shaping.to_shaping_config())
-    src = r.source
-    last = {"mode": HALT, "n": 0, "fault_tick": None}
-    rec = make_recorder(r, out_dir, live_viewer, serve) if out_dir is not None else None
-    filler = pipe.rows() if isinstance(pipe, CompiledPipeline) else RowFiller(r.robot.nq, r.robot.nv,
-                                                                              cfg.ik.method, 0.0, 0)
-    put = rec.put if rec is not None else None
-    loop = FixedRateLoop(rate, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
-                         priority=cfg.loop.priority, cpu=loop_cpu(cfg), on_first_tick=on_first_tick)
+    def __init__(self, r: Run, pipe, loop: FixedRateLoop, rec, n_max: int):
+        from teleop.record.rows import RowFiller
 
-    def tick(k: int, t: float) -> None:
-        target = src.poll()
+        self.pipe, self.src, self.loop, self.rec, self.n_max = pipe, r.source, loop, rec, n_max
+        self.put = rec.put if rec is not None else None
+        self.filler = pipe.rows() if isinstance(pipe, CompiledPipeline) else RowFiller(r.robot.nq, r.robot.nv,
+                                                                                       r.cfg.ik.method, 0.0, 0)
+        self.err_p = np.full(n_max, np.nan)
+        self.err_r = np.full(n_max, np.nan)
+        self.delays = np.full(n_max, np.nan)
+        self.status_counts = np.zeros(len(Status), np.int64)
+        self.events = {"hold": 0, "halt": 0, "resume": 0}
+        self.mode, self.n, self.fault_tick = HALT, 0, None
+
+    def __call__(self, k: int, t: float) -> None:
+        pipe, put, loop = self.pipe, self.put, self.loop
+        target = self.src.poll()
         q = pipe.q
         ref, q_cmd, status = pipe.step(target, t)
         st = pipe.state
-        n = last["n"]
-        last["n"] = n + 1
+        n = self.n
+        self.n = n + 1
         if put is not None:
+            filler = self.filler
             if n == 0:
                 filler.t0_mono, filler.t0_ns = loop.t0_monotonic_s, int(round(loop.t0_wall_s * 1e9))
             put(filler.fill(n, k, t, loop.last_lateness_s, loop.last_compute_s, target, ref, st, q, q_cmd, status))
-        status_counts[status] += 1
-        if st.faults and last["fault_tick"] is None:  # once: the first fault's traceback, never swallowed
-            last["fault_tick"] = n
+        self.status_counts[status] += 1
+        if st.faults and self.fault_tick is None:  # once: the first fault's traceback, never swallowed
+            self.fault_tick = n
             print(f"teleop run: controller fault at tick {n}, the arm is halted:\n{st.fault}", file=sys.stderr,
                   end="" if st.fault.endswith("\n") else "\n", flush=True)
-        if put is not None and n % 64 == 0 and not st.inhibit and (rec.sink_errors or not rec.alive):
+        if put is not None and n % 64 == 0 and not st.inhibit and (self.rec.sink_errors or not self.rec.alive):
             st.inhibit = True  # the log is failing: nothing new is applied, the arm holds (then halts)
-            events["log_failed_tick"] = n
-        if k < n_max:
-            err_p[k] = st.err_pos_m
-            err_r[k] = st.err_rot_rad
+            self.events["log_failed_tick"] = n
+        if k < self.n_max:
+            self.err_p[k] = st.err_pos_m
+            self.err_r[k] = st.err_rot_rad
             if ref.new_target:  # receive (kernel stamp) -> the poll of the tick that applies it
-                delays[k] = getattr(src, "last_poll_s", t) - ref.receive_time_s
-        if st.mode != last["mode"]:
-            events["hold" if st.mode == HOLD else "halt" if st.mode == HALT else "resume"] += 1
-            last["mode"] = st.mode
+                self.delays[k] = getattr(self.src, "last_poll_s", t) - ref.receive_time_s
+        if st.mode != self.mode:
+            self.events["hold" if st.mode == HOLD else "halt" if st.mode == HALT else "resume"] += 1
+            self.mode = st.mode
+
+
+def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run | None = None,
+        install_signals: bool = True, live_viewer: bool = False, serve: dict | None = None) -> RunSummary:
+    """Run the live loop for cfg.run.duration_s (0: until Ctrl-C / SIGTERM). Returns the summary
+    (teleop.run_summary.RunSummary, read like a dict; its to_json() is what summary.json holds).
+    With out_dir, every tick is recorded (MCAP, Rerun) by a writer process, off the hot path; live_viewer also
+    streams to a native Rerun viewer, serve ({"bind", "grpc_port", "web_port"}) to a served web viewer."""
+    os.umask(os.umask(0) | 0o022)  # log files never group/world writable, whatever umask we were given
+    r = built or Run.build(cfg)
+    duration = cfg.run.duration_s or None
+    n_max = int((duration or 3600.0) * cfg.loop.rate_hz) + 2
+    # on the kernel, the whole chain (shaping, tick, simulated arm, the log row) is one C++ call a tick; the
+    # Python Pipeline otherwise (the same bits either way: tests/equivalence/test_kernel_pipeline.py)
+    pipe = make_pipeline(r.controller, r.sim, cfg.shaping.to_shaping_config())
+    rec = make_recorder(r, out_dir, live_viewer, serve) if out_dir is not None else None
+    loop = FixedRateLoop(cfg.loop.rate_hz, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
+                         priority=cfg.loop.priority, cpu=loop_cpu(cfg), on_first_tick=on_first_tick)
+    ticker = Ticker(r, pipe, loop, rec, n_max)
+    stats, stopped_by, report = _drive(r, loop, ticker, rec, duration, install_signals)
+    summary = build_summary(r, stats, ticker, pipe.state, stopped_by=stopped_by,
+                            pipeline="compiled" if isinstance(pipe, CompiledPipeline) else "python")
+    if report is not None:
+        record_summary(summary, report, out_dir, ticker.n)
+    if out_dir is not None:
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            dump(cfg, out_dir / "config.toml")
+            (out_dir / "summary.json").write_text(json.dumps(summary.to_json(), indent=2) + "\n")
+        except OSError as exc:
+            summary.setdefault("errors", []).append(f"cannot write the run folder {out_dir}: {exc}")
+        summary.out = str(out_dir)
+    return summary
+
+
+def _drive(r: Run, loop: FixedRateLoop, ticker: Ticker, rec, duration, install_signals: bool):
+    """Run the loop until its duration or a signal (SIGINT, SIGTERM: handled while it runs, when
+    install_signals), with the recorder's writer started first; then close the source, stop the recorder and
+    close the zenoh session. Returns (LoopStats, the stopping signal's name or None, Recorder.stop()'s report
+    or None)."""
+    stop = {"flag": False, "signal": None}
 
     def handler(signum, frame):
         stop["flag"], stop["signal"] = True, signal.Signals(signum).name
@@ -260,134 +293,17 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
             old[s] = signal.signal(s, handler)
     report = None
     try:
-        if cfg.loop.realtime is True:  # required: a refusal is an error now, before the writer process starts
+        if r.cfg.loop.realtime is True:  # required: a refusal is an error now, before the writer process starts
             loop.probe()
         if rec is not None:  # started before the loop thread turns SCHED_FIFO and is pinned (never inherited)
             rec.start()
-        stats = loop.run(tick, duration_s=duration, max_ticks=n_max - 1, should_stop=lambda: stop["flag"])
+        stats = loop.run(ticker, duration_s=duration, max_ticks=ticker.n_max - 1, should_stop=lambda: stop["flag"])
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-        src.close()
+        r.source.close()
         if rec is not None:
             report = rec.stop(timeout=10.0)  # a writer stuck on a full disk is terminated, then killed
         if r.net is not None:  # after the writer: its state publisher goes out through this session
             r.net.close()
-    summary = _summary(r, stats, err_p, err_r, delays, status_counts, events, stop["signal"], rate)
-    if r.start is not None:
-        summary["start_pose"] = r.start_summary()
-    summary["pipeline"] = "compiled" if isinstance(pipe, CompiledPipeline) else "python"
-    summary["faults"] = int(pipe.state.faults)
-    summary["fault"] = pipe.state.fault
-    summary["fault_tick"] = last["fault_tick"]
-    summary["ee_speed_over"] = int(pipe.state.ee_speed_over)
-    if report is not None:
-        sinks = report.get("sinks") or _read_json(out_dir / "recorder.json").get("sinks", [])
-        lost = sum(int(x.get("lost") or 0) for x in sinks)
-        if not sinks:  # the writer process died (e.g. a sink's library aborted): what it never took is lost
-            lost = last["n"] - int(report.get("written") or 0)
-            summary.setdefault("errors", []).append(
-                f"the recorder's writer process died (exit code {report.get('exitcode')}) after "
-                f"{report.get('written')} of {last['n']} rows; the logs end there")
-        summary["record"] = {"rows": last["n"], "written": report.get("written"), "drops": report.get("drops"),
-                             "sink_errors": report.get("sink_errors"), "lost": lost,
-                             "sinks": [{"sink": x["sink"].rsplit(":", 1)[-1], "rows": x.get("rows"),
-                                        "lost": x.get("lost"), "error": x.get("error")} for x in sinks],
-                             "files": [str(out_dir / f) for f in ("run.mcap", "run.rrd") if (out_dir / f).exists()]}
-    if out_dir is not None:
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-            dump(cfg, out_dir / "config.toml")
-            (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        except OSError as exc:
-            summary.setdefault("errors", []).append(f"cannot write the run folder {out_dir}: {exc}")
-        summary["out"] = str(out_dir)
-    return summary
-
-
-def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
-
-
-def _pct(a: np.ndarray, qs=(50, 99, 100)) -> dict:
-    a = a[np.isfinite(a)]
-    if a.size == 0:
-        return {f"p{q}" if q < 100 else "max": None for q in qs}
-    v = np.percentile(a, qs)
-    return {("max" if q == 100 else f"p{q}"): float(x) for q, x in zip(qs, v)} | {"mean": float(a.mean())}
-
-
-def _summary(r: Run, stats, err_p, err_r, delays, status_counts, events, stopped_by, rate) -> dict:
-    n = stats.executed_ticks
-    skip = int(rate)  # tracking error after the first second (the arm first has to reach the stream)
-    src = r.source
-    counters = src.counters.as_dict() if hasattr(src.counters, "as_dict") else vars(src.counters)
-    return {
-        "ticks": n, "deadlines": stats.deadline_index + 1, "missed_deadlines": stats.missed_deadlines,
-        "rate_hz": rate, "stopped_by": stopped_by or "duration",
-        "lateness_us": {"p50": stats.lateness_p50_us, "p99": stats.lateness_p99_us,
-                        "p99.9": stats.lateness_p999_us, "max": stats.lateness_max_us},
-        "compute_us": {"p50": stats.compute_p50_us, "p99": stats.compute_p99_us,
-                       "p99.9": stats.compute_p999_us, "max": stats.compute_max_us},
-        "tracking_error_m": _pct(err_p[skip:n]), "tracking_error_rad": _pct(err_r[skip:n]),
-        "receive_to_applied_ms": {k: (None if v is None else v * 1e3) for k, v in _pct(delays[:n]).items()},
-        "source": {"kind": r.cfg.source.kind, **{k: v for k, v in counters.items()}},
-        "status_counts": {s.label: int(status_counts[s]) for s in Status if status_counts[s]},
-        "events": events, "method": r.controller.method.name, "task": r.controller.task.name,
-        "orientation_weight": getattr(r.controller.task, "weight", 0.0),
-        "scheduler": stats.scheduler, "affinity": stats.affinity, "memory_locked": stats.memory_locked,
-        "realtime_fallback": stats.realtime_fallback,
-    }
-
-
-def format_summary(s: dict) -> str:
-    def f(x, scale=1.0, fmt="{:.3g}"):
-        return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x * scale)
-
-    lat, te, tr, d = s["lateness_us"], s["tracking_error_m"], s["tracking_error_rad"], s["receive_to_applied_ms"]
-    src = s["source"]
-    lines = [
-        f"ticks {s['ticks']} of {s['deadlines']} deadlines at {s['rate_hz']:g} Hz, missed {s['missed_deadlines']}"
-        f" (stopped by {s['stopped_by']}); method {s['method']}, task {s.get('task', 'pose')}",
-        f"wake lateness us: p50 {f(lat['p50'])}  p99 {f(lat['p99'])}  p99.9 {f(lat['p99.9'])}  max {f(lat['max'])};"
-        f" tick compute us: p50 {f(s['compute_us']['p50'])}  p99 {f(s['compute_us']['p99'])}",
-        f"tracking error (after 1 s): mean {f(te.get('mean'), 1e3)} mm  p99 {f(te['p99'], 1e3)} mm  "
-        f"max {f(te['max'], 1e3)} mm;  rotation max {f(tr['max'])} rad",
-        f"receive -> applied: p50 {f(d['p50'])} ms  max {f(d['max'])} ms (plus one input period of interpolation)",
-    ]
-    if src["kind"] in ("udp", "zenoh"):
-        rej = {k: v for k, v in src.get("rejected", {}).items() if v}
-        zen = src["kind"] == "zenoh"
-        lines.append(f"{'zenoh payloads' if zen else 'datagrams'}: read {src.get('read')}  accepted "
-                     f"{src.get('accepted')}  returned {src.get('returned')}  superseded {src.get('superseded')}  "
-                     f"rejected {rej or 0}  flood {src.get('flood')}  {'queue' if zen else 'kernel'} drops "
-                     f"{src.get('kernel_drops')}")
-    else:
-        lines.append(f"scripted targets: emitted {src.get('emitted')}  returned {src.get('returned')}")
-    if s.get("start_pose"):
-        lines.append(f"start pose: {s['start_pose']['reason']}")
-    lines.append("status: " + ", ".join(f"{k} {v}" for k, v in s["status_counts"].items()))
-    ev = s["events"]
-    lines.append(f"events: hold {ev['hold']}  halt {ev['halt']}  resume {ev['resume']}")
-    lines.append(f"real time: scheduler {s['scheduler']}, affinity {s['affinity']}, memory "
-                 f"{'locked' if s.get('memory_locked') else 'not locked'}"
-                 + (f"; not obtained: {s['realtime_fallback']}" if s.get("realtime_fallback") else ""))
-    if s.get("ee_speed_over"):
-        lines.append(f"end-effector speed: {s['ee_speed_over']} ticks over the limit (the previous command was over it "
-                     "at the new pose; braked at the full acceleration limit)")
-    if s.get("faults"):
-        first = (s.get("fault") or "").strip().splitlines()
-        lines.append(f"controller faults: {s['faults']} ticks halted by an exception in the IK, first at tick "
-                     f"{s.get('fault_tick')}: {first[-1] if first else '?'}")
-    rec = s.get("record")
-    if rec:
-        lines.append(f"record: {rec['rows']} rows, {rec['written']} written, {rec['drops']} dropped, {rec['lost']} lost"
-                     + "".join(f"; {x['sink']} FAILED: {x['error']}" for x in rec["sinks"] if x.get("error")))
-    for err in s.get("errors", []):
-        lines.append(f"error: {err}")
-    if "out" in s:
-        lines.append(f"run folder: {s['out']}" + "".join(f"\n  {f}" for f in (rec or {}).get("files", [])))
-    return "\n".join(lines)
+    return stats, stop["signal"], report

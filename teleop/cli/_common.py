@@ -29,8 +29,9 @@ def _robot_flags(s, what: str = "") -> None:
     s.add_argument("--ee", metavar="FRAME", help=what + EE_HELP)
 
 
-def _emit(args, obj: dict, text: str) -> None:
-    print(json.dumps(obj) if args.json else text)
+def _emit(args, obj, text: str) -> None:
+    """--json: obj as one JSON object (a teleop.report.Report as its to_json()); else text."""
+    print(json.dumps(obj.to_json() if hasattr(obj, "to_json") else obj) if args.json else text)
 
 
 def _zenoh_flags(s) -> None:
