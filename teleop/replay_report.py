@@ -72,7 +72,8 @@ class ReplayRecord(Report):
 
 @reportclass
 class ReplayReport(Report):
-    """What `teleop replay` found: `--json` prints it, replay.json (with --out) holds it."""
+    """What `teleop replay` found: `--json` prints it, replay.json (with --out) holds it. replay() sets
+    differences and strict_failed last (always there in its result), and per_tick after writing replay.json."""
 
     log: str = fact("the log's path")
     finalized: bool = fact("the MCAP file was finalized (false: ticks recovered from an unfinished file)")
@@ -101,7 +102,7 @@ class ReplayReport(Report):
     warnings: list = fact("warnings, as sentences")
     speed: ReplaySpeed = fact("how fast it ran")
     out: str | None = fact("the run folder written (None without --out)")
-    record: ReplayRecord = fact("the replay's recording", optional=True)
+    record: ReplayRecord = fact("the replay's recording (absent without --out)", optional=True)
     differences: list = fact("what strict mode fails on, as sentences (empty: none)", optional=True)
     strict_failed: bool = fact("--strict and a difference", optional=True)
     per_tick: dict = fact("numpy arrays: tick, deadline_s, err_pos_m / err_rot_rad / status / ctl_mode / "

@@ -20,10 +20,10 @@ from teleop.report import OMIT, Report, fact, reportclass
 class LoopPercentiles(Report):
     """FixedRateLoop's percentiles of one per-tick time (NaN with no tick)."""
 
-    p50: float = fact("median", "us")
-    p99: float = fact("99th percentile", "us")
-    p99_9: float = fact("99.9th percentile", "us", key="p99.9")
-    max: float = fact("maximum", "us")
+    p50: float = fact("median")
+    p99: float = fact("99th percentile")
+    p99_9: float = fact("99.9th percentile", key="p99.9")
+    max: float = fact("maximum")
 
 
 @reportclass
@@ -33,7 +33,7 @@ class Spread(Report):
     p50: float | None = fact("median")
     p99: float | None = fact("99th percentile")
     max: float | None = fact("maximum")
-    mean: float = fact("mean", optional=True)
+    mean: float = fact("mean (absent without a sample)", optional=True)
 
     @classmethod
     def of(cls, a: np.ndarray, scale: float = 1.0) -> "Spread":
@@ -53,7 +53,7 @@ class RunEvents(Report):
     halt: int = fact("transitions into halt (decelerated to rest)")
     resume: int = fact("transitions back to tracking")
     log_failed_tick: int = fact("the tick at which the recording was found failing (nothing new is applied "
-                                "from then on: the arm holds, then halts)", optional=True)
+                                "from then on: the arm holds, then halts); absent when it did not fail", optional=True)
 
 
 @reportclass
@@ -102,8 +102,8 @@ class RunSummary(Report):
     missed_deadlines: int = fact("deadlines skipped because a tick ran late")
     rate_hz: float = fact("the loop rate", "Hz")
     stopped_by: str = fact("`duration`, `SIGINT` or `SIGTERM`")
-    lateness_us: LoopPercentiles = fact("wake time - deadline")
-    compute_us: LoopPercentiles = fact("time spent in the tick")
+    lateness_us: LoopPercentiles = fact("wake time - deadline", "us")
+    compute_us: LoopPercentiles = fact("time spent in the tick", "us")
     tracking_error_m: Spread = fact("the end-effector's distance to the goal, after the first second", "m")
     tracking_error_rad: Spread = fact("the end-effector's rotation angle to the goal, after the first second",
                                       "rad")
@@ -127,7 +127,7 @@ class RunSummary(Report):
     realtime_fallback: str | None = fact(
         "null, or what of loop.realtime was not obtained and why (README, Real-time scheduling; a summary "
         "written before scheduler/memory_locked existed lacks them)")
-    start_pose: StartPoseSummary = fact("the start configuration and why", optional=True)
+    start_pose: StartPoseSummary = fact("the start configuration and why (absent for a Run built without one)", optional=True)
     pipeline: str = fact("`compiled`: the chain stepped in C++ (CompiledPipeline); `python`: the Python "
                          "Pipeline; the same bits either way")
     faults: int = fact("ticks halted by an exception in the IK (teleop.control.controller)")
@@ -136,10 +136,10 @@ class RunSummary(Report):
     ee_speed_over: int = fact("ticks whose command stayed over the end-effector speed limit (the previous "
                               "command was over it at the new pose by more than one tick of braking at the "
                               "full acceleration limit removes; docs/METHODS.md)")
-    record: RecordSummary = fact("the recorder's account (with a run folder)", optional=True)
+    record: RecordSummary = fact("the recorder's account (absent without a run folder)", optional=True)
     errors: list = fact("what went wrong around the run (the writer process died, the run folder could not be "
-                        "written)", optional=True)
-    out: str = fact("the run folder (with one)", optional=True)
+                        "written); absent when nothing went wrong", optional=True)
+    out: str = fact("the run folder (absent without one)", optional=True)
 
 
 def build_summary(r, stats, ticks, state, *, stopped_by, pipeline: str) -> RunSummary:

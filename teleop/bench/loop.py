@@ -14,12 +14,48 @@ from teleop.bench.common import _bench_config, _children_cpu_s, _file_sizes, _na
 from teleop.control.loop import FixedRateLoop
 from teleop.errors import InputError
 from teleop.record.fingerprint import machine_info
+from teleop.report import Report, fact, reportclass
 from teleop.robots import resolve as resolve_robot
 from teleop.runner import loop_cpu, run as run_live
 
 LOOP_GOAL_MISSED = 0           # bench_loop's goal: no missed deadline ...
 LOOP_GOAL_P999_US = 100.0      # ... and wake lateness p99.9 <= 100 us (1 kHz, 60 s, idle machine)
 LOOP_GOAL_DROPS = 0            # ... and, recording, no dropped (or lost) record
+
+
+@reportclass
+class LoopGoal(Report):
+    """bench loop's goal."""
+
+    missed_deadlines: int = fact("missed deadlines at most")
+    lateness_p999_us_max: float = fact("wake lateness p99.9 at most", "us")
+    dropped_records: int = fact("dropped records at most (recording only)", optional=True)
+
+
+@reportclass
+class BenchLoop(Report):
+    """`teleop bench loop --json`: the live loop, then the loop alone (bench_loop's docstring)."""
+
+    benchmark: str = fact('"loop"')
+    rate_hz: float = fact("the loop rate", "Hz")
+    duration_s: float = fact("each variant's duration", "s")
+    method: str = fact("the IK method")
+    robot: str = fact("robot.urdf (a preset's name or a path)")
+    ee: str = fact("the end-effector frame")
+    source: str = fact("the target source (scripted figure8)")
+    record: bool = fact('the "recorded" variant (MCAP + Rerun) instead of "controller"')
+    record_settings: dict | None = fact("record.mcap, rerun, tf_every, ring_rows, flush_s (None without record)")
+    spin_margin_s: float = fact("loop.spin_margin_s", "s")
+    realtime_requested: object = fact("loop.realtime as asked (auto, true, false)")
+    cpu_requested: object = fact("loop.cpu as asked")
+    goal: LoopGoal = fact("the goal")
+    machine: dict = fact("the machine (teleop.record.fingerprint.machine_info)")
+    variants: dict = fact(
+        "{controller or recorded, empty: variant}: ticks, deadlines, missed_deadlines, lateness_us and compute_us "
+        "{p50, p99, p99.9, max} (us), scheduler, affinity, memory_locked, realtime_fallback, load1_before, "
+        "goal_met; the live one adds stopped_by, tracking_error_m, status_counts, source (the run summary's), "
+        "\"recorded\" adds record {rows, written, drops, lost, sink_errors, sinks, bytes, bytes_per_tick, "
+        "writer_cpu_s, errors}")
 
 
 def _loop_goal(missed: int, p999_us) -> bool:
@@ -56,7 +92,7 @@ def _empty_loop(cfg, rate_hz: float, duration_s: float, say) -> dict:
 def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = "dls", *, record: bool = False,
                realtime: bool | str = "auto", cpu: int | str | None = "auto", urdf: str | None = None,
                ee: str | None = None,
-               progress: bool = True) -> dict:
+               progress: bool = True) -> BenchLoop:
     """The real live loop, then the loop alone, each for duration_s at rate_hz, as FixedRateLoop measured them.
 
     1. "controller": ``teleop.runner.run`` with the `teleop run` defaults, a scripted figure-8 source, the
@@ -126,16 +162,17 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
         if "record" in v:
             v["goal_met"] = v["goal_met"] and _record_goal(v["record"])
 
-    goal = {"missed_deadlines": LOOP_GOAL_MISSED, "lateness_p999_us_max": LOOP_GOAL_P999_US}
+    goal = LoopGoal(missed_deadlines=LOOP_GOAL_MISSED, lateness_p999_us_max=LOOP_GOAL_P999_US)
     if record:
-        goal["dropped_records"] = LOOP_GOAL_DROPS
-    return {"benchmark": "loop", "rate_hz": float(rate_hz), "duration_s": float(duration_s), "method": method,
-            "robot": str(cfg.robot.urdf), "ee": resolve_robot(cfg.robot.urdf, cfg.robot.ee or None)[1],
-            "source": "scripted figure8", "record": bool(record),
-            "record_settings": {k: getattr(cfg.record, k) for k in ("mcap", "rerun", "tf_every", "ring_rows",
-                                                                    "flush_s")} if record else None,
-            "spin_margin_s": cfg.loop.spin_margin_s, "realtime_requested": cfg.loop.realtime,
-            "cpu_requested": cfg.loop.cpu, "goal": goal, "machine": machine_info(), "variants": variants}
+        goal.dropped_records = LOOP_GOAL_DROPS
+    return BenchLoop(
+        benchmark="loop", rate_hz=float(rate_hz), duration_s=float(duration_s), method=method,
+        robot=str(cfg.robot.urdf), ee=resolve_robot(cfg.robot.urdf, cfg.robot.ee or None)[1],
+        source="scripted figure8", record=bool(record),
+        record_settings={k: getattr(cfg.record, k) for k in ("mcap", "rerun", "tf_every", "ring_rows", "flush_s")}
+        if record else None,
+        spin_margin_s=cfg.loop.spin_margin_s, realtime_requested=cfg.loop.realtime, cpu_requested=cfg.loop.cpu,
+        goal=goal, machine=machine_info(), variants=variants)
 
 
 def _mb(b) -> str:

@@ -18,6 +18,7 @@ import numpy as np
 from teleop.bench.common import _children_cpu_s, _file_sizes, _say
 from teleop.errors import InputError, TeleopError
 from teleop.record.fingerprint import machine_info
+from teleop.report import Report, fact, reportclass
 
 REPLAY_GOAL_X = 100.0          # issue 7: replay of a 60 s, 1 kHz run >= 100x real time, reading and writing included
 REPLAY_GOAL_VARIANT = "out"    # ... judged on the replay that writes MCAP + Rerun (--out)
@@ -42,6 +43,47 @@ REPLAY_RATIOS = (
     ("numpy_vs_compiled_mcap_encoder", "out_numpy_mcap", "out"),
     ("out_vs_no_out", "out", "no_out"),
 )
+
+
+@reportclass
+class ReplayGoal(Report):
+    """Issue 7's goal: the "out" variant's x_realtime_with_reading against 100x."""
+
+    variant: str = fact("the variant judged")
+    x_realtime_with_reading_min: float = fact("the goal")
+    median: float | None = fact("its median x_realtime_with_reading")
+    min: float | None = fact("its minimum")
+    met: dict = fact("{median, min}: each >= the goal")
+
+
+@reportclass
+class BenchReplay(Report):
+    """`teleop bench replay --json`: replay speed as users get it (bench_replay's docstring)."""
+
+    benchmark: str = fact('"replay"')
+    log: str = fact("the log replayed")
+    log_recorded: dict | None = fact("the `teleop run` that recorded it (None for a given log): command, "
+                                     "process_s, ...")
+    ticks: int = fact("its ticks")
+    duration_s: float = fact("its recorded span", "s")
+    rate_hz: float = fact("its rate", "Hz")
+    method: str = fact("its IK method")
+    finalized: bool = fact("its MCAP file was finalized")
+    bytes: dict = fact("{file: size} of its run folder", "bytes")
+    repeat: int = fact("repetitions of every variant")
+    python_runs: int = fact("repetitions that also run the Python chain")
+    python_repetitions: list = fact("which ones (0-based)")
+    warmup: int = fact("untimed replays first")
+    command: str = fact("the command each replay is")
+    timer: str = fact("what is timed, in words")
+    goal: ReplayGoal = fact("issue 7's goal")
+    ratios: dict = fact("{name: {ratio, ...}}: ratios of wall_s medians (REPLAY_RATIOS)")
+    identity: dict = fact("every replay bit-identical, every row written, the same run.mcap bytes")
+    variants: dict = fact("{variant: {quantity: {median, min, max}, ...}} (REPLAY_VARIANTS, REPLAY_QUANTITIES)")
+    warmup_samples: list = fact("the warm-up replays' samples")
+    load1_before: float = fact("the 1-minute load average before")
+    load1_after: float = fact("... and after")
+    machine: dict = fact("the machine (teleop.record.fingerprint.machine_info)")
 
 
 def _sha256(path: Path) -> str | None:
@@ -214,7 +256,7 @@ def _replay_runs(log: Path, tmp: Path, env: dict, variants: list, warmup: int, r
 
 
 def bench_replay(log: str | Path | None = None, duration_s: float = 60.0, repeat: int = 5, python_runs: int = 1,
-                 warmup: int = 1, progress: bool = True, realtime="auto") -> dict:
+                 warmup: int = 1, progress: bool = True, realtime="auto") -> BenchReplay:
     """The replay speed of issue 7 ("replay of a 60 s, 1 kHz run >= 100x real time, reading and writing
     included") as users get it: each replay is `teleop replay LOG --json` in a fresh process (the first
     replay in a process: cold imports and first-use costs), its report's "speed" parsed.
@@ -274,18 +316,19 @@ def bench_replay(log: str | Path | None = None, duration_s: float = 60.0, repeat
 
     rows = _replay_rows(variants, samples)
     g = rows[REPLAY_GOAL_VARIANT]["x_realtime_with_reading"]
-    goal = {"variant": REPLAY_GOAL_VARIANT, "x_realtime_with_reading_min": REPLAY_GOAL_X,
-            "median": g["median"], "min": g["min"],
-            "met": {k: g[k] is not None and g[k] >= REPLAY_GOAL_X for k in ("median", "min")}}
+    goal = ReplayGoal(variant=REPLAY_GOAL_VARIANT, x_realtime_with_reading_min=REPLAY_GOAL_X,
+                      median=g["median"], min=g["min"],
+                      met={k: g[k] is not None and g[k] >= REPLAY_GOAL_X for k in ("median", "min")})
     ratios = _replay_ratios(rows)
     identity = _replay_identity(warm, samples, rows, info["ticks"])
-    return {"benchmark": "replay", "log": str(log), "log_recorded": recorded, **info,
-            "repeat": repeat, "python_runs": python_runs, "python_repetitions": sorted(python_reps), "warmup": warmup,
-            "command": f"{Path(sys.executable).name} -m teleop.cli replay LOG --json [--out DIR]",
-            "timer": "read_s, wall_s, import_s: the replay's own report (teleop.replay.replay, perf_counter); "
-                     "process_s: perf_counter around the whole process here; variants interleaved, order rotating",
-            "goal": goal, "ratios": ratios, "identity": identity, "variants": rows, "warmup_samples": warm,
-            "load1_before": load_before, "load1_after": load_after, "machine": machine_info()}
+    return BenchReplay(
+        benchmark="replay", log=str(log), log_recorded=recorded, **info, repeat=repeat, python_runs=python_runs,
+        python_repetitions=sorted(python_reps), warmup=warmup,
+        command=f"{Path(sys.executable).name} -m teleop.cli replay LOG --json [--out DIR]",
+        timer="read_s, wall_s, import_s: the replay's own report (teleop.replay.replay, perf_counter); "
+              "process_s: perf_counter around the whole process here; variants interleaved, order rotating",
+        goal=goal, ratios=ratios, identity=identity, variants=rows, warmup_samples=warm,
+        load1_before=load_before, load1_after=load_after, machine=machine_info())
 
 
 def format_replay_table(d: dict) -> str:

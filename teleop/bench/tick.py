@@ -21,6 +21,7 @@ from teleop.ik.methods import methods_for
 from teleop.ik.reference import PLACO
 from teleop.pose import pose_errors
 from teleop.record.fingerprint import machine_info
+from teleop.report import Report, fact, reportclass
 from teleop.robot import Robot
 from teleop.robots import start_pose
 from teleop.runner import controller_params, scripted_trajectory
@@ -32,6 +33,46 @@ TICK_DT = 0.001                # s: the control period of bench_tick (1 kHz, as 
 TICK_WARMUP = 500              # untimed ticks before the timed ones
 TICK_RADIUS_M, TICK_PERIOD_S = 0.1, 8.0   # bench_tick's target: a circle from the initial ee pose
 TICK_SETTLE_S = 1.0            # tracking errors count from this time on (the arm first reaches the stream)
+
+
+@reportclass
+class TickTarget(Report):
+    """bench tick's target stream."""
+
+    trajectory: str = fact("the trajectory (circle)")
+    radius_m: float = fact("its radius", "m")
+    period_s: float = fact("its period", "s")
+    plane: str = fact("its plane (xy)")
+    start_position_m: list = fact("the initial end-effector position it starts at", "m")
+    source_rate_hz: float = fact("the ScriptedSource's rate", "Hz")
+    source_jitter_s: float = fact("its jitter", "s")
+    shaping: str = fact("how it is shaped to the tick rate")
+
+
+@reportclass
+class BenchTick(Report):
+    """`teleop bench tick --json`: per-tick controller time beside placo's (bench_tick's docstring)."""
+
+    benchmark: str = fact('"tick"')
+    robot: str = fact("the robot model's name")
+    urdf: str = fact("the URDF's path")
+    ee: str = fact("the end-effector frame")
+    nq: int = fact("configuration size")
+    nv: int = fact("velocity size")
+    dt_s: float = fact("the tick", "s")
+    ticks: int = fact("timed ticks")
+    warmup: int = fact("untimed ticks first")
+    seed: int = fact("the source's jitter seed")
+    settle_s: float = fact("tracking errors count from this time on", "s")
+    interleave: str = fact('"pairs" (each method beside its own placo) or "all" (one pass)')
+    target: TickTarget = fact("the target stream")
+    controller: str = fact("what our lanes run, in words")
+    placo: str = fact("what placo's lane runs, in words")
+    timer: str = fact("what is timed, in words")
+    machine: dict = fact("the machine (teleop.record.fingerprint.machine_info)")
+    methods: dict = fact("{lane: row}: tick_us {median, p99, mean, max} (us), placo_median_us, median_vs_placo, "
+                         "tracking errors {max, mean} (m, rad), status counts, path; placo's row pools its passes "
+                         "(median_us_per_pass)")
 
 
 def _tick_config(method: str, dt: float, kernel: str = "auto"):
@@ -171,7 +212,7 @@ def _tick_passes(robot: Robot, passes: list, refs: list, targets: list, dt: floa
 
 def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, seed: int = 0,
                warmup: int = TICK_WARMUP, dt: float = TICK_DT, settle_s: float = TICK_SETTLE_S,
-               interleave: str = "pairs", progress: bool = True, paths=None) -> dict:
+               interleave: str = "pairs", progress: bool = True, paths=None) -> BenchTick:
     """Per-tick controller time, "q and target in -> command out", for every method beside placo's tick.
     `paths`: the IK code paths to time, "compiled" (the C++ kernel, rows named by the method) and "numpy"
     (the reference, rows "METHOD (numpy)"); default both when the kernel is built, else numpy.
@@ -237,20 +278,20 @@ def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, see
     rows = _tick_passes(robot, passes, refs, targets, dt, warmup, settle, progress)
 
     p0 = T_first.translation
-    return {"benchmark": "tick", "robot": robot.model.name, "urdf": str(robot.urdf_path or ""),
-            "ee": robot.ee_frame, "nq": robot.nq, "nv": robot.nv, "dt_s": dt, "ticks": ticks,
-            "warmup": warmup, "seed": seed, "settle_s": settle_s, "interleave": interleave,
-            "target": {"trajectory": "circle", "radius_m": TICK_RADIUS_M, "period_s": TICK_PERIOD_S,
-                       "plane": "xy", "start_position_m": [float(x) for x in p0],
-                       "source_rate_hz": cfg0.source.rate_hz, "source_jitter_s": cfg0.source.jitter_s,
-                       "shaping": "teleop.control.shaping.shape with the config defaults"},
-            "controller": "teleop.control.controller.Controller with the `teleop run` defaults (ik.method varied)",
-            "placo": f"PlacoReference(robot, dt={dt:g}).step(q, T_ref): one QP, |dq| <= v_max dt, joint limits",
-            "timer": "time.perf_counter_ns around Controller.tick / PlacoReference.step only; "
-                     "SimulatedArm.step and the error measure outside; lanes interleaved "
-                     + ("(each method beside its own placo)" if interleave == "pairs" else "(all in one pass)")
-                     + "; gc disabled",
-            "machine": machine_info(), "methods": rows}
+    return BenchTick(
+        benchmark="tick", robot=robot.model.name, urdf=str(robot.urdf_path or ""), ee=robot.ee_frame, nq=robot.nq,
+        nv=robot.nv, dt_s=dt, ticks=ticks, warmup=warmup, seed=seed, settle_s=settle_s, interleave=interleave,
+        target=TickTarget(trajectory="circle", radius_m=TICK_RADIUS_M, period_s=TICK_PERIOD_S, plane="xy",
+                          start_position_m=[float(x) for x in p0], source_rate_hz=cfg0.source.rate_hz,
+                          source_jitter_s=cfg0.source.jitter_s,
+                          shaping="teleop.control.shaping.shape with the config defaults"),
+        controller="teleop.control.controller.Controller with the `teleop run` defaults (ik.method varied)",
+        placo=f"PlacoReference(robot, dt={dt:g}).step(q, T_ref): one QP, |dq| <= v_max dt, joint limits",
+        timer="time.perf_counter_ns around Controller.tick / PlacoReference.step only; "
+              "SimulatedArm.step and the error measure outside; lanes interleaved "
+              + ("(each method beside its own placo)" if interleave == "pairs" else "(all in one pass)")
+              + "; gc disabled",
+        machine=machine_info(), methods=rows)
 
 
 def format_tick_table(d: dict) -> str:

@@ -79,7 +79,7 @@ from teleop.compare.command import add_compare_parser, cmd_compare
 from teleop.compare.files import (GHOST_COLOR, GHOST_PREFIX, PLOT_FILES, RRD_BATCH, _matplotlib, write_logs,
                                   write_plots, write_rrd)
 from teleop.compare.lanes import PLACO_METHOD_INDEX, POSTURE_MAPPING, run_passes
-from teleop.compare.result import CLAMPS, _method_names, method_rows, result_dict
+from teleop.compare.result import CLAMPS, CompareResult, _method_names, method_rows, result_dict
 from teleop.compare.streams import (SCRIPTED, SETTLE_S, Stream, log_stream, scripted_stream, shaped_references,
                                     source_stream)
 from teleop.compare.table import format_table
@@ -88,7 +88,7 @@ from teleop.errors import InputError
 from teleop.ik.reference import PLACO
 from teleop.runner import controller_params
 
-__all__ = ["CLAMPS", "GHOST_COLOR", "GHOST_PREFIX", "PLACO", "PLACO_METHOD_INDEX", "PLOT_FILES", "POSTURE_MAPPING",
+__all__ = ["CLAMPS", "CompareResult", "GHOST_COLOR", "GHOST_PREFIX", "PLACO", "PLACO_METHOD_INDEX", "PLOT_FILES", "POSTURE_MAPPING",
            "RRD_BATCH", "SCRIPTED", "SETTLE_S", "Stream", "add_compare_parser", "cmd_compare", "compare",
            "format_table", "log_stream", "method_rows", "result_dict", "run_passes", "scripted_stream",
            "shaped_references", "source_stream", "write_logs", "write_plots", "write_rrd"]
@@ -97,9 +97,10 @@ __all__ = ["CLAMPS", "GHOST_COLOR", "GHOST_PREFIX", "PLACO", "PLACO_METHOD_INDEX
 def compare(source, methods=None, config=None, out_plots=None, rrd_path=None, *, duration_s: float | None = None,
             settle_s: float = SETTLE_S, rrd_method: str | None = None, seed: int = 0,
             tf_every: int | None = None, ghost_offset_m=(0.0, 0.0, 0.0), overrides=None,
-            out_dir=None, progress: bool = False) -> dict:
+            out_dir=None, progress: bool = False) -> CompareResult:
     """Run the stream `source` ("scripted:NAME", or a run folder / run.mcap) through every method's chain
-    and through placo (see the module docstring); returns a JSON-able dict (``format_table`` prints it).
+    and through placo (see the module docstring); returns a CompareResult (read like a dict, its to_json()
+    JSON-able; ``format_table`` prints it).
 
     methods: names or "a,b" (placo always runs; default every method fitting the 6 x nv pose Jacobian);
     config: None (defaults; for a LOG the recorded config), a Config, a TOML path or a Config.to_dict();
@@ -142,7 +143,7 @@ def compare(source, methods=None, config=None, out_plots=None, rrd_path=None, *,
     return d
 
 
-def _write_outputs(d: dict, stream: Stream, passes: list, series: dict, *, out_plots, out_dir, rrd_path,
+def _write_outputs(d: CompareResult, stream: Stream, passes: list, series: dict, *, out_plots, out_dir, rrd_path,
                    rrd_method, tf_every, ghost_offset_m, say) -> None:
     """compare()'s files, each named in d: the plots, the lanes' logs, the Rerun recording, compare.json/.txt."""
     cfg, placo = stream.cfg, passes[0][-1]
@@ -160,5 +161,5 @@ def _write_outputs(d: dict, stream: Stream, passes: list, series: dict, *, out_p
         d["rrd_method"] = rrd_method
         say(f"Rerun recording {d['rrd']}")
     if out_dir is not None:
-        (Path(out_dir) / "compare.json").write_text(json.dumps(d, indent=1) + "\n")
+        (Path(out_dir) / "compare.json").write_text(json.dumps(d.to_json(), indent=1) + "\n")
         (Path(out_dir) / "compare.txt").write_text(format_table(d) + "\n")

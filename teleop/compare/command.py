@@ -53,5 +53,5 @@ def cmd_compare(args) -> int:
     d = compare(args.source or args.log, methods=args.methods, config=cfg, out_plots=args.plots,
                 rrd_path=args.rrd, duration_s=args.duration, settle_s=args.settle, rrd_method=args.rrd_method,
                 seed=args.seed, overrides=sets or None, out_dir=args.out, progress=True)
-    print(json.dumps(d) if args.json else format_table(d))
+    print(json.dumps(d.to_json()) if args.json else format_table(d))
     return 0

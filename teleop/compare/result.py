@@ -1,4 +1,5 @@
-"""The result: per-lane statistics and the JSON-able dict compare() returns (see teleop.compare's docstring)."""
+"""The result: per-lane statistics and what compare() returns, CompareResult (see teleop.compare's docstring);
+docs/FORMATS.md's "Compare result" table is generated from its declarations (``python -m teleop.report``)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from teleop.control.controller import Status
 from teleop.ik.methods import methods_for
 from teleop.ik.reference import PLACO
 from teleop.record.fingerprint import machine_info
+from teleop.report import Report, fact, reportclass
 from teleop.robot import Robot
 from teleop.stats import tick_stats
 
@@ -98,28 +100,78 @@ def method_rows(stream: Stream, passes: list, settle: int) -> tuple[dict, dict]:
     return rows, series
 
 
+@reportclass
+class ComparePlaco(Report):
+    """How placo was set up (teleop.ik.reference.PlacoReference)."""
+
+    posture_weight: float = fact("ik.posture_weight")
+    regularization: float = fact("ik.damping squared")
+    posture_mapping: str = fact("how its joints task maps our posture term (e.g. null-space)")
+    posture_task_weight: float = fact("its joints task's weight")
+    q_rest: list = fact("the posture it pulls toward (ours)", "rad, m")
+    dt_s: float = fact("its step", "s")
+    velocity_scale: float = fact("safety.velocity_scale, applied to the URDF's velocity limits")
+    how: str = fact("what it runs, in words")
+
+
+@reportclass
+class CompareResult(Report):
+    """What `teleop compare` found: `--json` prints it, compare.json (with --out) holds it."""
+
+    compare: str = fact("the stream's label (scripted:NAME or the log's path)")
+    source: dict = fact("the stream: its kind, trajectory or log, duration_s, ... (a map)")
+    robot: str = fact("the robot model's name")
+    task: str = fact("the live task (ik.task resolved)")
+    orientation_weight: float = fact("weighted-pose's orientation weight, else 0", "m/rad")
+    urdf: str = fact("the URDF's path")
+    ee: str = fact("the end-effector frame")
+    nq: int = fact("configuration size")
+    nv: int = fact("velocity size")
+    rate_hz: float = fact("the tick rate", "Hz")
+    dt_s: float = fact("the tick", "s")
+    ticks: int = fact("ticks in the stream")
+    settle_s: float = fact("errors and joint distances count from t >= settle_s", "s")
+    settle_ticks: int = fact("the first counted tick")
+    q0: list = fact("the start configuration", "rad, m")
+    controller: str = fact("what runs for each method, in words")
+    placo: ComparePlaco = fact("placo's set-up")
+    timer: str = fact("what is timed, in words")
+    error: str = fact("the error measure, in words")
+    config: dict = fact("the config the stream ran with (Config.to_dict())")
+    machine: dict = fact("the machine (teleop.record.fingerprint.machine_info)")
+    methods: dict = fact(
+        "{method: row}, the methods then placo. A row: pos_err_m / rot_err_rad {mean, p99, max} (m, rad), "
+        "error_samples, tick_us {median, p99, mean, max} (us), timed_ticks, joint_dist_to_placo_rad {mean, max}, "
+        "placo_median_us (placo's median in the same pass), median_vs_placo (> 1: slower than placo), clamps "
+        "{velocity-clamped, joint-limit}, status {label: ticks}; a method adds alpha and ref_mismatch_ticks; "
+        "placo adds passes, median_us_per_pass, identical_passes and qp_errors (when its QP raised)")
+    plots: list = fact("the PNG files written (with out_plots)", optional=True)
+    logs: dict = fact("{lane: run folder} (with out_dir)", optional=True)
+    rrd: str = fact("the Rerun recording written (with rrd_path)", optional=True)
+    rrd_method: str = fact("the method it shows beside placo's ghost", optional=True)
+
+
 def result_dict(label: str, stream: Stream, task, settle: int, settle_s: float, placo: _PlacoLane,
-                rows: dict) -> dict:
-    """compare()'s dict before its outputs (plots, logs, rrd) are added."""
+                rows: dict) -> CompareResult:
+    """compare()'s result before its outputs (plots, logs, rrd) are added."""
     robot, cfg = stream.robot, stream.cfg
     ik, sf = cfg.ik, cfg.safety
-    d = {"compare": label, "source": stream.source, "robot": robot.model.name, "task": task[0],
-         "orientation_weight": task[1],
-         "urdf": str(robot.urdf_path or ""), "ee": robot.ee_frame, "nq": robot.nq, "nv": robot.nv,
-         "rate_hz": cfg.loop.rate_hz, "dt_s": stream.dt, "ticks": stream.n, "settle_s": float(settle_s),
-         "settle_ticks": settle, "q0": [float(x) for x in stream.q0],
-         "controller": "teleop.control.pipeline.Pipeline (shaping -> Controller.tick -> SimulatedArm), "
-                       "the config's parameters, ik.method varied",
-         "placo": {"posture_weight": ik.posture_weight, "regularization": ik.damping ** 2,
-                   "posture_mapping": placo.placo.posture_mapping,
-                   "posture_task_weight": placo.placo.posture_task_weight,
-                   "q_rest": [float(x) for x in stream.q_rest], "dt_s": stream.dt,
-                   "velocity_scale": sf.velocity_scale,
-                   "how": "PlacoReference.step(q, T_goal) per tick, |dq| <= v_max dt, joint limits; its q "
-                          "through the same SimulatedArm"},
-         "timer": "time.perf_counter_ns around Controller.tick / PlacoReference.step only; each method beside "
-                  "its own placo, order alternating per tick; gc disabled",
-         "error": "pose_errors(fk(q measured), goal of the tick) from t >= settle_s; goal = the shaped reference "
-                  "(relative mode: applied to the clutch pose)",
-         "config": cfg.to_dict(), "machine": machine_info(), "methods": rows}
-    return d
+    return CompareResult(
+        compare=label, source=stream.source, robot=robot.model.name, task=task[0], orientation_weight=task[1],
+        urdf=str(robot.urdf_path or ""), ee=robot.ee_frame, nq=robot.nq, nv=robot.nv,
+        rate_hz=cfg.loop.rate_hz, dt_s=stream.dt, ticks=stream.n, settle_s=float(settle_s),
+        settle_ticks=settle, q0=[float(x) for x in stream.q0],
+        controller="teleop.control.pipeline.Pipeline (shaping -> Controller.tick -> SimulatedArm), "
+                   "the config's parameters, ik.method varied",
+        placo=ComparePlaco(posture_weight=ik.posture_weight, regularization=ik.damping ** 2,
+                           posture_mapping=placo.placo.posture_mapping,
+                           posture_task_weight=placo.placo.posture_task_weight,
+                           q_rest=[float(x) for x in stream.q_rest], dt_s=stream.dt,
+                           velocity_scale=sf.velocity_scale,
+                           how="PlacoReference.step(q, T_goal) per tick, |dq| <= v_max dt, joint limits; its q "
+                               "through the same SimulatedArm"),
+        timer="time.perf_counter_ns around Controller.tick / PlacoReference.step only; each method beside "
+              "its own placo, order alternating per tick; gc disabled",
+        error="pose_errors(fk(q measured), goal of the tick) from t >= settle_s; goal = the shaped reference "
+              "(relative mode: applied to the clutch pose)",
+        config=cfg.to_dict(), machine=machine_info(), methods=rows)

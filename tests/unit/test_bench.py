@@ -48,7 +48,7 @@ def test_bench_tick_structure_and_counts(arm7):
     for name in _lanes(["dls", "pinv"]):
         assert d["methods"][name]["path"] == ("numpy" if name.endswith("(numpy)") else "compiled")
     assert placo["median_vs_placo"] == 1.0
-    json.dumps(d, allow_nan=False)
+    json.dumps(d.to_json(), allow_nan=False)
     table = bench.format_tick_table(d)
     assert all(name in table for name in ("dls", "pinv", "placo"))
 
@@ -58,7 +58,7 @@ def test_bench_tick_all_lanes_in_one_pass(arm7):
     assert list(d["methods"]) == _lanes(["dls", "gd"]) + ["placo"] and d["interleave"] == "all"
     assert d["methods"]["placo"]["passes"] == 1 and d["methods"]["placo"]["timed_ticks"] == 50
     assert all(r["pos_err_m"]["max"] is None for r in d["methods"].values())  # 60 ticks < settle_s = 1 s
-    json.dumps(d, allow_nan=False)
+    json.dumps(d.to_json(), allow_nan=False)
     assert "-" in bench.format_tick_table(d)
     with pytest.raises(InputError):
         bench.bench_tick(arm7, ticks=10, interleave="some", progress=False)
@@ -96,7 +96,7 @@ def test_bench_loop_structure_and_counts():
         assert set(v["lateness_us"]) == {"p50", "p99", "p99.9", "max"}
         assert v["goal_met"] == (v["missed_deadlines"] == 0 and v["lateness_us"]["p99.9"] <= 100.0)
     assert sum(d["variants"]["controller"]["status_counts"].values()) == d["variants"]["controller"]["ticks"]
-    json.dumps(d, allow_nan=False)
+    json.dumps(d.to_json(), allow_nan=False)
     assert "controller" in bench.format_loop_table(d) and "empty" in bench.format_loop_table(d)
     with pytest.raises(InputError):
         bench.bench_loop(duration_s=0.0, progress=False)
@@ -177,7 +177,7 @@ def test_bench_loop_records_every_tick():
     assert set(rec["bytes"]) == {"run.mcap", "run.rrd"} and rec["writer_cpu_s"] >= 0
     assert all(x["rows"] == rec["rows"] for x in rec["sinks"])
     assert v["goal_met"] == (v["missed_deadlines"] == 0 and v["lateness_us"]["p99.9"] <= 100.0)
-    json.dumps(d, allow_nan=False)
+    json.dumps(d.to_json(), allow_nan=False)
     assert "recorded:" in bench.format_loop_table(d) and "dropped records" in bench.format_loop_table(d)
 
 
@@ -267,7 +267,7 @@ def _check_replay_result(d: dict, repeat: int, python_runs: int, warmup: int) ->
             continue
         a, b = d["variants"][num]["wall_s"]["median"], d["variants"][den]["wall_s"]["median"]
         assert d["ratios"][name]["ratio"] == pytest.approx(a / b)
-    json.dumps(d, allow_nan=False)
+    json.dumps(d.to_json(), allow_nan=False)
     table = bench.format_replay_table(d)
     assert all(r["label"] in table for r in d["variants"].values())
     goal_line = next(line for line in table.splitlines() if line.startswith("goal"))

@@ -52,7 +52,7 @@ def test_every_method_and_placo_with_finite_numbers(result):
         assert r["error_samples"] == d["ticks"] - d["settle_ticks"] == 1000
         assert sum(r["status"].values()) == d["ticks"]
         assert r["clamps"] == {c: r["status"].get(c, 0) for c in ("velocity-clamped", "joint-limit")}
-    json.dumps(d, allow_nan=False)  # one strict JSON object
+    json.dumps(d.to_json(), allow_nan=False)  # one strict JSON object
 
 
 def test_placo_is_the_baseline(result):
