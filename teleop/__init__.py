@@ -3,8 +3,9 @@
 The public names (``__all__``), imported on first use so that ``import teleop`` (and the CLI's start-up) stays
 cheap: the robot model (Robot, load_preset), the offline IK (solve, IKResult), the live chain (ShapingConfig,
 Controller, ControllerParams, Status, Pipeline, SimulatedArm, FixedRateLoop, Target, Config, run), the logs
-(Recorder, load_log, Log) and the errors. Each subpackage exports its own: teleop.ik, teleop.control,
-teleop.record, teleop.sources.
+(Recorder, load_log, Log), the reports (Report, the base of the declared reports; RunSummary, ReplayReport,
+CompareResult: what run, replay and compare return) and the errors. Each subpackage exports its own:
+teleop.ik, teleop.control, teleop.record, teleop.sources.
 
 Replaying and comparing are ``teleop.replay.replay(log)`` and ``teleop.compare.compare(...)``: their modules bear
 the functions' names, so the functions are not exported here (an import of the module would rebind the name).
@@ -29,4 +30,8 @@ __getattr__, __dir__, __all__ = lazy_exports(__name__, {
     "teleop.runner": ("run",),
     "teleop.record.recorder": ("Recorder",),
     "teleop.replay": ("load_log", "Log"),
+    "teleop.report": ("Report",),
+    "teleop.run_summary": ("RunSummary",),
+    "teleop.replay_report": ("ReplayReport",),
+    "teleop.compare.result": ("CompareResult",),
 }, eager=("TeleopError", "InputError", "ConfigError", "RobotModelError", "SingularJacobianError"))

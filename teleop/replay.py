@@ -16,33 +16,12 @@ configuration at the start of the tick), q_cmd and v_cmd are compared with the r
 JointState representation (bit for bit), and status, mode, iterations and error norms tick by tick. With
 ``out_dir`` every replayed tick is recorded like a live run (teleop.runner.make_recorder and RowFiller:
 run.mcap and run.rrd with the recorded stamps; lateness and compute NaN), plus config.toml and
-replay.json (the report). The report (teleop.replay_report.ReplayReport, read like a dict; its to_json()
-leaves out ``per_tick``'s numpy arrays; the keys are declared there, docs/FORMATS.md "Replay report"):
-    ticks, first_tick, last_tick, contiguous, finalized, rate_hz, method {recorded, replayed}
-    bit_identical      q, q_cmd, v_cmd, status, ctl_mode, iterations and error norms all equal bit for bit
-    max_abs_dq_cmd, max_abs_dq, max_abs_dv_cmd   (rad or m; continuous joints wrapped into (-pi, pi])
-    first_diff_tick    the first tick where any compared field differs (None when none does)
-    fields             {field: {"differing_ticks", "first_tick"}} for each compared field
-    fingerprint        {"match", "differs" [field names], "details" {field: {recorded, current}},
-                        "ignored_differences", "libraries_differ" (the package versions and BLAS among
-                        "differs"), "arithmetic_version" {recorded, current}} (teleop.record.fingerprint:
-                        package versions, python, platform and kernel, machine, IK kernel, CPU model and
-                        flags, BLAS/LAPACK and its runtime core, numpy's SIMD and the controller arithmetic's
-                        version, 1 for a log without it; executable, cpu_count and cpu_affinity are ignored)
-    what_if            True when the config (or q0) differs from the recorded one; config_changes
-                       {key: [recorded, replayed]}
-    comparison         recorded vs replayed side by side: tracking error (position m, rotation rad; mean,
-                       p50, p99, max over the ticks with a goal, each run against its own goal),
-                       joint_distance (|q_replayed - q_recorded| per tick in joint space: max, mean, p99),
-                       iterations (total, mean, max), status_counts and ctl_mode_counts {label: count}
-    per_tick           numpy arrays: tick, err_pos_m / err_rot_rad {recorded, replayed}, status,
-                       iterations {recorded, replayed}, joint_distance, abs_dq_cmd (max over joints),
-                       q and q_cmd (replayed, nq)
-    warnings, speed {wall_s (the replay loop, and writing with out_dir), ticks_per_s, x_realtime, read_s
-                       (load_log's time), x_realtime_with_reading, import_s (importing the sinks' modules,
-                       before the timed region), path ("compiled": every tick in one C++
-                       call, teleop.ik.kernel's Pipeline; "python": tick by tick)}, out (the run folder),
-                       strict_failed
+replay.json (the report). The report: teleop.replay_report.ReplayReport, read like a dict, every key declared
+there with its unit and meaning (docs/FORMATS.md "Replay report" is generated from it); its to_json() leaves out
+``per_tick``'s numpy arrays (report_json(r, per_tick=True) has them as lists). In short: bit_identical (q, q_cmd,
+v_cmd, status, ctl_mode, iterations and error norms all equal bit for bit), the largest differences and the
+first differing tick, per-field counts, the fingerprint's comparison, what_if and config_changes, recorded vs
+replayed statistics side by side (comparison), speed, warnings.
 ``strict=True`` raises ReplayMismatch (carrying the report, after writing out_dir) on any difference:
 joints or fields not bit-identical, a fingerprint mismatch, or a changed config.
 """

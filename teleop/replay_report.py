@@ -93,9 +93,10 @@ class ReplayReport(Report):
     fields: dict = fact('{field: {"differing_ticks", "first_tick"}} for each compared field')
     fingerprint: dict = fact(
         '{"match", "differs" [field names], "details" {field: {recorded, current}}, "ignored_differences", '
-        '"libraries_differ", "arithmetic_version" {recorded, current}} (teleop.record.fingerprint: package '
-        "versions, python, platform and kernel, machine, IK kernel, CPU model and flags, BLAS/LAPACK, numpy's "
-        "SIMD and the controller arithmetic's version; executable, cpu_count and cpu_affinity are ignored)")
+        '"libraries_differ" (the package versions and BLAS among "differs"), "arithmetic_version" {recorded, '
+        "current} (1 for a log without it)} (teleop.record.fingerprint: package versions, python, platform and "
+        "kernel, machine, IK kernel, CPU model and flags, BLAS/LAPACK and its runtime core, numpy's SIMD and the "
+        "controller arithmetic's version; executable, cpu_count and cpu_affinity are ignored)")
     what_if: bool = fact("the config (or q0) differs from the recorded one in a key that changes the replay")
     config_changes: dict = fact("{key: [recorded, replayed]} of every config key that differs")
     comparison: ReplayComparison = fact("recorded vs replayed side by side")

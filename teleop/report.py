@@ -20,8 +20,8 @@ docs/FORMATS.md's tables are generated from the declarations (``python -m teleop
 in the order) and the Mapping's equality (a report equals a dict of the same items, as the dicts did).
 
 A field left at OMIT (``fact(..., optional=True)``) is absent: not a key, not in to_json() (the dicts
-had such keys only sometimes, e.g. the summary's ``record`` without a run folder); its doc says when. A field declared with
-``json=False`` is a key but is left out of to_json() unless asked (``to_json(include=("per_tick",))``).
+had such keys only sometimes, e.g. the summary's ``record`` without a run folder); its doc says when. A field
+declared with ``json=False`` is a key but is left out of to_json() unless asked (``to_json(include=("per_tick",))``).
 A field's JSON key is its name unless declared (``key="p99.9"``).
 
 This module is core: stdlib and numpy only.
@@ -237,5 +237,7 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # run as teleop.report, not __main__: the reports subclass that module's Report
+    from teleop.report import main as _main
+
+    sys.exit(_main())

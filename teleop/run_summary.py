@@ -127,7 +127,8 @@ class RunSummary(Report):
     realtime_fallback: str | None = fact(
         "null, or what of loop.realtime was not obtained and why (README, Real-time scheduling; a summary "
         "written before scheduler/memory_locked existed lacks them)")
-    start_pose: StartPoseSummary = fact("the start configuration and why (absent for a Run built without one)", optional=True)
+    start_pose: StartPoseSummary = fact("the start configuration and why (absent for a Run built without one)",
+                                        optional=True)
     pipeline: str = fact("`compiled`: the chain stepped in C++ (CompiledPipeline); `python`: the Python "
                          "Pipeline; the same bits either way")
     faults: int = fact("ticks halted by an exception in the IK (teleop.control.controller)")

@@ -23,7 +23,9 @@
   (bench/zenoh.py): sender -> applied latency over zenoh on localhost, and the loop's lateness with zenoh on.
   bench/common.py holds what they share.
 
-Progress goes to stderr; stdout is left to the caller (the CLI prints the table or the JSON). The names are
+Progress goes to stderr; stdout is left to the caller (the CLI prints the table or the JSON). The tick, loop and
+replay results are declared reports (BenchTick, BenchLoop, BenchReplay; teleop.report): read like dicts, their
+to_json() is the JSON. The names are
 imported on first use (teleop._exports), so importing the package imports no benchmark.
 """
 
@@ -31,12 +33,12 @@ from teleop._exports import lazy_exports
 
 __getattr__, __dir__, __all__ = lazy_exports(__name__, {
     "teleop.bench.ik": ("bench_ik", "format_ik_table"),
-    "teleop.bench.tick": ("bench_tick", "format_tick_table", "tick_references", "TICK_DT"),
-    "teleop.bench.loop": ("bench_loop", "format_loop_table"),
+    "teleop.bench.tick": ("bench_tick", "format_tick_table", "tick_references", "TICK_DT", "BenchTick"),
+    "teleop.bench.loop": ("bench_loop", "format_loop_table", "BenchLoop"),
     "teleop.bench.record": ("bench_record", "format_record_table", "RECORD_PUTS", "RECORD_ROWS", "RECORD_PACED_PUTS",
                             "RECORD_BATCHES"),
     "teleop.bench.rows": ("record_rows",),
-    "teleop.bench.replay": ("bench_replay", "format_replay_table"),
+    "teleop.bench.replay": ("bench_replay", "format_replay_table", "BenchReplay"),
     "teleop.bench.filters": ("bench_filters", "format_filters_table"),
     "teleop.bench.serve": ("bench_serve", "format_serve_table"),
     "teleop.bench.zenoh": ("bench_zenoh", "format_zenoh_table"),

@@ -162,6 +162,11 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
         if "record" in v:
             v["goal_met"] = v["goal_met"] and _record_goal(v["record"])
 
+    return _loop_result(cfg, rate_hz, duration_s, method, record, variants)
+
+
+def _loop_result(cfg, rate_hz: float, duration_s: float, method: str, record: bool, variants: dict) -> BenchLoop:
+    """bench_loop's result: its settings, the goal and the variants."""
     goal = LoopGoal(missed_deadlines=LOOP_GOAL_MISSED, lateness_p999_us_max=LOOP_GOAL_P999_US)
     if record:
         goal.dropped_records = LOOP_GOAL_DROPS

@@ -88,8 +88,8 @@ from teleop.errors import InputError
 from teleop.ik.reference import PLACO
 from teleop.runner import controller_params
 
-__all__ = ["CLAMPS", "CompareResult", "GHOST_COLOR", "GHOST_PREFIX", "PLACO", "PLACO_METHOD_INDEX", "PLOT_FILES", "POSTURE_MAPPING",
-           "RRD_BATCH", "SCRIPTED", "SETTLE_S", "Stream", "add_compare_parser", "cmd_compare", "compare",
+__all__ = ["CLAMPS", "CompareResult", "GHOST_COLOR", "GHOST_PREFIX", "PLACO", "PLACO_METHOD_INDEX", "PLOT_FILES",
+           "POSTURE_MAPPING", "RRD_BATCH", "SCRIPTED", "SETTLE_S", "Stream", "add_compare_parser", "cmd_compare", "compare",
            "format_table", "log_stream", "method_rows", "result_dict", "run_passes", "scripted_stream",
            "shaped_references", "source_stream", "write_logs", "write_plots", "write_rrd"]
 
