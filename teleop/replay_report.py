@@ -104,8 +104,9 @@ class ReplayReport(Report):
     speed: ReplaySpeed = fact("how fast it ran")
     out: str | None = fact("the run folder written (None without --out)")
     record: ReplayRecord = fact("the replay's recording (absent without --out)", optional=True)
-    differences: list = fact("what strict mode fails on, as sentences (empty: none)", optional=True)
-    strict_failed: bool = fact("--strict and a difference", optional=True)
+    differences: list = fact("what strict mode fails on, as sentences (empty: none); set last, always in "
+                              "replay()'s result", optional=True)
+    strict_failed: bool = fact("--strict and a difference; set last, always in replay()'s result", optional=True)
     per_tick: dict = fact("numpy arrays: tick, deadline_s, err_pos_m / err_rot_rad / status / ctl_mode / "
                           "iterations {recorded, replayed}, joint_distance, abs_dq_cmd, abs_dq (max over joints), "
                           "q, q_cmd, v_cmd (replayed); `--json --per-tick` as lists", optional=True, json=False)

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["OMIT", "Report", "fact", "regenerate", "reportclass"]
+__all__ = ["OMIT", "Report", "fact", "regenerate", "reportclass", "to_plain"]
 
 
 class _Omitted:
@@ -84,15 +84,15 @@ def reportclass(cls):
     return cls
 
 
-def _plain(v):
+def to_plain(v):
     """A JSON-able value of v: Reports and mappings as dicts, sequences and arrays as lists, numpy scalars
-    as Python ones, paths as strings; anything else as it is."""
+    as Python ones, paths as strings; anything else as it is (e.g. a dict that holds a report somewhere)."""
     if isinstance(v, Report):
         return v.to_json()
     if isinstance(v, Mapping):
-        return {k: _plain(x) for k, x in v.items()}
+        return {k: to_plain(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
+        return [to_plain(x) for x in v]
     if isinstance(v, np.ndarray):
         return v.tolist()
     if isinstance(v, np.generic):
@@ -148,23 +148,21 @@ class Report(Mapping):
             v = getattr(self, f.name)
             if v is OMIT or not (f.metadata.get("json", True) or f.name in include):
                 continue
-            out[f.metadata.get("key") or f.name] = _plain(v)
+            out[f.metadata.get("key") or f.name] = to_plain(v)
         return out
 
     @classmethod
     def doc_rows(cls, prefix: str = "", unit: str = "") -> list[tuple[str, str, str]]:
         """(key, unit, meaning) of every declared field, nested Reports expanded as ``parent.child`` (a list
-        of Reports as ``parent[].child``; a child without a unit has its parent's)."""
+        of Reports as ``parent[].child``; a child without a unit has its parent's; an optional key marked so)."""
         hints = typing.get_type_hints(cls, vars(sys.modules[cls.__module__]))
         out = []
         for f in dataclasses.fields(cls):
             m = f.metadata
-            key = prefix + (m.get("key") or f.name)
-            doc = m.get("doc", "") + (" (optional)" if m.get("optional") else "")
-            if not m.get("json", True):
-                doc += " (not in the JSON unless asked)"
+            key = prefix + (m.get("key") or f.name)  # the children's prefix: without the optional mark
+            doc = m.get("doc", "") + ("" if m.get("json", True) else " (not in the JSON unless asked)")
             u = m.get("unit") or unit
-            out.append((key, u, doc))
+            out.append((key + (" (optional)" if m.get("optional") else ""), u, doc))
             sub, many = _nested(hints.get(f.name))
             if sub is not None:
                 out += sub.doc_rows(key + ("[]." if many else "."), u)
@@ -174,7 +172,9 @@ class Report(Mapping):
     def doc_table(cls) -> str:
         """The markdown table of doc_rows(): key | unit | meaning."""
         lines = ["| key | unit | meaning |", "|---|---|---|"]
-        lines += ["| `%s` | %s | %s |" % (k, u, d.replace("|", "\\|")) for k, u, d in cls.doc_rows()]
+        for k, u, d in cls.doc_rows():
+            key, mark = k.split(" ", 1) if " " in k else (k, "")
+            lines.append("| `%s`%s | %s | %s |" % (key, " " + mark if mark else "", u, d.replace("|", "\\|")))
         return "\n".join(lines)
 
 

@@ -140,7 +140,8 @@ class RunSummary(Report):
     record: RecordSummary = fact("the recorder's account (absent without a run folder)", optional=True)
     errors: list = fact("what went wrong around the run (the writer process died, the run folder could not be "
                         "written); absent when nothing went wrong", optional=True)
-    out: str = fact("the run folder (absent without one)", optional=True)
+    out: str = fact("the run folder (absent without one; summary.json, written into it, lacks it)",
+                    optional=True)
 
 
 def build_summary(r, stats, ticks, state, *, stopped_by, pipeline: str) -> RunSummary:

@@ -79,7 +79,7 @@ def _one(serve: bool, duration_s: float, rate_hz: float, browser: bool, realtime
             viewer.join(timeout=30)
     rec = s.get("record") or {}
     out = {"ticks": s["ticks"], "deadlines": s["deadlines"], "missed_deadlines": s["missed_deadlines"],
-           "lateness_us": s["lateness_us"], "compute_us": s["compute_us"], "record_drops": rec.get("drops"),
+           "lateness_us": dict(s["lateness_us"]), "compute_us": dict(s["compute_us"]), "record_drops": rec.get("drops"),
            "record_lost": rec.get("lost"), "load1_before": None}
     if viewer is not None:
         out["viewer"] = {"connected": viewer.connected, "ticks_received": viewer.ticks, "error": viewer.error}

@@ -204,7 +204,7 @@ def _live(variant: str, duration_s: float, rate_hz: float, target_rate_hz: float
            "send_to_receive_us": _pct(recv - sent), "send_to_applied_us": _pct(poll - sent),
            "receive_to_applied_us": _pct(poll - recv),
            "loop": {k: summary[k] for k in ("ticks", "deadlines", "missed_deadlines")} | {
-               "lateness_us": summary["lateness_us"], "compute_us": summary["compute_us"]},
+               "lateness_us": dict(summary["lateness_us"]), "compute_us": dict(summary["compute_us"])},
            "source": summary["source"], "load1_before": load1,
            "goal_us": period_us + GOAL_EXTRA_US}
     p99 = res["send_to_applied_us"]["p99"]

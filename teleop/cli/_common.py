@@ -30,8 +30,10 @@ def _robot_flags(s, what: str = "") -> None:
 
 
 def _emit(args, obj, text: str) -> None:
-    """--json: obj as one JSON object (a teleop.report.Report as its to_json()); else text."""
-    print(json.dumps(obj.to_json() if hasattr(obj, "to_json") else obj) if args.json else text)
+    """--json: obj as one JSON object (teleop.report.Reports in it as their to_json()); else text."""
+    from teleop.report import to_plain
+
+    print(json.dumps(to_plain(obj)) if args.json else text)
 
 
 def _zenoh_flags(s) -> None:

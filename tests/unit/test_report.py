@@ -75,9 +75,9 @@ def test_table_expands_nested_reports():
     rows = _Outer.doc_rows()
     keys = [k for k, _, _ in rows]
     assert keys == ["name", "inner", "inner.a", "inner.p99.9", "many", "many[].a", "many[].p99.9", "arr", "path",
-                    "extra", "arrays"]
+                    "extra (optional)", "arrays (optional)"]
     assert dict((k, u) for k, u, _ in rows)["inner.a"] == "m"
-    assert "(optional)" in dict((k, d) for k, _, d in rows)["extra"]
+    assert "not in the JSON" in dict((k, d) for k, _, d in rows)["arrays (optional)"]
     table = _Outer.doc_table()
     assert table.splitlines()[0] == "| key | unit | meaning |" and "| `inner.p99.9` |  | a percentile |" in table
 
