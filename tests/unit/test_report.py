@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from conftest import NO_RT_SET, ROOT
 
-from teleop.report import OMIT, Report, fact, regenerate, reportclass
+from teleop.report import OMIT, Report, fact, regenerate, reportclass, to_plain
 
 
 @reportclass
@@ -48,6 +48,11 @@ def test_to_json_is_plain_and_in_field_order():
     r.extra, r.arrays = 7, {"q": np.zeros(2)}
     assert list(r.to_json()) == ["name", "inner", "many", "arr", "path", "extra"]
     assert r.to_json(include=("arrays",))["arrays"] == {"q": [0.0, 0.0]}
+
+
+def test_to_plain_reaches_reports_inside_plain_values():
+    r = _outer()
+    assert to_plain({"r": r, "t": (np.float64(1.0), r.inner)}) == {"r": r.to_json(), "t": [1.0, r.inner.to_json()]}
 
 
 def test_reads_as_a_mapping_and_sets_declared_keys_only():
