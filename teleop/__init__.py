@@ -5,7 +5,7 @@ cheap: the robot model (Robot, load_preset), the offline IK (solve, IKResult), t
 Controller, ControllerParams, Status, Pipeline, SimulatedArm, FixedRateLoop, Target, Config, run), the logs
 (Recorder, load_log, Log), the reports (Report, the base of the declared reports; RunSummary, ReplayReport,
 CompareResult: what run, replay and compare return) and the errors. Each subpackage exports its own:
-teleop.ik, teleop.control, teleop.record, teleop.sources.
+teleop.ik, teleop.control, teleop.record, teleop.sources, teleop.net.
 
 Replaying and comparing are ``teleop.replay.replay(log)`` and ``teleop.compare.compare(...)``: their modules bear
 the functions' names, so the functions are not exported here (an import of the module would rebind the name).

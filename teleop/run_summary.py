@@ -131,6 +131,8 @@ class RunSummary(Report):
                                         optional=True)
     pipeline: str = fact("`compiled`: the chain stepped in C++ (CompiledPipeline); `python`: the Python "
                          "Pipeline; the same bits either way")
+    loop: str = fact("`native`: the native loop thread (teleop.control.native_loop); `python`: FixedRateLoop, with "
+                     "`TELEOP_LOOP_PYTHON=1` or a Python pipeline; the same rows either way")
     faults: int = fact("ticks halted by an exception in the IK (teleop.control.controller)")
     fault: str | None = fact("the first fault's traceback")
     fault_tick: int | None = fact("the tick of the first fault")
@@ -144,14 +146,14 @@ class RunSummary(Report):
                     optional=True)
 
 
-def build_summary(r, stats, ticks, state, *, stopped_by, pipeline: str) -> RunSummary:
+def build_summary(r, stats, ticks, state, *, stopped_by, pipeline: str, loop: str) -> RunSummary:
     """The summary of a finished loop.
 
     Args:
         r: the teleop.runner.Run. stats: FixedRateLoop.run's LoopStats. ticks: the run's teleop.runner.Ticker
             (the per-tick arrays err_p, err_r, delays; status_counts; events {hold, halt, resume[,
             log_failed_tick]}; fault_tick). state: the pipeline's ControllerState at the end. stopped_by: the
-            signal's name or None. pipeline: "compiled" or "python".
+            signal's name or None. pipeline: "compiled" or "python". loop: "native" or "python".
     """
     n = stats.executed_ticks
     rate = r.cfg.loop.rate_hz
@@ -175,7 +177,7 @@ def build_summary(r, stats, ticks, state, *, stopped_by, pipeline: str) -> RunSu
         scheduler=stats.scheduler, affinity=stats.affinity, memory_locked=stats.memory_locked,
         realtime_fallback=stats.realtime_fallback,
         start_pose=StartPoseSummary(**r.start_summary()) if r.start is not None else OMIT,
-        pipeline=pipeline, faults=int(st.faults), fault=st.fault, fault_tick=ticks.fault_tick,
+        pipeline=pipeline, loop=loop, faults=int(st.faults), fault=st.fault, fault_tick=ticks.fault_tick,
         ee_speed_over=int(st.ee_speed_over))
 
 

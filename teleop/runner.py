@@ -89,7 +89,7 @@ class Run:
     sim: SimulatedArm
     source: object
     q0: np.ndarray
-    net: object = None  # the run's zenoh session (teleop.zenoh_net.ZenohNode) when it uses zenoh
+    net: object = None  # the run's zenoh session (teleop.net.session.ZenohNode) when it uses zenoh
     start: object = None   # teleop.robots.StartPose: q0, and how and why it was chosen
     preset: object = None  # the teleop.robots.Preset of robot.urdf, None for a URDF path
 
@@ -135,7 +135,7 @@ def publishes_state(cfg: Config) -> bool:
 
 def open_zenoh_node(cfg: Config):
     """The run's zenoh session (zenoh.listen / zenoh.connect), the network face of its source and state."""
-    from teleop.zenoh_net import Endpoints, ZenohNode
+    from teleop.net.session import Endpoints, ZenohNode
 
     return ZenohNode(Endpoints.from_config(cfg.zenoh))
 
@@ -182,7 +182,7 @@ def make_recorder(r: "Run", out_dir: Path, live_viewer: bool = False, serve: dic
             kw["serve"] = dict(serve)
         sinks.append(("teleop.record.rerun_sink:RerunSink", kw))
     if r.net is not None and publishes_state(r.cfg):
-        from teleop.zenoh_net import state_prefix
+        from teleop.net.session import state_prefix
 
         zc = r.cfg.zenoh
         sinks.append(("teleop.record.zenoh_sink:ZenohStateSink",
@@ -197,18 +197,18 @@ def make_recorder(r: "Run", out_dir: Path, live_viewer: bool = False, serve: dic
 class Ticker:
     """One run's tick, the loop's callback: poll, one pipeline step, the log row, and what the summary needs
     (tracking errors and receive -> applied delays per tick, status counts, mode events, the first fault).
-    The arrays are preallocated for n_max ticks; the tick does no I/O beyond the source's poll."""
+    The arrays are preallocated for n_max ticks (none on the native loop, which keeps its own in C++ and hands
+    them back: _run_native); the tick does no I/O beyond the source's poll."""
 
-    def __init__(self, r: Run, pipe, loop: FixedRateLoop, rec, n_max: int):
+    def __init__(self, r: Run, pipe, loop: FixedRateLoop, rec, n_max: int, arrays: bool = True):
         from teleop.record.rows import RowFiller
 
         self.pipe, self.src, self.loop, self.rec, self.n_max = pipe, r.source, loop, rec, n_max
         self.put = rec.put if rec is not None else None
         self.filler = pipe.rows() if isinstance(pipe, CompiledPipeline) else RowFiller(r.robot.nq, r.robot.nv,
                                                                                        r.cfg.ik.method, 0.0, 0)
-        self.err_p = np.full(n_max, np.nan)
-        self.err_r = np.full(n_max, np.nan)
-        self.delays = np.full(n_max, np.nan)
+        # per deadline: the tracking errors and receive -> applied delays
+        self.err_p, self.err_r, self.delays = (np.full(n_max if arrays else 0, np.nan) for _ in range(3))
         self.status_counts = np.zeros(len(Status), np.int64)
         self.events = {"hold": 0, "halt": 0, "resume": 0}
         self.mode, self.n, self.fault_tick = HALT, 0, None
@@ -260,10 +260,12 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     rec = make_recorder(r, out_dir, live_viewer, serve) if out_dir is not None else None
     loop = FixedRateLoop(cfg.loop.rate_hz, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
                          priority=cfg.loop.priority, cpu=loop_cpu(cfg), on_first_tick=on_first_tick)
-    ticker = Ticker(r, pipe, loop, rec, n_max)
-    stats, stopped_by, report = _drive(r, loop, ticker, rec, duration, install_signals)
+    native = native_loop(cfg, pipe, n_max, on_first_tick)  # None: the Python loop (FixedRateLoop, the Ticker)
+    ticker = Ticker(r, pipe, loop, rec, n_max, arrays=native is None)
+    stats, stopped_by, report = _drive(r, loop, native, ticker, rec, duration, install_signals)
     summary = build_summary(r, stats, ticker, pipe.state, stopped_by=stopped_by,
-                            pipeline="compiled" if isinstance(pipe, CompiledPipeline) else "python")
+                            pipeline="compiled" if isinstance(pipe, CompiledPipeline) else "python",
+                            loop="native" if native is not None else "python")
     if report is not None:
         record_summary(summary, report, out_dir, ticker.n)
     if out_dir is not None:
@@ -277,10 +279,10 @@ def run(cfg: Config, out_dir: Path | None = None, on_first_tick=None, built: Run
     return summary
 
 
-def _drive(r: Run, loop: FixedRateLoop, ticker: Ticker, rec, duration, install_signals: bool):
-    """Run the loop until its duration or a signal (SIGINT, SIGTERM: handled while it runs, when
-    install_signals), with the recorder's writer started first; then close the source, stop the recorder and
-    close the zenoh session. Returns (LoopStats, the stopping signal's name or None, Recorder.stop()'s report
+def _drive(r: Run, loop: FixedRateLoop, native, ticker: Ticker, rec, duration, install_signals: bool):
+    """Run the loop (the native loop thread when ``native``, else FixedRateLoop ticking ``ticker``) until its
+    duration or a signal (SIGINT, SIGTERM: handled while it runs, when install_signals), with the recorder's
+    writer started first; then close the source, stop the recorder and close the zenoh session. Returns (LoopStats, the stopping signal's name or None, Recorder.stop()'s report
     or None)."""
     stop = {"flag": False, "signal": None}
 
@@ -297,7 +299,10 @@ def _drive(r: Run, loop: FixedRateLoop, ticker: Ticker, rec, duration, install_s
             loop.probe()
         if rec is not None:  # started before the loop thread turns SCHED_FIFO and is pinned (never inherited)
             rec.start()
-        stats = loop.run(ticker, duration_s=duration, max_ticks=ticker.n_max - 1, should_stop=lambda: stop["flag"])
+        if native is not None:
+            stats = _run_native(native, r.source, rec, duration, ticker.n_max, stop, ticker)
+        else:
+            stats = loop.run(ticker, duration_s=duration, max_ticks=ticker.n_max - 1, should_stop=lambda: stop["flag"])
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -307,3 +312,58 @@ def _drive(r: Run, loop: FixedRateLoop, ticker: Ticker, rec, duration, install_s
         if r.net is not None:  # after the writer: its state publisher goes out through this session
             r.net.close()
     return stats, stop["signal"], report
+
+
+def native_loop(cfg: Config, pipe, n_max: int, on_first_tick):
+    """The native loop thread (teleop.control.native_loop) for the compiled chain, unless TELEOP_LOOP_PYTHON=1 or
+    the chain runs in Python (then None: FixedRateLoop ticks the Python way, the reference)."""
+    from teleop.ik import kernel as kernel_mod
+
+    if not isinstance(pipe, CompiledPipeline) or kernel_mod.loop_python():
+        return None
+    from teleop.control.native_loop import NativeLoop
+
+    return NativeLoop(pipe, cfg.loop.rate_hz, spin_margin_s=cfg.loop.spin_margin_s, realtime=cfg.loop.realtime,
+                      priority=cfg.loop.priority, cpu=loop_cpu(cfg), n_max=n_max, on_first_tick=on_first_tick)
+
+
+def _run_native(native, src, rec, duration, n_max: int, stop: dict, ticker: Ticker):
+    """The run on the native loop: a Feeder thread hands the source's accepted targets to it, the main thread
+    supervises (faults printed once, targets inhibited when the log fails, the stop flag of the signal handlers)
+    and, after it ended, the counts and per-tick arrays are brought back to what the Python loop's tick keeps
+    (the Ticker's)."""
+    from teleop.control.native_loop import Feeder
+
+    if rec is not None:
+        native.attach_ring(*rec.ring_arrays(), owner=rec)
+    feeder = Feeder(src, native)
+    seen = {"fault": False, "checks": 0}
+
+    def supervise():
+        if native.faults and not seen["fault"]:
+            seen["fault"] = True
+            fault = native._pipe.state.fault or ""
+            print(f"teleop run: controller fault, the arm is halted:\n{fault}", file=sys.stderr,
+                  end="" if fault.endswith("\n") else "\n", flush=True)
+        if rec is not None and (rec.sink_errors or not rec.alive):
+            native.inhibit()
+
+    feeder.start()
+    try:
+        stats = native.run(duration_s=duration, max_ticks=n_max - 1, should_stop=lambda: stop["flag"],
+                           supervise=supervise)
+    finally:
+        feeder.stop()
+        if rec is not None:
+            rec.producer_done()
+    res = native.results
+    native.adjust_counters(src.counters)
+    ticker.n, ticker.fault_tick = res.ticks, res.fault_tick
+    ticker.events.update(res.events)
+    if res.log_failed_tick is not None:
+        ticker.events["log_failed_tick"] = res.log_failed_tick
+    ticker.err_p, ticker.err_r, ticker.delays = res.err_p, res.err_r, res.delay
+    ticker.status_counts[:] = res.status_counts[:len(ticker.status_counts)]
+    if feeder.error is not None:
+        print(f"teleop run: the target feeder failed, no targets after it: {feeder.error!r}", file=sys.stderr)
+    return stats

@@ -210,6 +210,18 @@ def _tick_passes(robot: Robot, passes: list, refs: list, targets: list, dt: floa
     return rows
 
 
+def _check_tick_args(ticks: int, warmup: int, dt: float, interleave: str) -> None:
+    """InputError for bench_tick's arguments out of range."""
+    if ticks < 1:
+        raise InputError(f"ticks must be at least 1, got {ticks}")
+    if warmup < 0:
+        raise InputError(f"warmup must be >= 0 ticks, got {warmup}")
+    if not (math.isfinite(dt) and dt > 0):
+        raise InputError(f"dt must be a positive number of seconds, got {dt!r}")
+    if interleave not in ("pairs", "all"):
+        raise InputError(f"interleave must be 'pairs' or 'all', got {interleave!r}")
+
+
 def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, seed: int = 0,
                warmup: int = TICK_WARMUP, dt: float = TICK_DT, settle_s: float = TICK_SETTLE_S,
                interleave: str = "pairs", progress: bool = True, paths=None) -> BenchTick:
@@ -242,14 +254,7 @@ def bench_tick(robot: Robot | None = None, ticks: int = 20000, methods=None, see
     """
     robot = robot if robot is not None else Robot.from_urdf(DEFAULT_ROBOT, "ee")
     shape_j = (6, robot.nv)
-    if ticks < 1:
-        raise InputError(f"ticks must be at least 1, got {ticks}")
-    if warmup < 0:
-        raise InputError(f"warmup must be >= 0 ticks, got {warmup}")
-    if not (math.isfinite(dt) and dt > 0):
-        raise InputError(f"dt must be a positive number of seconds, got {dt!r}")
-    if interleave not in ("pairs", "all"):
-        raise InputError(f"interleave must be 'pairs' or 'all', got {interleave!r}")
+    _check_tick_args(ticks, warmup, dt, interleave)
     names = methods_for(shape_j, methods, skip=(PLACO,))
 
     q0 = start_pose(robot).q  # the run's start rule (arm7: the middle of the ranges; a UR's middle is singular)

@@ -76,7 +76,7 @@ class ZenohSender(_TargetSender):
     """Target-stream-v1 payloads published on a zenoh key ("zenoh:KEY"): express (no batching), real-time
     priority, congestion control "drop" (a congested link loses targets, it never blocks the operator).
 
-    endpoints: teleop.zenoh_net.Endpoints (default: connect to tcp/127.0.0.1:7447, listen on nothing).
+    endpoints: teleop.net.session.Endpoints (default: connect to tcp/127.0.0.1:7447, listen on nothing).
     wait_s: the constructor waits up to this long for a subscriber on the key (the run), so the first
       targets are not published to nobody; `matched` says whether one was there. Fire-and-forget after that.
     drop: False blocks a put while the link is congested instead of dropping it (`teleop bench zenoh`'s
@@ -88,7 +88,7 @@ class ZenohSender(_TargetSender):
                  drop: bool = True):
         import zenoh
 
-        from teleop.zenoh_net import Endpoints, check_key, open_session, parse_zenoh_url
+        from teleop.net.session import Endpoints, check_key, open_session, parse_zenoh_url
 
         self.url = url
         self.key = check_key(parse_zenoh_url(url), "zenoh target key")
@@ -165,7 +165,7 @@ def stream_trajectory(url: str, trajectory, rate_hz: float, duration_s: float,
     sent right after the next surviving one; a duplicated datagram is sent twice in a row.
     seed fixes the jitter and the impairments. session: default a new random id per call.
     clock / sleep: injectable (seconds) so tests can run without real waiting.
-    url may also be zenoh:KEY (ZenohSender; endpoints: teleop.zenoh_net.Endpoints, default connect to
+    url may also be zenoh:KEY (ZenohSender; endpoints: teleop.net.session.Endpoints, default connect to
     tcp/127.0.0.1:7447); the schedule starts once the sender has found the run (or waited for it).
     """
     rate_hz, duration_s = float(rate_hz), float(duration_s)
