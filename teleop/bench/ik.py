@@ -114,6 +114,29 @@ def _ik_lane(run, label: str, name: str, path, n: int, tol_pos: float, tol_rot: 
     return row
 
 
+def _ik_lanes(names, paths, tracik_name: str) -> list:
+    """(label, method, path) per lane: placo and TRAC-IK once, our methods once per code path ("compiled": the
+    label is the method; "numpy": "METHOD (numpy)"; paths None: both when the kernel is built, else numpy)."""
+    if paths is None:
+        paths = ("compiled", "numpy") if kernel_mod.available() else ("numpy",)
+    lanes = []
+    for name in names:
+        if name in (PLACO, tracik_name):
+            lanes.append((name, name, None))
+        else:
+            lanes += [(name if path == "compiled" else f"{name} (numpy)", name, path) for path in paths]
+    return lanes
+
+
+def _ratios(rows: dict, tracik_name: str) -> None:
+    """Each row's median time over placo's and TRAC-IK's (median_time_vs_placo / _vs_tracik), where they ran."""
+    for ref_name, key in ((PLACO, "median_time_vs_placo"), (tracik_name, "median_time_vs_tracik")):
+        if ref_name in rows:
+            t_ref = rows[ref_name]["time_s"]["median"]
+            for row in rows.values():
+                row[key] = row["time_s"]["median"] / t_ref if t_ref > 0 else None
+
+
 def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=None, task: str = "pose",
              restarts: int | None = None, start: str = "middle", json: bool = False, tol_pos: float = 1e-6,
              tol_rot: float = 1e-5, progress: bool = True, paths=None, tracik_timeout: float | None = None) -> dict:
@@ -162,14 +185,7 @@ def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=N
     trac = None
     if tracik.METHOD in names:
         trac = tracik.TracIkReference(robot)
-    if paths is None:
-        paths = ("compiled", "numpy") if kernel_mod.available() else ("numpy",)
-    lanes = []
-    for name in names:
-        if name in (PLACO, tracik.METHOD):
-            lanes.append((name, name, None))
-        else:
-            lanes += [(name if path == "compiled" else f"{name} (numpy)", name, path) for path in paths]
+    lanes = _ik_lanes(names, paths, tracik.METHOD)
 
     def run(name: str, path, i: int) -> IKResult:
         if name == PLACO:
@@ -185,11 +201,7 @@ def bench_ik(robot: Robot | None = None, n: int = 1000, seed: int = 0, methods=N
     for label, name, path in lanes:
         max_iters = PLACO_MAX_ITERS if name == PLACO else None if name == tracik.METHOD else METHODS[name].max_iters
         rows[label] = _ik_lane(run, label, name, path, n, tol_pos, tol_rot, max_iters, json, progress)
-    for ref_name, key in ((PLACO, "median_time_vs_placo"), (tracik.METHOD, "median_time_vs_tracik")):
-        if ref_name in rows:
-            t_ref = rows[ref_name]["time_s"]["median"]
-            for row in rows.values():
-                row[key] = row["time_s"]["median"] / t_ref if t_ref > 0 else None
+    _ratios(rows, tracik.METHOD)
 
     return {"benchmark": "ik", "robot": robot.model.name, "urdf": str(robot.urdf_path or ""),
             "ee": robot.ee_frame, "nq": robot.nq, "nv": robot.nv, "task": tk.name,

@@ -17,7 +17,6 @@ MODULE_LINES, FUNCTION_LINES, CPP_LINES = 600, 80, 900
 
 # {qualified name (a module's dotted name, a function's "module:Class.method" / "module:outer.inner"): reason}
 ALLOWED: dict[str, str] = {
-    "teleop.bench.ik:bench_ik": "being split in issue 16 (reports)",
 }
 
 
