@@ -9,7 +9,8 @@ BENCH_STAMP := $(VENV)/.installed-bench
 
 KERNEL_SRC := $(wildcard teleop/ik/kernel/*.cpp teleop/ik/kernel/*.hpp) teleop/ik/kernel/CMakeLists.txt
 
-# The extras: dev (pytest, ...) and robots (example-robot-data: the arms of `--robot NAME`, which the tests load).
+# The extras: dev (pytest, ...), robots (example-robot-data: the arms of `--robot NAME`, which the tests load) and
+# physics (mujoco: the physics-simulated arm, teleop/physics.py, which its tests run).
 # `pip install` builds the C++ kernel (about 1.5 min on 2 cores); when that build fails the package is
 # installed without it (TELEOP_KERNEL=OFF) and runs on its numpy path, saying so once per run; `make test` then
 # skips the kernel's tests and ends with one line saying so (tests/conftest.py). With TELEOP_REQUIRE_KERNEL=1
@@ -18,12 +19,12 @@ $(STAMP): pyproject.toml $(KERNEL_SRC)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	@echo "installing teleop and building its C++ kernel (about 1.5 min on 2 cores)"
-	$(BIN)/pip install --quiet -e ".[dev,robots]" || { \
+	$(BIN)/pip install --quiet -e ".[dev,robots,physics]" || { \
 	  if [ -n "$$TELEOP_REQUIRE_KERNEL" ] && [ "$$TELEOP_REQUIRE_KERNEL" != 0 ]; then \
 	    echo "teleop: the C++ kernel did not build and TELEOP_REQUIRE_KERNEL=$$TELEOP_REQUIRE_KERNEL: stopping" >&2; \
 	    exit 1; fi; \
 	  echo "teleop: the C++ kernel did not build; installing the numpy path only" >&2; \
-	  SKBUILD_CMAKE_DEFINE=TELEOP_KERNEL=OFF $(BIN)/pip install --quiet -e ".[dev,robots]"; }
+	  SKBUILD_CMAKE_DEFINE=TELEOP_KERNEL=OFF $(BIN)/pip install --quiet -e ".[dev,robots,physics]"; }
 	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
 	touch $(STAMP)
 
@@ -35,9 +36,9 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-# The extra "bench" (pytracik, TRAC-IK's bindings) only for benchmarks: `make test` stays on [dev,robots].
+# The extra "bench" (pytracik, TRAC-IK's bindings) only for benchmarks: `make test` stays on [dev,robots,physics].
 $(BENCH_STAMP): $(STAMP) pyproject.toml
-	$(BIN)/pip install --quiet -e ".[dev,robots,bench]"
+	$(BIN)/pip install --quiet -e ".[dev,robots,physics,bench]"
 	touch $(BENCH_STAMP)
 
 bench: $(BENCH_STAMP)
