@@ -29,12 +29,13 @@ zeta: Kp_i = M_ii w^2, Kd_i = 2 zeta M_ii w, w = 2 pi f (each joint as if decoup
 
 Command integration: the reference integrates from the previous COMMAND, q_ref_k = q_ref_{k-1} +
 difference(q_cmd_{k-1}, q_cmd_k) (so q_ref = q_cmd on bounded joints, an unwrapped angle on continuous ones), and
-the command's velocity is fed forward, v_ref = difference(q_cmd_{k-1}, q_cmd_k) / dt. ``step`` returns the
-measured q, which the IK uses. Why not q_ref = q_measured + v dt (the IK's own increment on the measured q): a PD
-servo then sees an error of only v dt, its torque Kp v dt is a small fraction of what moving at v needs, and the
-arm reaches a few % of the commanded speed; a position-controlled arm tracks its commanded trajectory instead,
-lagging it by the servo's lag. With substeps, the reference moves linearly from the last command to the new one
-over the substeps.
+the command's velocity is fed forward, v_ref = difference(q_cmd_{k-1}, q_cmd_k) / dt. Over a step the reference
+moves from q_ref_{k-1} to q_ref_k (each MuJoCo (sub)step starts from the reference at its own start), so at a
+constant commanded speed the measured q lands on q_cmd_k at the step's end, as the kinematic arm's does; the servo
+lags where the command accelerates. ``step`` returns the measured q, which the IK uses. Why not q_ref = q_measured
++ v dt (the IK's increment on the measured q): the PD then sees an error of only v dt, and without the velocity
+term it reaches 5.9 % of the commanded speed (arm7, 20 Hz, after 1 s); with it, the speed depends on the arm's
+own lag (92-102 % per joint there). Integrating from the previous command tracks the commanded trajectory itself.
 
 State: MuJoCo's (``model``, ``data``: public, MuJoCo's own objects), the reference, the last command. No clock;
 deterministic for the same inputs on the same mujoco build.
@@ -208,11 +209,12 @@ class MujocoArm:
     default gains are computed; dt: the loop period, s; substeps: MuJoCo steps per dt (timestep dt / substeps);
     scene: None (the arm alone), a name of configs/scenes/ or an MJCF path; bandwidth_hz, damping_ratio: the
     default gains' (ignored where kp / kd are given: nv gains each, N m/rad, N m s/rad); gravity_comp: MuJoCo's
-    gravity compensation through the actuators (counted against the effort limits)."""
+    gravity compensation through the actuators (counted against the effort limits); velocity_feedforward: the
+    Kd v_ref term (off: a plain PD on the position reference)."""
 
     def __init__(self, robot: Robot, q0, dt: float, substeps: int = 1, scene: str | Path | None = None,
                  bandwidth_hz: float = DEFAULT_BANDWIDTH_HZ, damping_ratio: float = DEFAULT_DAMPING_RATIO,
-                 gravity_comp: bool = True, kp=None, kd=None):
+                 gravity_comp: bool = True, kp=None, kd=None, velocity_feedforward: bool = True):
         if not (math.isfinite(dt) and dt > 0):
             raise InputError(f"MujocoArm: dt must be a finite number of seconds > 0, got {dt!r}")
         if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
@@ -241,7 +243,10 @@ class MujocoArm:
         self.model_hash = hashlib.sha256(self.model_xml.encode()).hexdigest()
         self.mujoco_version = mujoco.__version__
         self._site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, EE_SITE)
+        # ctrl = q_ref + (Kd / Kp) v_ref makes the actuator's Kp ctrl - Kp q - Kd v the PD with feed-forward
         self._ff = np.where(self.kp > 0, self.kd / np.where(self.kp > 0, self.kp, 1.0), 0.0)
+        if not velocity_feedforward:
+            self._ff[:] = 0.0
         self._objects = self._free_bodies(mujoco)
         self.reset(q0)
 
@@ -359,12 +364,12 @@ class MujocoArm:
         th = self._angles(q_cmd, th_prev)
         dth = th - th_prev
         ff = dth * (self._ff / self.dt)  # (Kd / Kp) v_ref
-        ctrl = data.ctrl
+        ctrl = data.ctrl  # the reference at each (sub)step's start: it reaches th at the step's end
         if self.substeps == 1:
-            np.add(th, ff, out=ctrl)
+            np.add(th_prev, ff, out=ctrl)
             self._mujoco.mj_step(self.model, data)
         else:
-            for k in range(1, self.substeps + 1):
+            for k in range(self.substeps):
                 np.add(th_prev + dth * (k / self.substeps), ff, out=ctrl)
                 self._mujoco.mj_step(self.model, data)
         self._th_ref = th
