@@ -110,6 +110,7 @@ def test_a_constant_command_is_reached_and_held_against_gravity(arm_robot):
     err = np.array([np.abs(robot.difference(q, q1)).max() for q in qs[-500:]])
     assert err.max() < 1e-6, err.max()  # the last 0.5 s: on the command, held (gravity compensated)
     assert np.abs(arm.v).max() < 1e-5
+    assert not any(w.number for w in arm.data.warning)
 
 
 def test_without_gravity_compensation_the_arm_sags(arm7):
@@ -247,6 +248,7 @@ def test_a_push_through_the_cube_moves_it_and_nothing_sinks_into_the_table(push)
             if table in (con.geom1, con.geom2):
                 worst = min(worst, con.dist)
     p1, quat = arm.object_poses()["cube"]
+    assert not any(w.number for w in d.warning), [(i, w.number) for i, w in enumerate(d.warning)]  # MuJoCo's own
     assert p1[0] - p0[0] > 0.05, (p0, p1)  # pushed along +x
     assert -worst < PENETRATION_TOL_M, worst
     assert p1[2] > 0.23 - PENETRATION_TOL_M  # still on the table top (z = 0.20 m, half size 0.03 m)
