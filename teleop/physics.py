@@ -247,6 +247,7 @@ class MujocoArm:
         self._ff = np.where(self.kp > 0, self.kd / np.where(self.kp > 0, self.kp, 1.0), 0.0)
         if not velocity_feedforward:
             self._ff[:] = 0.0
+        self._ff_dt = self._ff / self.dt
         self._objects = self._free_bodies(mujoco)
         self.reset(q0)
 
@@ -274,6 +275,8 @@ class MujocoArm:
         self._qadr, self._dadr = np.array(qadr, int), np.array(dadr, int)
         self._one_q, self._one_k = np.array(one_q, int), np.array(one_k, int)
         self._cont_q, self._cont_k = np.array(cont_q, int), np.array(cont_k, int)
+        # one coordinate per joint, in order: MuJoCo's coordinates are q itself (no mapping per step)
+        self._identity = not cont_q and one_q == list(range(robot.nq)) and one_k == list(range(robot.nv))
 
     def _mass_diag(self, spec, q0: np.ndarray) -> np.ndarray:
         """diag of the joint-space mass matrix at q0, the arm's joints in Pinocchio's v order (kg m^2 or kg)."""
@@ -357,13 +360,13 @@ class MujocoArm:
         step)."""
         robot, data = self.robot, self.data
         q_cmd = np.asarray(q_command, dtype=float)
-        if q_cmd.shape != (robot.nq,) or not np.isfinite(q_cmd).all():
-            robot.check_q(q_cmd)  # raises InputError naming the problem
+        if q_cmd.shape != (robot.nq,) or not math.isfinite(q_cmd.sum()):  # a NaN or inf makes the sum so
+            robot.check_q(q_cmd)  # raises InputError naming the problem (or passes: finite, but huge)
         q_cmd = np.minimum(np.maximum(q_cmd, robot.lower), robot.upper)
         th_prev = self._th_ref
-        th = self._angles(q_cmd, th_prev)
+        th = q_cmd if self._identity else self._angles(q_cmd, th_prev)
         dth = th - th_prev
-        ff = dth * (self._ff / self.dt)  # (Kd / Kp) v_ref
+        ff = dth * self._ff_dt  # (Kd / Kp) v_ref
         ctrl = data.ctrl  # the reference at each (sub)step's start: it reaches th at the step's end
         if self.substeps == 1:
             np.add(th_prev, ff, out=ctrl)
@@ -373,7 +376,9 @@ class MujocoArm:
                 np.add(th_prev + dth * (k / self.substeps), ff, out=ctrl)
                 self._mujoco.mj_step(self.model, data)
         self._th_ref = th
-        q = self._q_of(data.qpos[self._qadr])
+        q = data.qpos[self._qadr]  # a new array (fancy indexing)
+        if not self._identity:
+            q = self._q_of(q)
         q.flags.writeable = False
         self._q = q
         return q

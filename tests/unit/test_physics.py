@@ -253,3 +253,41 @@ def test_a_push_through_the_cube_moves_it_and_nothing_sinks_into_the_table(push)
     assert -worst < PENETRATION_TOL_M, worst
     assert p1[2] > 0.23 - PENETRATION_TOL_M  # still on the table top (z = 0.20 m, half size 0.03 m)
     assert abs(np.linalg.norm(quat) - 1.0) < 1e-9
+
+
+def test_substeps_follow_the_same_commands(arm7):
+    q0 = arm7.middle()
+    cmds = ramp(arm7, q0, 0.3, 500) + [ramp(arm7, q0, 0.3, 500)[-1]] * 500
+    ends = []
+    for n in (1, 4):
+        arm = MujocoArm(arm7, q0, DT, substeps=n)
+        qs = run(arm, cmds)
+        ends.append(qs)
+        assert np.abs(arm7.difference(qs[-1], cmds[-1])).max() < 1e-6
+    assert np.abs(ends[0] - ends[1]).max() < 1e-3  # the same servo, finer steps
+
+
+def test_the_model_hash_names_the_model(arm7):
+    q0 = arm7.middle()
+    a, b = MujocoArm(arm7, q0, DT), MujocoArm(arm7, q0, DT)
+    assert a.model_hash == b.model_hash
+    assert MujocoArm(arm7, q0, DT, bandwidth_hz=10.0).model_hash != a.model_hash
+    assert MujocoArm(arm7, q0, DT, scene="table_cube").model_hash != a.model_hash
+    assert MujocoArm(arm7, q0, DT / 2).model_hash != a.model_hash
+
+
+def test_bad_inputs_are_named(arm7):
+    q0 = arm7.middle()
+    arm = MujocoArm(arm7, q0, DT)
+    with pytest.raises(InputError, match="non-finite"):
+        arm.step(np.full(arm7.nq, np.nan))
+    with pytest.raises(InputError, match="shape"):
+        arm.step(q0[:-1])
+    with pytest.raises(InputError, match="unknown scene 'no_such'.*table_cube"):
+        MujocoArm(arm7, q0, DT, scene="no_such")
+    with pytest.raises(InputError, match="substeps"):
+        MujocoArm(arm7, q0, DT, substeps=0)
+    with pytest.raises(InputError, match="kp"):
+        MujocoArm(arm7, q0, DT, kp=np.ones(3))
+    big = q0 * 0 + 1e200  # finite but huge: clamped into the limits, not refused
+    assert arm7.within_limits(arm.step(big), tol=1e-2)
