@@ -62,6 +62,8 @@ EE_SITE = "teleop_ee"         # the site at the end-effector frame
 SCENE_PREFIX = "scene/"       # the names of a scene's elements in the model
 ARM_CONTYPE, ARM_CONAFFINITY = 2, 1  # arm geoms: contact with the scene's (1, 1), never with each other
 SCENES_DIR = Path(__file__).resolve().parents[1] / "configs" / "scenes"
+MESH_FORMATS = (".stl", ".obj", ".msh")  # collision meshes MuJoCo reads; others (.dae, ...) become capsules
+MESH_HULL_VERTICES = 64       # a collision mesh is its convex hull (MuJoCo's), capped at this many vertices
 
 
 def _mujoco():
@@ -88,16 +90,18 @@ def scene_path(scene: str | Path) -> Path:
 
 
 # ---------------------------------------------------------------------------- the URDF for MuJoCo
-def mujoco_urdf(robot: Robot) -> tuple[str, dict[str, float]]:
-    """The URDF text MuJoCo loads for `robot`, and {moving joint: effort limit (N m or N)}.
+def mujoco_urdf(robot: Robot, meshes: bool = True) -> tuple[str, dict[str, float], set[str]]:
+    """The URDF text MuJoCo loads for `robot`, {moving joint: effort limit (N m or N)}, and the links that kept
+    collision geometry.
 
-    Geometry dropped, the Robot's locked joints made fixed at their locked value, MuJoCo's compiler options
-    added; an InputError names the moving links without an inertial."""
-    root = ET.fromstring(strip_urdf(robot.urdf_text))
+    Visuals dropped; collision meshes kept where their file resolves and MuJoCo reads its format (MESH_FORMATS;
+    `meshes` False: none kept), collision primitives kept; the Robot's locked joints made fixed at their locked
+    value; MuJoCo's compiler options added. An InputError names the moving links without an inertial."""
+    root = ET.fromstring(robot.urdf_text)
     joints = {j.get("name"): j for j in root.findall("joint")}
     _fix_locked(robot, joints)
-    moving = set(robot.joint_names)
     links = {link.get("name"): link for link in root.findall("link")}
+    with_geometry = {name for name, link in links.items() if _keep_collisions(link, robot.urdf_path, meshes)}
     massless, efforts = [], {}
     for name in robot.joint_names:
         j = joints[name]
@@ -111,11 +115,45 @@ def mujoco_urdf(robot: Robot) -> tuple[str, dict[str, float]]:
     if massless:
         raise InputError(f"the MuJoCo arm needs an <inertial> with a mass > 0 on every moving link; "
                          f"{robot.model.name!r} has none on {massless}")
-    assert moving <= set(joints)
     mj = ET.Element("mujoco")
-    ET.SubElement(mj, "compiler", fusestatic="false", balanceinertia="true", discardvisual="true")
+    ET.SubElement(mj, "compiler", fusestatic="false", balanceinertia="true", discardvisual="true",
+                  strippath="false")
     root.insert(0, mj)
-    return ET.tostring(root, encoding="unicode"), efforts
+    return ET.tostring(root, encoding="unicode"), efforts, with_geometry
+
+
+def resolve_mesh(filename: str, urdf_path: Path | None) -> Path | None:
+    """The file a URDF mesh names: package://PKG/REST in the nearest folder named PKG above the URDF (as
+    example-robot-data's package://example-robot-data/robots/... and ROS's package://NAME_description/...),
+    file:// or absolute paths as they are, a relative path beside the URDF; None when it is not there."""
+    if filename.startswith("package://"):
+        pkg, _, rest = filename[len("package://"):].partition("/")
+        if urdf_path is None:
+            return None
+        base = next((d for d in Path(urdf_path).resolve().parents if d.name == pkg), None)
+        path = None if base is None else base / rest
+    else:
+        name = filename.removeprefix("file://")
+        path = Path(name) if Path(name).is_absolute() else (None if urdf_path is None else Path(urdf_path).parent / name)
+    return path if path is not None and path.is_file() else None
+
+
+def _keep_collisions(link: ET.Element, urdf_path: Path | None, meshes: bool) -> bool:
+    """Drop the link's visuals and the collisions MuJoCo cannot load (their mesh paths made absolute); True when
+    some collision geometry is left."""
+    for el in link.findall("visual"):
+        link.remove(el)
+    kept = False
+    for col in link.findall("collision"):
+        mesh = col.find("geometry/mesh")
+        path = None if mesh is None or not meshes else resolve_mesh(mesh.get("filename", ""), urdf_path)
+        if mesh is not None and (path is None or path.suffix.lower() not in MESH_FORMATS):
+            link.remove(col)
+            continue
+        if mesh is not None:
+            mesh.set("filename", str(path))
+        kept = True
+    return kept
 
 
 def _fix_locked(robot: Robot, joints: dict[str, ET.Element]) -> None:
@@ -138,9 +176,17 @@ def _fix_locked(robot: Robot, joints: dict[str, ET.Element]) -> None:
 
 
 # ---------------------------------------------------------------------------- the model
-def _add_capsules(mujoco, spec, radius: float) -> None:
-    """Capsules from each arm body's frame to each child body's frame (massless, scene contacts only)."""
+def _arm_geoms(mujoco, spec, radius: float, with_geometry: set[str]) -> None:
+    """The URDF's collision geoms massless and in contact with the scene only; capsules from each body without
+    them to each child body's frame."""
+    for mesh in spec.meshes:
+        mesh.maxhullvert = MESH_HULL_VERTICES
+    for geom in spec.geoms:
+        geom.density, geom.mass = 0.0, 0.0
+        geom.contype, geom.conaffinity, geom.group = ARM_CONTYPE, ARM_CONAFFINITY, 3
     for body in spec.worldbody.find_all(mujoco.mjtObj.mjOBJ_BODY):
+        if body.name in with_geometry:
+            continue
         for child in body.bodies:
             seg = np.asarray(child.pos, float)
             if np.linalg.norm(seg) > 1e-6:
@@ -166,19 +212,19 @@ def _ee_site(spec, robot: Robot) -> None:
     spec.body(f.name).add_site(name=EE_SITE, pos=rel.translation.tolist(), quat=[q.w, q.x, q.y, q.z])
 
 
-def build_spec(robot: Robot, timestep_s: float, scene: str | Path | None = None,
-               gravity_comp: bool = True) -> tuple[object, dict[str, float]]:
+def build_spec(robot: Robot, timestep_s: float, scene: str | Path | None = None, gravity_comp: bool = True,
+               meshes: bool = True) -> tuple[object, dict[str, float]]:
     """The MjSpec of `robot` (capsules, the ee site, gravity compensation, effort limits; no actuators yet),
     with `scene` attached, and the effort limits per moving joint."""
     mujoco = _mujoco()
-    text, efforts = mujoco_urdf(robot)
+    text, efforts, with_geometry = mujoco_urdf(robot, meshes)
     try:
         spec = mujoco.MjSpec.from_string(text)
     except ValueError as exc:
         raise InputError(f"MuJoCo could not read {robot.model.name!r}'s URDF: {exc}") from None
     spec.option.timestep = timestep_s
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    _add_capsules(mujoco, spec, CAPSULE_RADIUS_FRACTION * robot.length_scale)
+    _arm_geoms(mujoco, spec, CAPSULE_RADIUS_FRACTION * robot.length_scale, with_geometry)
     _ee_site(spec, robot)
     for body in spec.worldbody.find_all(mujoco.mjtObj.mjOBJ_BODY):
         body.gravcomp = 1.0 if gravity_comp else 0.0
@@ -210,11 +256,13 @@ class MujocoArm:
     scene: None (the arm alone), a name of configs/scenes/ or an MJCF path; bandwidth_hz, damping_ratio: the
     default gains' (ignored where kp / kd are given: nv gains each, N m/rad, N m s/rad); gravity_comp: MuJoCo's
     gravity compensation through the actuators (counted against the effort limits); velocity_feedforward: the
-    Kd v_ref term (off: a plain PD on the position reference)."""
+    Kd v_ref term (off: a plain PD on the position reference); meshes: the URDF's collision meshes where they
+    resolve (off: capsules on every link)."""
 
     def __init__(self, robot: Robot, q0, dt: float, substeps: int = 1, scene: str | Path | None = None,
                  bandwidth_hz: float = DEFAULT_BANDWIDTH_HZ, damping_ratio: float = DEFAULT_DAMPING_RATIO,
-                 gravity_comp: bool = True, kp=None, kd=None, velocity_feedforward: bool = True):
+                 gravity_comp: bool = True, kp=None, kd=None, velocity_feedforward: bool = True,
+                 meshes: bool = True):
         if not (math.isfinite(dt) and dt > 0):
             raise InputError(f"MujocoArm: dt must be a finite number of seconds > 0, got {dt!r}")
         if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
@@ -226,21 +274,26 @@ class MujocoArm:
         mujoco = self._mujoco = _mujoco()
         self.robot, self.dt, self.substeps = robot, float(dt), int(substeps)
         self.scene = None if scene is None else str(scene)
-        spec, efforts = build_spec(robot, self.dt / self.substeps, scene, gravity_comp)
-        self._map_joints(mujoco, spec.compile())
+        spec, efforts = build_spec(robot, self.dt / self.substeps, scene, gravity_comp, meshes)
+        for name in robot.joint_names:  # their gains once the mass matrix is known (one compile: meshes cost)
+            spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                              gaintype=mujoco.mjtGain.mjGAIN_FIXED, biastype=mujoco.mjtBias.mjBIAS_AFFINE)
+        self.spec, self.model = spec, spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self._map_joints(mujoco, self.model)
         self.effort_limit = np.array([efforts[n] for n in robot.joint_names])
         q0 = robot.clamp(robot.check_q(q0))
-        kp_d, kd_d = default_gains(self._mass_diag(spec, q0), bandwidth_hz, damping_ratio)
+        kp_d, kd_d = default_gains(self._mass_diag(q0), bandwidth_hz, damping_ratio)
         self.kp = self._gain(kp, kp_d, "kp")
         self.kd = self._gain(kd, kd_d, "kd")
         for name, kp_i, kd_i in zip(robot.joint_names, self.kp, self.kd):
-            spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT,
-                              gaintype=mujoco.mjtGain.mjGAIN_FIXED, biastype=mujoco.mjtBias.mjBIAS_AFFINE,
-                              gainprm=[kp_i] + [0.0] * 9, biasprm=[0.0, -kp_i, -kd_i] + [0.0] * 7)
-        self.model = spec.compile()
-        self.data = mujoco.MjData(self.model)
-        self.model_xml = spec.to_xml()
-        self.model_hash = hashlib.sha256(self.model_xml.encode()).hexdigest()
+            gain, bias = [kp_i] + [0.0] * 9, [0.0, -kp_i, -kd_i] + [0.0] * 7
+            spec.actuator(name).gainprm, spec.actuator(name).biasprm = gain, bias  # what to_xml() writes
+            a = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+            self.model.actuator_gainprm[a], self.model.actuator_biasprm[a] = gain, bias
+        buf = np.zeros(mujoco.mj_sizeModel(self.model), np.uint8)
+        mujoco.mj_saveModel(self.model, None, buf)
+        self.model_hash = hashlib.sha256(buf.tobytes()).hexdigest()  # the compiled model, as MuJoCo saves it
         self.mujoco_version = mujoco.__version__
         self._site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, EE_SITE)
         # ctrl = q_ref + (Kd / Kp) v_ref makes the actuator's Kp ctrl - Kp q - Kd v the PD with feed-forward
@@ -278,16 +331,19 @@ class MujocoArm:
         # one coordinate per joint, in order: MuJoCo's coordinates are q itself (no mapping per step)
         self._identity = not cont_q and one_q == list(range(robot.nq)) and one_k == list(range(robot.nv))
 
-    def _mass_diag(self, spec, q0: np.ndarray) -> np.ndarray:
+    def _mass_diag(self, q0: np.ndarray) -> np.ndarray:
         """diag of the joint-space mass matrix at q0, the arm's joints in Pinocchio's v order (kg m^2 or kg)."""
-        mujoco = self._mujoco
-        model = spec.compile()
-        data = mujoco.MjData(model)
+        mujoco, model, data = self._mujoco, self.model, self.data
         data.qpos[self._qadr] = self._angles(q0, np.zeros(self.robot.nv))
         mujoco.mj_forward(model, data)
         M = np.zeros((model.nv, model.nv))
         mujoco.mj_fullM(model, data, M)
         return M[self._dadr, self._dadr].copy()
+
+    def to_xml(self) -> str:
+        """The model as MJCF (MuJoCo's MjSpec.to_xml: the URDF as MuJoCo read it, the capsules, the actuators,
+        the scene)."""
+        return self.spec.to_xml()
 
     def _free_bodies(self, mujoco) -> dict[str, tuple[int, int]]:
         """{scene body name (prefix dropped): (body id, qpos address)} of the bodies with a free joint."""

@@ -18,7 +18,7 @@ from teleop.robot import Robot
 from teleop.robots import load_preset, start_pose
 
 mujoco = pytest.importorskip("mujoco")  # the [physics] extra (make test installs it)
-from teleop.physics import EE_SITE, MujocoArm, mujoco_urdf  # noqa: E402
+from teleop.physics import EE_SITE, MujocoArm, mujoco_urdf, resolve_mesh  # noqa: E402
 
 DT = 1e-3
 ARMS = ("arm7", "panda", "ur5", "so101", "kinova")
@@ -90,6 +90,33 @@ def test_a_frozen_joint_is_fixed_where_pinocchio_locked_it():
     p, R = arm.ee_pose()
     np.testing.assert_allclose(p, robot.fk(q).translation, atol=1e-9)
     np.testing.assert_allclose(R, robot.fk(q).rotation, atol=1e-9)
+
+
+def geom_types(arm: MujocoArm) -> list[int]:
+    m = arm.model
+    return [int(m.geom_type[i]) for i in range(m.ngeom)]
+
+
+def test_collision_meshes_resolve_through_the_package_else_capsules():
+    """The Panda's package://example-robot-data/... STL meshes are found through the installed package; Kinova's
+    (.dae, which MuJoCo does not read) and meshes=False give capsules between the link frames. Either way the
+    geometry adds no mass: the URDF's inertials are the dynamics."""
+    MESH, CAPSULE = int(mujoco.mjtGeom.mjGEOM_MESH), int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+    panda, preset = load_preset("panda")
+    q0 = start_pose(panda, preset).q
+    with_meshes, without = MujocoArm(panda, q0, DT), MujocoArm(panda, q0, DT, meshes=False)
+    assert geom_types(with_meshes).count(MESH) >= 8 and CAPSULE not in geom_types(with_meshes)
+    assert MESH not in geom_types(without) and geom_types(without).count(CAPSULE) >= 7
+    np.testing.assert_array_equal(with_meshes.model.body_mass, without.model.body_mass)
+    assert with_meshes.model_hash != without.model_hash
+    kinova, preset = load_preset("kinova")
+    arm = MujocoArm(kinova, start_pose(kinova, preset).q, DT)
+    assert MESH not in geom_types(arm) and CAPSULE in geom_types(arm)
+    urdf = panda.urdf_path
+    assert resolve_mesh("package://example-robot-data/robots/panda_description/meshes/collision/link0.stl", urdf)
+    assert resolve_mesh("package://no_such_package/link0.stl", urdf) is None
+    assert resolve_mesh("package://example-robot-data/robots/panda_description/meshes/collision/link0.stl",
+                        None) is None  # a URDF given as text: nothing to resolve against
 
 
 def test_a_moving_link_without_an_inertial_is_named():
