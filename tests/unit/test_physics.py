@@ -119,6 +119,20 @@ def test_collision_meshes_resolve_through_the_package_else_capsules():
                         None) is None  # a URDF given as text: nothing to resolve against
 
 
+def test_collision_geometry_of_a_link_without_an_inertial_adds_no_mass():
+    text = """<robot name="tipped"><link name="base"/>
+      <link name="arm"><inertial><mass value="2"/><inertia ixx="0.1" iyy="0.1" izz="0.1" ixy="0" ixz="0" iyz="0"/>
+        </inertial></link>
+      <link name="tip"><collision><geometry><box size="0.1 0.1 0.1"/></geometry></collision></link>
+      <joint name="j" type="revolute"><parent link="base"/><child link="arm"/><axis xyz="0 1 0"/>
+        <limit lower="-1" upper="1" velocity="1" effort="10"/></joint>
+      <joint name="t" type="fixed"><parent link="arm"/><child link="tip"/><origin xyz="0.5 0 0"/></joint></robot>"""
+    robot = Robot.from_urdf_string(text, "tip")
+    arm = MujocoArm(robot, robot.middle(), DT)
+    assert arm.model.body_mass.sum() == 2.0
+    assert int(mujoco.mjtGeom.mjGEOM_BOX) in geom_types(arm)  # the URDF's primitive kept
+
+
 def test_a_moving_link_without_an_inertial_is_named():
     text = """<robot name="bare"><link name="base"/><link name="arm"/>
       <joint name="j" type="revolute"><parent link="base"/><child link="arm"/><axis xyz="0 0 1"/>
