@@ -4,9 +4,12 @@ The model is built from the same URDF text the controller's Robot was loaded fro
 ``mujoco.MjSpec``, so the two agree joint for joint (tests/unit/test_physics.py holds MuJoCo's end-effector pose
 to ``Robot.fk`` at 1e-9):
 
-- The URDF's <visual> and <collision> elements are dropped (no mesh is loaded); every link gets capsules from
-  its frame to each child link's frame (radius CAPSULE_RADIUS_FRACTION x ``robot.length_scale``, massless: the
-  URDF's inertials are the dynamics). They collide with the scene only, never with the arm itself.
+- Collision geometry: the URDF's <collision> primitives, and its meshes where the file resolves (package://PKG/...
+  in the nearest folder named PKG above the URDF: example-robot-data's own layout; ``resolve_mesh``) in a format
+  MuJoCo reads (MESH_FORMATS; as convex hulls of at most MESH_HULL_VERTICES); a link without any gets capsules
+  from its frame to each child link's frame (radius CAPSULE_RADIUS_FRACTION x ``robot.length_scale``). All of it
+  massless (the URDF's inertials are the dynamics) and in contact with the scene only, never with the arm itself.
+  Visuals are dropped.
 - The joints the Robot locked (frozen joints, branches that do not move the end-effector, mimic joints) become
   fixed joints at the value Pinocchio locked them at, so MuJoCo holds them exactly.
 - Static links are kept as bodies (``fusestatic="false"``); the end-effector frame is the site EE_SITE on the
