@@ -168,7 +168,9 @@ def _fix_locked(robot: Robot, joints: dict[str, ET.Element]) -> None:
     pin.forwardKinematics(full, data, robot.q_ref_full)
     for name in robot.locked:
         j = joints[name]
-        T = data.liMi[full.getJointId(name)]  # parent link -> child link at the locked value
+        parent = full.frames[full.getFrameId(j.find("parent").get("link"), pin.FrameType.BODY)]
+        # parent link -> child link at the locked value (liMi is from the parent JOINT, past any fixed joints)
+        T = parent.placement.inverse() * data.liMi[full.getJointId(name)]
         for tag in ("axis", "limit", "mimic", "dynamics", "calibration", "safety_controller", "origin"):
             for el in j.findall(tag):
                 j.remove(el)

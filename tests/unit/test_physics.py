@@ -79,6 +79,26 @@ def test_joint_order_and_kinematics_match_pinocchio(arm_robot):
         np.testing.assert_allclose(R, T.rotation, atol=1e-9)
 
 
+def test_every_link_is_where_pinocchio_puts_it(arm_robot):
+    """Each MuJoCo body that is a URDF link (the locked ones too: the Panda's fingers, placed past fixed joints)
+    at Pinocchio's pose of that link's frame."""
+    robot, q0 = arm_robot
+    arm = MujocoArm(robot, q0, DT, meshes=False)
+    q = robot.random_q(np.random.default_rng(11))
+    arm.reset(q)
+    pin.framesForwardKinematics(robot.model, robot.data, q)
+    checked = 0
+    for b in range(1, arm.model.nbody):
+        name = arm.model.body(b).name
+        if not robot.model.existFrame(name, pin.FrameType.BODY):
+            continue
+        T = robot.data.oMf[robot.model.getFrameId(name, pin.FrameType.BODY)]
+        np.testing.assert_allclose(arm.data.xpos[b], T.translation, atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(arm.data.xmat[b].reshape(3, 3), T.rotation, atol=1e-9, err_msg=name)
+        checked += 1
+    assert checked >= robot.nv + 1
+
+
 def test_a_frozen_joint_is_fixed_where_pinocchio_locked_it():
     from conftest import ROBOTS
 
