@@ -18,7 +18,7 @@ from teleop.robot import Robot
 from teleop.robots import load_preset, start_pose
 
 mujoco = pytest.importorskip("mujoco")  # the [physics] extra (make test installs it)
-from teleop.physics import EE_SITE, MujocoArm, mujoco_urdf, resolve_mesh  # noqa: E402
+from teleop.physics import ARM_CONTYPE, EE_SITE, MujocoArm, mujoco_urdf, resolve_mesh  # noqa: E402
 
 DT = 1e-3
 ARMS = ("arm7", "panda", "ur5", "so101", "kinova")
@@ -259,25 +259,27 @@ def test_continuous_joints_are_followed_across_pi():
 
 
 # ---------------------------------------------------------------------------- determinism and the scene
-def push_commands(robot: Robot, q_seed: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
-    """The arm7 tool pointing down at z = 0.25 m, swept along +x from 0.35 to 0.65 m at 0.1 m/s through the cube
-    of table_cube (at x = 0.5): IK waypoints every cm, joint-space interpolation between them."""
+def push_commands(robot: Robot, q_seed: np.ndarray, z: float) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The tool pointing down at height z (m), swept along +x from 0.35 to 0.65 m at 0.1 m/s through the cube of
+    table_cube (at x = 0.5, its top at z = 0.26): IK waypoints every cm, joint-space interpolation between them."""
     R_down = np.diag([1.0, -1.0, -1.0])
     qs, seed = [], q_seed
     for x in np.arange(0.35, 0.6501, 0.01):
-        r = solve(robot, pin.SE3(R_down, np.array([x, 0.0, 0.25])), q0=seed, restarts=5)
+        r = solve(robot, pin.SE3(R_down, np.array([x, 0.0, z])), q0=seed, restarts=5)
         assert r.converged, r
         qs.append(seed := r.q)
     cmds = [qa + (qb - qa) * (k / 100) for qa, qb in zip(qs, qs[1:]) for k in range(1, 101)]
     return qs[0], cmds + [qs[-1]] * 300
 
 
-@pytest.fixture(scope="module")
-def push(request):
-    from conftest import ROBOTS
+# arm7: capsules (its tool capsule's tip 3.3 cm under the ee); the Panda: its STL hulls (the fingers end at the TCP)
+PUSHES = {"arm7": 0.25, "panda": 0.24}
 
-    robot = Robot.from_urdf(ROBOTS / "arm7.urdf", "ee")
-    q_start, cmds = push_commands(robot, robot.middle())
+
+@pytest.fixture(scope="module", params=sorted(PUSHES))
+def push(request):
+    robot, preset = load_preset(request.param)
+    q_start, cmds = push_commands(robot, start_pose(robot, preset).q, PUSHES[request.param])
     return robot, q_start, cmds
 
 
@@ -301,17 +303,19 @@ def test_a_push_through_the_cube_moves_it_and_nothing_sinks_into_the_table(push)
     m, d = arm.model, arm.data
     table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "scene/table_top")
     p0 = arm.object_poses()["cube"][0]
-    worst = 0.0
+    worst, arm_on_table = 0.0, 0
     for c in cmds:
         arm.step(c)
         for i in range(d.ncon):  # this step's contacts (found at its start)
             con = d.contact[i]
             if table in (con.geom1, con.geom2):
                 worst = min(worst, con.dist)
+                arm_on_table += m.geom_contype[con.geom2 if con.geom1 == table else con.geom1] == ARM_CONTYPE
     p1, quat = arm.object_poses()["cube"]
     assert not any(w.number for w in d.warning), [(i, w.number) for i, w in enumerate(d.warning)]  # MuJoCo's own
     assert p1[0] - p0[0] > 0.05, (p0, p1)  # pushed along +x
     assert -worst < PENETRATION_TOL_M, worst
+    assert arm_on_table == 0  # the arm passes above the table (a wrongly placed link would hit it)
     assert p1[2] > 0.23 - PENETRATION_TOL_M  # still on the table top (z = 0.20 m, half size 0.03 m)
     assert abs(np.linalg.norm(quat) - 1.0) < 1e-9
 
