@@ -259,7 +259,8 @@ class MujocoArm:
     """The physics-simulated robot. robot: the controller's Robot; q0: initial configuration (nq), also where the
     default gains are computed; dt: the loop period, s; substeps: MuJoCo steps per dt (timestep dt / substeps);
     scene: None (the arm alone), a name of configs/scenes/ or an MJCF path; bandwidth_hz, damping_ratio: the
-    default gains' (ignored where kp / kd are given: nv gains each, N m/rad, N m s/rad); gravity_comp: MuJoCo's
+    default gains' (ignored where kp / kd are given: nv gains each, N m/rad, N m s/rad; the velocity feed-forward
+    goes through Kp, so a joint with Kp = 0 has none); gravity_comp: MuJoCo's
     gravity compensation through the actuators (counted against the effort limits); velocity_feedforward: the
     Kd v_ref term (off: a plain PD on the position reference); meshes: the URDF's collision meshes where they
     resolve (off: capsules on every link)."""
