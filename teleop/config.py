@@ -95,7 +95,18 @@ class SourceConfig(_Section):
 
 @dataclass(frozen=True)
 class SimConfig(_Section):
-    lag_tau_s: float = _f(0.0, "s", 0, 1, "first-order lag of the simulated arm; 0 = none")
+    kind: str = _f("kinematic", "", doc="the simulated arm: kinematic (an exact integrator with limits, "
+                   "teleop.sim) or mujoco (physics: PD servos, gravity, effort limits; teleop.physics)",
+                   choices=("kinematic", "mujoco"))
+    lag_tau_s: float = _f(0.0, "s", 0, 1, "first-order lag of the kinematic arm; 0 = none")
+    scene: str = _f("", "", doc="mujoco: the scene around the arm, a name of configs/scenes/ (table_cube) or an "
+                    "MJCF path; empty = the arm alone")
+    bandwidth_hz: float = _f(20.0, "Hz", 0, 1000, "mujoco: the PD servos' bandwidth (Kp = M_ii (2 pi f)^2)",
+                             lo_open=True)
+    damping_ratio: float = _f(1.0, "", 0, 10, "mujoco: the PD servos' damping ratio (Kd = 2 zeta M_ii 2 pi f)")
+    gravity_comp: bool = _f(True, "", doc="mujoco: gravity compensation through the actuators (counted against "
+                            "the effort limits)")
+    substeps: int = _f(1, "", 1, 100, "mujoco: MuJoCo steps per loop period (timestep = period / substeps)")
 
 
 @dataclass(frozen=True)
@@ -143,6 +154,13 @@ class Config:
 
 SECTIONS = {f.name: f.default_factory for f in dataclasses.fields(Config)}
 FIELDS = {f"{s}.{f.name}": f for s, cls in SECTIONS.items() for f in dataclasses.fields(cls)}
+
+
+def add_sim_flag(parser) -> None:
+    """A subcommand's --sim KIND: sim.kind's choices and doc, as SimConfig declares them (run, demo, compare,
+    replay)."""
+    m = FIELDS["sim.kind"].metadata
+    parser.add_argument("--sim", choices=m["choices"], help=f"{m['doc']} (sim.kind)")
 
 
 def _hint(name: str, known) -> str:

@@ -67,6 +67,8 @@ ARM_CONTYPE, ARM_CONAFFINITY = 2, 1  # arm geoms: contact with the scene's (1, 1
 SCENES_DIR = Path(__file__).resolve().parents[1] / "configs" / "scenes"
 MESH_FORMATS = (".stl", ".obj", ".msh")  # collision meshes MuJoCo reads; others (.dae, ...) become capsules
 MESH_HULL_VERTICES = 64       # a collision mesh is its convex hull (MuJoCo's), capped at this many vertices
+COMMANDS = ("position", "increment")  # what step's q_command is: the reference itself, or measured q + v dt
+FOLLOWING_ERROR_S = 0.05      # "increment": the reference stays within velocity_limit x this of the measured q
 
 
 def _mujoco():
@@ -263,12 +265,16 @@ class MujocoArm:
     goes through Kp, so a joint with Kp = 0 has none); gravity_comp: MuJoCo's
     gravity compensation through the actuators (counted against the effort limits); velocity_feedforward: the
     Kd v_ref term (off: a plain PD on the position reference); meshes: the URDF's collision meshes where they
-    resolve (off: capsules on every link)."""
+    resolve (off: capsules on every link); command: "position" (q_command is the servos' reference) or
+    "increment" (q_command is the measured q plus one period of commanded motion, as teleop's controller and
+    placo's step make it: the reference moves by that increment from where it was, so the servos track the
+    commanded trajectory instead of chasing the measured q; it stays within FOLLOWING_ERROR_S of travel of the
+    measured q, so a blocked arm does not wind it up)."""
 
     def __init__(self, robot: Robot, q0, dt: float, substeps: int = 1, scene: str | Path | None = None,
                  bandwidth_hz: float = DEFAULT_BANDWIDTH_HZ, damping_ratio: float = DEFAULT_DAMPING_RATIO,
                  gravity_comp: bool = True, kp=None, kd=None, velocity_feedforward: bool = True,
-                 meshes: bool = True):
+                 meshes: bool = True, command: str = "position"):
         if not (math.isfinite(dt) and dt > 0):
             raise InputError(f"MujocoArm: dt must be a finite number of seconds > 0, got {dt!r}")
         if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
@@ -277,6 +283,9 @@ class MujocoArm:
                 and damping_ratio >= 0):
             raise InputError(f"MujocoArm: bandwidth_hz must be > 0 and damping_ratio >= 0, got {bandwidth_hz!r}, "
                              f"{damping_ratio!r}")
+        if command not in COMMANDS:
+            raise InputError(f"MujocoArm: command must be one of {COMMANDS}, got {command!r}")
+        self.command = command
         mujoco = self._mujoco = _mujoco()
         self.robot, self.dt, self.substeps = robot, float(dt), int(substeps)
         self.scene = None if scene is None else str(scene)
@@ -307,6 +316,7 @@ class MujocoArm:
         if not velocity_feedforward:
             self._ff[:] = 0.0
         self._ff_dt = self._ff / self.dt
+        self._follow = robot.velocity_limit * FOLLOWING_ERROR_S
         self._objects = self._free_bodies(mujoco)
         self.reset(q0)
 
@@ -426,7 +436,14 @@ class MujocoArm:
             robot.check_q(q_cmd)  # raises InputError naming the problem (or passes: finite, but huge)
         q_cmd = np.minimum(np.maximum(q_cmd, robot.lower), robot.upper)
         th_prev = self._th_ref
-        th = q_cmd if self._identity else self._angles(q_cmd, th_prev)
+        if self.command == "increment":  # the controller's command: measured q + v dt; the reference integrates v dt
+            th = th_prev + robot.difference(self._q, q_cmd)
+            th_meas = data.qpos[self._qadr]
+            np.clip(th, th_meas - self._follow, th_meas + self._follow, out=th)  # no wind-up against a contact
+            if self._identity:
+                np.clip(th, robot.lower, robot.upper, out=th)
+        else:
+            th = q_cmd if self._identity else self._angles(q_cmd, th_prev)
         dth = th - th_prev
         ff = dth * self._ff_dt  # (Kd / Kp) v_ref
         ctrl = data.ctrl  # the reference at each (sub)step's start: it reaches th at the step's end

@@ -203,13 +203,13 @@ def _recorded_ik_path(log: Log, cfg, changes: dict):
 
 
 def _build(log: Log, cfg, changes: dict) -> _Chain:
-    """Robot, Controller, SimulatedArm and Pipeline exactly as teleop.runner.Run.build, from the log's URDF text,
+    """Robot, Controller, the simulated arm (runner.make_arm: kinematic or MuJoCo) and Pipeline exactly as
+    teleop.runner.Run.build, from the log's URDF text,
     q0 and the config."""
     from teleop.control.controller import Controller
     from teleop.control.pipeline import Pipeline
     from teleop.robot import Robot
-    from teleop.runner import Run, controller_params
-    from teleop.sim import SimulatedArm
+    from teleop.runner import Run, controller_params, make_arm
     from teleop.sources.replay import ReplaySource
 
     robot = Robot.from_urdf_string(log.urdf_text, log.ee_frame, freeze=tuple(log.freeze))
@@ -223,7 +223,7 @@ def _build(log: Log, cfg, changes: dict) -> _Chain:
     q_rest = cfg.ik.q_rest or q0  # as Run.build
     try:
         ctl = Controller(robot, controller_params(cfg), q_rest=np.asarray(q_rest, float))
-        sim = SimulatedArm(robot, q0, 1.0 / cfg.loop.rate_hz, cfg.sim.lag_tau_s)
+        sim = make_arm(robot, q0, 1.0 / cfg.loop.rate_hz, cfg.sim)
     except (TeleopError, ValueError) as exc:
         raise ReplayError(f"cannot build the controller: {exc}") from None
     compiled = compiled_pipeline(ctl, sim, cfg, log, robot)  # None: the Python loop, tick by tick
@@ -255,6 +255,22 @@ def _warnings(log: Log, ctl, changes: dict) -> tuple[list, dict]:
     return warnings, fpc
 
 
+def _physics_warnings(log: Log, sim, changes: dict) -> list:
+    """A physics arm's (teleop.physics.MujocoArm's) bits depend on the MuJoCo build and the compiled model: the log's
+    metadata "sim" records both (runner.record_meta); a difference is said (unless a sim.* key was changed)."""
+    rec = log.meta.get("sim") or {}
+    if not rec.get("model_hash") or any(k.startswith("sim.") for k in changes):
+        return []
+    out = []
+    if rec.get("mujoco") != getattr(sim, "mujoco_version", None):
+        out.append(f"mujoco {getattr(sim, 'mujoco_version', None)} here, {rec.get('mujoco')} in the recording: the "
+                   "physics arm's steps may differ bit for bit")
+    if rec["model_hash"] != getattr(sim, "model_hash", None):
+        out.append("the physics model differs from the recorded one (MuJoCo model hash): the replay may differ bit "
+                   "for bit")
+    return out
+
+
 def _open_recorder(chain: _Chain, log: Log, cfg, changes: dict, out_dir: Path | None) -> tuple:
     """(recorder, RowFiller, import_s) recording the replay into out_dir like a live run (teleop.runner's
     make_recorder, the recorded stamps); (None, None, 0.0) without out_dir (or a recorder)."""
@@ -268,7 +284,8 @@ def _open_recorder(chain: _Chain, log: Log, cfg, changes: dict, out_dir: Path | 
         if rec is not None:
             rec.meta["t0_unix_ns"] = int(log.meta.get("t0_unix_ns", int(log.stamp_ns[0])))
             rec.meta["seeds"] = log.meta.get("seeds", rec.meta.get("seeds"))
-            rec.meta["extra"] = {"replay_of": str(log.path), "replay_config_changes": changes,
+            rec.meta.setdefault("extra", {})
+            rec.meta["extra"] |= {"replay_of": str(log.path), "replay_config_changes": changes,
                                  "replay_recorded_method": log.method}
             filler = RowFiller(chain.robot.nq, chain.robot.nv, cfg.ik.method, float(log.deadline_s[0]),
                                int(log.stamp_ns[0]))
@@ -462,6 +479,7 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
     cfg = _recorded_ik_path(log, cfg, changes)
     chain = _build(log, cfg, changes)
     warnings, fpc = _warnings(log, chain.ctl, changes)
+    warnings += _physics_warnings(log, chain.sim, changes)
     out = _Replayed.empty(log.ticks, chain.robot.nq, chain.robot.nv)
     out_dir = None if out_dir is None else Path(out_dir)
     rec, filler, import_s = _open_recorder(chain, log, cfg, changes, out_dir)
@@ -497,6 +515,8 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
 # =============================================================================================== CLI
 def add_replay_parser(sub) -> argparse.ArgumentParser:
     """`teleop replay` on an argparse subparsers object (cli.build_parser)."""
+    from teleop.config import add_sim_flag
+
     s = sub.add_parser("replay", help="re-run a recorded log offline (bit-identical check, or a what-if)",
                        description="Re-run a recorded run's shaping, controller and simulated arm in simulated "
                                    "time from its MCAP log and compare with the recording.")
@@ -505,6 +525,7 @@ def add_replay_parser(sub) -> argparse.ArgumentParser:
     s.add_argument("--alpha", type=float, help="what-if: partial-step factor (ik.alpha)")
     s.add_argument("--config", help="what-if: TOML whose keys override the recorded config")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="what-if: override a config key (repeatable)")
+    add_sim_flag(s)  # what-if: another simulated arm
     s.add_argument("--out", help="write the replay as a run folder (run.mcap, run.rrd, config.toml, replay.json)")
     s.add_argument("--strict", action="store_true", help="exit 1 on any difference (joints, fingerprint, config)")
     s.add_argument("--per-tick", action="store_true", help="--json: include the per-tick arrays")
@@ -515,7 +536,7 @@ def add_replay_parser(sub) -> argparse.ArgumentParser:
 
 def cmd_replay(args) -> int:
     """0: replayed (and, with --strict, no difference); 1: --strict and a difference; 2: bad input."""
-    sets = list(args.set or [])
+    sets = list(args.set or []) + [f"sim.kind={args.sim}"] * bool(getattr(args, "sim", None))
     if args.method is not None:
         sets.append(f"ik.method={args.method}")
     if args.alpha is not None:

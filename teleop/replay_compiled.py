@@ -18,12 +18,14 @@ from teleop.record.log import input_records, target_mode
 def compiled_pipeline(ctl, sim, cfg, log, robot):
     """A function log -> (rows, produce) running the replay's ticks in C++ (teleop.ik.kernel's Pipeline: the
     compiled shaping, the kernel's tick and the simulated arm, operation for operation the Python chain's), or
-    None where that chain is not available (the numpy path, a shaping option the compiled shaping lacks, or
-    TELEOP_REPLAY_PYTHON=1): the Python loop then replays tick by tick."""
+    None where that chain is not available (the numpy path, a shaping option the compiled shaping lacks, a
+    physics arm, or TELEOP_REPLAY_PYTHON=1): the Python loop then replays tick by tick."""
     from teleop.ik import kernel as kernel_mod
 
-    if ctl.kernel is None or kernel_mod.replay_python():
-        return None
+    from teleop.sim import SimulatedArm
+
+    if ctl.kernel is None or kernel_mod.replay_python() or type(sim) is not SimulatedArm:
+        return None  # (a physics arm, teleop.physics.MujocoArm, is stepped in Python: the Python loop)
     from teleop.control.shaping_kernel import params_of
 
     try:

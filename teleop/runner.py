@@ -52,6 +52,17 @@ def controller_params(cfg: Config) -> ControllerParams:
     return ControllerParams(dt=1.0 / cfg.loop.rate_hz, **pick(ControllerParams, cfg.ik, cfg.safety, skip=("dt",)))
 
 
+def make_arm(robot: Robot, q0, dt: float, sim):
+    """The simulated arm of a run (config section [sim]): the kinematic SimulatedArm, or with sim.kind = "mujoco"
+    the physics MujocoArm (teleop.physics) built from the same robot, both starting at q0, stepped every dt (s)."""
+    if sim.kind == "mujoco":
+        from teleop.physics import MujocoArm
+
+        return MujocoArm(robot, q0, dt, substeps=sim.substeps, scene=sim.scene or None, bandwidth_hz=sim.bandwidth_hz,
+                         damping_ratio=sim.damping_ratio, gravity_comp=sim.gravity_comp, command="increment")
+    return SimulatedArm(robot, q0, dt, sim.lag_tau_s)
+
+
 def scripted_trajectory(cfg: Config, T_world_ee0, mode: str = "absolute"):
     """The configured trajectory, placed so that it starts at the initial end-effector pose (absolute mode)
     or at the origin with identity orientation (relative mode: only its motion matters). A size of 0
@@ -86,7 +97,7 @@ class Run:
     cfg: Config
     robot: Robot
     controller: Controller
-    sim: SimulatedArm
+    sim: object  # SimulatedArm, or teleop.physics.MujocoArm (make_arm)
     source: object
     q0: np.ndarray
     net: object = None  # the run's zenoh session (teleop.net.session.ZenohNode) when it uses zenoh
@@ -100,7 +111,7 @@ class Run:
         q0 = start.q
         q_rest = cfg.ik.q_rest or q0
         ctl = Controller(robot, controller_params(cfg), q_rest=np.asarray(q_rest, float))
-        sim = SimulatedArm(robot, q0, 1.0 / cfg.loop.rate_hz, cfg.sim.lag_tau_s)
+        sim = make_arm(robot, q0, 1.0 / cfg.loop.rate_hz, cfg.sim)
         sc = cfg.source
         net = open_zenoh_node(cfg) if sc.kind == "zenoh" else None
         if net is not None:
@@ -161,6 +172,9 @@ def record_meta(r: "Run") -> dict:
             "nq": robot.nq, "nv": robot.nv, "ee_frame": robot.ee_frame, "rate_hz": cfg.loop.rate_hz,
             "method": cfg.ik.method, "config": cfg.to_dict(), "q0": [float(x) for x in r.q0],
             "freeze": list(robot.locked),  # rebuilds the same reduced model (a preset's frozen gripper among them)
+            # a physics arm: its MuJoCo build and compiled model, which replay checks ("teleop" metadata "sim")
+            "extra": {"sim": {"kind": cfg.sim.kind, "model_hash": getattr(r.sim, "model_hash", None),
+                              "mujoco": getattr(r.sim, "mujoco_version", None)}},
             "seeds": {"scripted_jitter": cfg.source.seed}, "t0_unix_ns": time.time_ns(),
             "task": r.controller.task.name, "orientation_weight": getattr(r.controller.task, "weight", 0.0),
             "fingerprint": fingerprint(ik_kernel=r.controller.path)}

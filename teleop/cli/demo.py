@@ -8,6 +8,7 @@ import sys
 import numpy as np
 
 from teleop.cli._common import _out_dir, _robot_flags, _robot_preset
+from teleop.config import add_sim_flag
 
 
 def cmd_demo(args) -> int:
@@ -23,6 +24,7 @@ def cmd_demo(args) -> int:
         return _offline_demo(args)
     sets = ["source.kind=udp", "source.url=udp://127.0.0.1:0", f"run.duration_s={args.duration + 1}"]
     sets += [f"robot.urdf={args.robot}"] * bool(args.robot) + [f"robot.ee={args.ee}"] * bool(args.ee)
+    sets += [f"sim.kind={args.sim}"] * bool(getattr(args, "sim", None))
     cfg = load(None, sets)
     built = Run.build(cfg)
     port = built.source.address[1]
@@ -94,6 +96,7 @@ def _offline_demo(args) -> int:
 def add_parser(sub) -> None:
     s = sub.add_parser("demo", help="the main job: a 60 Hz figure-8 streamed over UDP to a live run")
     s.add_argument("--duration", type=float, default=10.0, help="s of streaming")
+    add_sim_flag(s)
     s.add_argument("--offline", action="store_true", help="offline IK on the 7-DoF arm (or --robot) instead")
     _robot_flags(s)
     s.add_argument("--n", type=int, default=20, help="--offline: number of poses")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 
 from teleop.cli._common import EE_HELP, ROBOT_HELP, _emit, _out_dir
+from teleop.config import add_sim_flag
 from teleop.errors import TeleopError
 
 
@@ -13,7 +14,7 @@ def _run_config(args):
 
     sets = list(args.set or [])
     for flag, key in (("rate", "loop.rate_hz"), ("duration", "run.duration_s"), ("method", "ik.method"),
-                      ("alpha", "ik.alpha"), ("robot", "robot.urdf"), ("ee", "robot.ee")):
+                      ("alpha", "ik.alpha"), ("robot", "robot.urdf"), ("ee", "robot.ee"), ("sim", "sim.kind")):
         v = getattr(args, flag, None)
         if v is not None:
             sets.append(f"{key}={v}")
@@ -101,6 +102,7 @@ def add_parser(sub) -> None:
     s.add_argument("--rate", type=float, help="loop rate, Hz (loop.rate_hz)")
     s.add_argument("--duration", type=float, help="seconds, 0 = until Ctrl-C (run.duration_s)")
     s.add_argument("--method", help="IK method (ik.method)")
+    add_sim_flag(s)
     s.add_argument("--alpha", type=float, help="partial-step factor (ik.alpha)")
     s.add_argument("--out", help="run folder (default logs/<timestamp>)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override any config key (repeatable)")

@@ -7,7 +7,7 @@ import json
 
 from teleop.compare.streams import SCRIPTED, SETTLE_S
 from teleop.compare.table import format_table
-from teleop.config import load as load_config
+from teleop.config import add_sim_flag, load as load_config
 from teleop.errors import InputError
 
 
@@ -23,6 +23,7 @@ def add_compare_parser(sub) -> argparse.ArgumentParser:
     s.add_argument("--ee", help="scripted: end-effector frame (robot.ee; default: the preset's, 'ee' for a path)")
     s.add_argument("--config", help="TOML config (default: built-in defaults; for a LOG the recorded one)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override any config key (repeatable)")
+    add_sim_flag(s)
     s.add_argument("--duration", type=float, help="scripted: simulated seconds (default run.duration_s); "
                                                   "LOG: compare only this much")
     s.add_argument("--settle", type=float, default=SETTLE_S, help="errors count from this time on, s (default 1)")
@@ -42,7 +43,7 @@ def cmd_compare(args) -> int:
         raise InputError("compare needs exactly one of LOG or --source scripted:NAME")
     if args.source and not args.source.startswith(SCRIPTED):
         raise InputError(f"--source {args.source!r}: expected scripted:NAME (a recorded run goes as LOG)")
-    sets = list(args.set or [])
+    sets = list(args.set or []) + [f"sim.kind={args.sim}"] * bool(args.sim)
     if args.robot or args.ee:
         if args.log:
             raise InputError("compare LOG keeps the robot it was recorded with: --robot / --ee are for --source")

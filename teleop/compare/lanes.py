@@ -16,8 +16,7 @@ from teleop.control.controller import Controller, ControllerState, Status
 from teleop.control.pipeline import Pipeline
 from teleop.ik.reference import PLACO
 from teleop.pose import pose_errors
-from teleop.runner import controller_params
-from teleop.sim import SimulatedArm
+from teleop.runner import controller_params, make_arm
 
 _VEL_TOL = 1e-6                   # placo's |dq_i| >= (1 - tol) v_max dt counts as velocity-bound
 _LIM_TOL = 1e-9                   # q_i within this of a limit counts as at the limit (rad or m)
@@ -91,7 +90,7 @@ class _OurLane(_Lane):
         self.ctl = Controller(stream.robot, controller_params(cfg), q_rest=stream.q_rest)
         self.timed = _TimedController(self.ctl)
 
-        arm = SimulatedArm(stream.robot, stream.q0, stream.dt, cfg.sim.lag_tau_s)
+        arm = make_arm(stream.robot, stream.q0, stream.dt, cfg.sim)
         self.pipe = Pipeline(self.timed, arm, cfg.shaping.to_shaping_config())
         self.ref_mismatch = 0
         self.rows = self.filler = None
@@ -146,7 +145,7 @@ class _PlacoLane(_Lane):
         self._dq_max = self.v_max * stream.dt * (1.0 - _VEL_TOL)
         self._iq = robot.limit_q_idx
         self._lo, self._hi = robot.lower[self._iq] + _LIM_TOL, robot.upper[self._iq] - _LIM_TOL
-        self.arm = SimulatedArm(robot, stream.q0, stream.dt, cfg.sim.lag_tau_s)
+        self.arm = make_arm(robot, stream.q0, stream.dt, cfg.sim)
         self.hold = robot.fk(stream.q0)  # placo's target before the first goal
         self.errors: list[str] = []
         self.rows = self.filler = self._st = None

@@ -135,12 +135,13 @@ class _CompiledRows:
 
 
 def make_pipeline(controller: Controller, arm: SimulatedArm, shaping: ShapingConfig = DEFAULT_CONFIG):
-    """CompiledPipeline where the controller runs on the kernel and the compiled shaping has every option
-    set (TELEOP_PIPELINE_PYTHON=1: never), else Pipeline. Both give the same bits."""
+    """CompiledPipeline where the controller runs on the kernel, the arm is the kinematic SimulatedArm (the C++
+    chain steps its twin; a physics arm is stepped in Python) and the compiled shaping has every option set
+    (TELEOP_PIPELINE_PYTHON=1: never), else Pipeline. Both give the same bits."""
     from teleop.errors import TeleopError
     from teleop.ik import kernel as kernel_mod
 
-    if controller.kernel is not None and not kernel_mod.pipeline_python():
+    if controller.kernel is not None and not kernel_mod.pipeline_python() and type(arm) is SimulatedArm:
         try:
             return CompiledPipeline(controller, arm, shaping)
         except (TeleopError, AttributeError):

@@ -217,6 +217,31 @@ def test_a_command_built_on_the_measured_q_barely_moves_a_plain_pd(arm7):
     np.testing.assert_allclose(arm.v, speed, rtol=1e-2)
 
 
+def test_increment_commands_move_the_arm_at_the_commanded_speed(arm7):
+    """command="increment" (what `--sim mujoco` uses: teleop's controller commands q_measured + v dt): the reference
+    integrates the increments, so even a plain PD (no velocity term) reaches the commanded speed, where the same
+    stream as "position" commands barely moves it (the test above); and a blocked arm does not wind the reference
+    up beyond FOLLOWING_ERROR_S of travel."""
+    from teleop.physics import FOLLOWING_ERROR_S
+
+    q0, speed = arm7.middle(), 0.3
+    arm = MujocoArm(arm7, q0, DT, velocity_feedforward=False, command="increment")
+    q = q0
+    for _ in range(1000):
+        q = arm.step(arm7.integrate(q, np.full(arm7.nv, speed * DT)))
+    np.testing.assert_allclose(arm.v, speed, rtol=2e-2)
+    follow = arm7.velocity_limit * FOLLOWING_ERROR_S
+    assert np.all(np.abs(arm._th_ref - arm.data.qpos[arm._qadr]) <= follow + 1e-12)
+    weak = MujocoArm(arm7, q0, DT, kp=np.full(arm7.nv, 1e-3), kd=np.full(arm7.nv, 1e-3), command="increment")
+    q = q0
+    for _ in range(300):  # servos too weak to move: the increments pile up only to the following-error bound
+        q = weak.step(arm7.integrate(q, np.full(arm7.nv, 1.0 * DT)))
+    lead = weak._th_ref - weak.data.qpos[weak._qadr]
+    assert np.all(lead <= follow + 1e-12) and np.any(lead > 0.9 * follow)
+    with pytest.raises(InputError, match="command"):
+        MujocoArm(arm7, q0, DT, command="velocity")
+
+
 @pytest.mark.parametrize("name", ["panda", "so101"])
 def test_efforts_never_exceed_the_effort_limits(name):
     robot, preset = load_preset(name)
