@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from teleop.errors import InputError
+from teleop.errors import InputError, TeleopError
 from teleop.robot import Robot, strip_urdf
 
 DEFAULT_BANDWIDTH_HZ = 20.0   # the PD's bandwidth f, Hz (Kp = M_ii (2 pi f)^2)
@@ -461,6 +461,29 @@ class MujocoArm:
         q.flags.writeable = False
         self._q = q
         return q
+
+    # ---------------------------------------------------------------- the compiled chain
+    def kernel_ready(self) -> bool:
+        """Whether the compiled chain can step this arm in C++ (teleop/ik/kernel/physics_arm.hpp: "increment"
+        commands, MuJoCo's coordinates = q, i.e. no continuous joint)."""
+        return self.command == "increment" and self._identity
+
+    def kernel_args(self) -> tuple:
+        """The kernel Pipeline's set_physics arguments: libmujoco's path (the one this mujoco loaded), the model's
+        and data's addresses, MuJoCo's qpos and ctrl arrays, the joints' qpos addresses, the reference, the
+        measured q, the limits, the following-error bound, (Kd / Kp) / dt, the substeps, and self (kept alive).
+        While the compiled chain steps it, this object is not stepped and its model and data belong to it."""
+        if not self.kernel_ready():
+            raise TeleopError("MujocoArm: the compiled chain steps only command='increment' arms without continuous "
+                              "joints")
+        folder = Path(self._mujoco.__file__).parent
+        libs = sorted(folder.glob(f"libmujoco.so.{self.mujoco_version}")) or sorted(folder.glob("libmujoco.so*"))
+        if not libs:
+            raise TeleopError(f"MujocoArm: no libmujoco.so in {folder}")
+        f64 = lambda a: np.ascontiguousarray(a, dtype=float)  # noqa: E731
+        return (str(libs[0]), int(self.model._address), int(self.data._address), self.data.qpos, self.data.ctrl,
+                [int(i) for i in self._qadr], f64(self._th_ref), f64(self._q), f64(self.robot.lower),
+                f64(self.robot.upper), f64(self._follow), f64(self._ff_dt), int(self.substeps), self)
 
     # ---------------------------------------------------------------- the scene
     def object_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:

@@ -22,10 +22,10 @@ def compiled_pipeline(ctl, sim, cfg, log, robot):
     physics arm, or TELEOP_REPLAY_PYTHON=1): the Python loop then replays tick by tick."""
     from teleop.ik import kernel as kernel_mod
 
-    from teleop.sim import SimulatedArm
+    from teleop.control.pipeline import compiled_arm
 
-    if ctl.kernel is None or kernel_mod.replay_python() or type(sim) is not SimulatedArm:
-        return None  # (a physics arm, teleop.physics.MujocoArm, is stepped in Python: the Python loop)
+    if ctl.kernel is None or kernel_mod.replay_python() or not compiled_arm(sim):
+        return None  # (an arm without a C++ twin is stepped in Python: the Python loop)
     from teleop.control.shaping_kernel import params_of
 
     try:

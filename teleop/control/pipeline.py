@@ -50,9 +50,12 @@ def kernel_pipeline(controller: Controller, arm: SimulatedArm, shaping: ShapingC
 
     robot, k = controller.robot, controller.kernel._kernel
     pl = k.Pipeline(controller.kernel.k, params_of(shaping))
-    pl.set_sim(arm.dt, arm.beta, arm._v_max, arm._dv, arm._lower, arm._upper, arm._inv_c, arm._adt,
-               np.ascontiguousarray(arm._lim_lower, float), np.ascontiguousarray(arm._lim_upper, float),
-               [int(i) for i in arm._lim_q], [int(i) for i in arm._lim_v], arm.q, arm._v, arm._q_cmd_prev)
+    if hasattr(arm, "kernel_args"):  # a physics arm (teleop.physics.MujocoArm): MuJoCo stepped from C++
+        pl.set_physics(*arm.kernel_args())
+    else:
+        pl.set_sim(arm.dt, arm.beta, arm._v_max, arm._dv, arm._lower, arm._upper, arm._inv_c, arm._adt,
+                   np.ascontiguousarray(arm._lim_lower, float), np.ascontiguousarray(arm._lim_upper, float),
+                   [int(i) for i in arm._lim_q], [int(i) for i in arm._lim_v], arm.q, arm._v, arm._q_cmd_prev)
     template = empty_row(robot.nq, robot.nv)
     template["method"] = list(METHODS).index(controller.p.method)
     dt = row_dtype(robot.nq, robot.nv)
@@ -134,14 +137,20 @@ class _CompiledRows:
         return self.row
 
 
+def compiled_arm(arm) -> bool:
+    """Whether the compiled chain has a C++ twin of `arm`: the kinematic SimulatedArm, or a physics arm that says
+    so (teleop.physics.MujocoArm.kernel_ready)."""
+    return type(arm) is SimulatedArm or bool(getattr(arm, "kernel_ready", lambda: False)())
+
+
 def make_pipeline(controller: Controller, arm: SimulatedArm, shaping: ShapingConfig = DEFAULT_CONFIG):
-    """CompiledPipeline where the controller runs on the kernel, the arm is the kinematic SimulatedArm (the C++
-    chain steps its twin; a physics arm is stepped in Python) and the compiled shaping has every option set
+    """CompiledPipeline where the controller runs on the kernel, the arm has a C++ twin (compiled_arm: the
+    kinematic SimulatedArm, or MuJoCo stepped through its C API) and the compiled shaping has every option set
     (TELEOP_PIPELINE_PYTHON=1: never), else Pipeline. Both give the same bits."""
     from teleop.errors import TeleopError
     from teleop.ik import kernel as kernel_mod
 
-    if controller.kernel is not None and not kernel_mod.pipeline_python() and type(arm) is SimulatedArm:
+    if controller.kernel is not None and not kernel_mod.pipeline_python() and compiled_arm(arm):
         try:
             return CompiledPipeline(controller, arm, shaping)
         except (TeleopError, AttributeError):

@@ -1,7 +1,8 @@
 """`--sim mujoco` through the commands (issue 19): `teleop run` on the physics arm (teleop.physics.MujocoArm) records a
 log that `teleop replay --strict` re-simulates bit for bit, its metadata names the MuJoCo build and the model's hash;
-a kinematic log replays on MuJoCo as a what-if; `teleop compare --sim mujoco` runs its lanes through it. The
-physics arm steps in Python, so these runs are on the Python loop (docs/ARCHITECTURE.md, "The native loop")."""
+a kinematic log replays on MuJoCo as a what-if; `teleop compare --sim mujoco` runs its lanes through it. The live
+run steps MuJoCo in C++ on the native loop thread (teleop/ik/kernel/physics_arm.hpp); its log replays bit for bit
+on the compiled chain and on the Python one (TELEOP_REPLAY_PYTHON=1: teleop.physics.MujocoArm in Python)."""
 
 from __future__ import annotations
 
@@ -15,8 +16,10 @@ from helpers import TELEOP
 pytest.importorskip("mujoco")  # the [physics] extra (make test installs it)
 
 
-def _run(args, timeout=300):
-    p = subprocess.run(TELEOP + args, capture_output=True, text=True, timeout=timeout)
+def _run(args, timeout=300, env=None):
+    import os
+
+    p = subprocess.run(TELEOP + args, capture_output=True, text=True, timeout=timeout, env={**os.environ, **(env or {})})
     assert p.returncode == 0, p.stderr
     return p
 
@@ -31,7 +34,7 @@ def physics_log(tmp_path_factory):
 
 def test_a_mujoco_run_replays_bit_identically(physics_log):
     out, s = physics_log
-    assert s["loop"] == "python" and s["pipeline"] == "python"  # a Python arm: the Python loop
+    assert s["loop"] == "native" and s["pipeline"] == "compiled"  # MuJoCo inside the native loop
     assert s["record"]["written"] == s["ticks"] and s["faults"] == 0
     from teleop.record.log import load_log
 
@@ -41,9 +44,11 @@ def test_a_mujoco_run_replays_bit_identically(physics_log):
     import mujoco
 
     assert log.meta["sim"]["mujoco"] == mujoco.__version__
-    p = _run(["replay", str(out), "--strict", "--json"])
-    r = json.loads(p.stdout)
-    assert r["bit_identical"] is True and r["warnings"] == [], r["warnings"]
+    for env in ({}, {"TELEOP_REPLAY_PYTHON": "1"}):  # the compiled chain, then the Python one
+        p = _run(["replay", str(out), "--strict", "--json"], env=env)
+        r = json.loads(p.stdout)
+        assert r["bit_identical"] is True and r["warnings"] == [], (env, r["warnings"])
+        assert r["speed"]["path"] == ("python" if env else "compiled")
 
 
 def test_the_arm_moved_under_physics(physics_log):

@@ -65,7 +65,7 @@ target_include_directories(_kernel SYSTEM PRIVATE ${NUMPY_INCLUDE} ${PINOCCHIO_I
 target_compile_definitions(_kernel PRIVATE BOOST_MPL_LIMIT_LIST_SIZE=30 BOOST_MPL_LIMIT_VECTOR_SIZE=30
                            PINOCCHIO_WITH_URDFDOM)
 find_package(Threads REQUIRED)  # the native loop thread (loop.hpp)
-target_link_libraries(_kernel PRIVATE ${PINOCCHIO_PARSERS} Threads::Threads)
+target_link_libraries(_kernel PRIVATE ${PINOCCHIO_PARSERS} Threads::Threads ${CMAKE_DL_LIBS})  # dlopen: libmujoco
 # The runtime libraries live in the installed pin wheel's cmeel prefix, next to teleop in site-packages:
 # an rpath relative to the module, so it imports without `import pinocchio` first.
 file(RELATIVE_PATH _up "/x/teleop/ik/kernel" "/x")

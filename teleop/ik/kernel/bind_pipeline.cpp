@@ -132,9 +132,45 @@ void bind_pipeline(nb::module_ &m) {
         pl.rows.sessions.emplace_back(b.c_str(), b.size());
         return (int)pl.rows.sessions.size() - 1;
       }, "register a session's bytes for the rows; returns its id")
+      // set_physics(libmujoco path, model address, data address, qpos, ctrl (MuJoCo's arrays), qadr, th_ref, q,
+      // lower, upper, follow, ff_dt, substeps, owner): teleop.physics.MujocoArm's state and constants; the chain
+      // then steps MuJoCo (physics_arm.hpp) instead of the kinematic arm
+      .def("set_physics", [](Pipeline &pl, const std::string &lib, uintptr_t model, uintptr_t data, nb::handle qpos_,
+                             nb::handle ctrl_, const std::vector<int> &qadr, In1 th_ref, In1 q, In1 lower, In1 upper,
+                             In1 follow, In1 ff_dt, int substeps, nb::object owner) {
+        const int nq = pl.ctl->robot.nq;
+        if (pl.ctl->robot.nv != nq || (int)qadr.size() != nq) throw nb::value_error("set_physics: one coordinate a joint");
+        if (substeps < 1 || !model || !data) throw nb::value_error("set_physics: substeps >= 1, a model and data");
+        auto arr = [](nb::handle h, const char *what, npy_intp &n) {
+          if (!PyArray_Check(h.ptr())) throw nb::type_error((std::string(what) + ": a numpy array").c_str());
+          PyArrayObject *a = (PyArrayObject *)h.ptr();
+          if (PyArray_TYPE(a) != NPY_DOUBLE || !PyArray_IS_C_CONTIGUOUS(a) || !PyArray_ISWRITEABLE(a))
+            throw nb::type_error((std::string(what) + ": float64, contiguous, writable").c_str());
+          n = PyArray_SIZE(a);
+          return (double *)PyArray_DATA(a);
+        };
+        npy_intp n_qpos, n_ctrl;
+        auto a = std::make_unique<PhysicsArm>();
+        a->qpos = arr(qpos_, "qpos", n_qpos);
+        a->ctrl = arr(ctrl_, "ctrl", n_ctrl);
+        for (int i : qadr)
+          if (i < 0 || i >= n_qpos) throw nb::value_error("set_physics: a qpos address outside qpos");
+        if (n_ctrl != nq) throw nb::value_error("set_physics: one actuator a joint");
+        a->mj_step = PhysicsArm::find_step(lib);
+        a->model = (const void *)model; a->data = (void *)data; a->qadr = qadr; a->robot = &pl.ctl->robot;
+        a->substeps = substeps;
+        a->th_ref = cvec(th_ref, nq, "th_ref"); a->q = cvec(q, nq, "q");
+        a->lower = cvec(lower, nq, "lower"); a->upper = cvec(upper, nq, "upper");
+        a->follow = cvec(follow, nq, "follow"); a->ff_dt = cvec(ff_dt, nq, "ff_dt");
+        a->qc.resize(nq); a->inc.resize(nq); a->th.resize(nq); a->dth.resize(nq); a->lo.resize(nq); a->hi.resize(nq);
+        a->keep = owner;
+        pl.physics = std::move(a);
+        pl.arm = pl.physics.get();
+      })
       .def_prop_ro("q", [](Pipeline &pl) {  // the arm's measured q (a copy)
-        PyObject *o = np_new(pl.sim.q.size());
-        std::copy(pl.sim.q.data(), pl.sim.q.data() + pl.sim.q.size(), (double *)PyArray_DATA((PyArrayObject *)o));
+        const VecX &q = pl.arm->measured_q();
+        PyObject *o = np_new(q.size());
+        std::copy(q.data(), q.data() + q.size(), (double *)PyArray_DATA((PyArrayObject *)o));
         return nb::steal(o);
       })
       .def_prop_ro("v", [](Pipeline &pl) {  // its velocity over the last step (a copy)

@@ -5,9 +5,11 @@
 #include "common.hpp"
 #include "controller.hpp"
 #include "shaping.hpp"
+#include "physics_arm.hpp"
 #include "sim_arm.hpp"
 
 #include <cstdint>
+#include <memory>
 
 namespace shaping = teleop::shaping;
 
@@ -98,6 +100,7 @@ struct Pipeline {
   Controller *ctl;
   shaping::Shaper shaper;
   SimArm sim;
+  std::unique_ptr<PhysicsArm> physics;  // set_physics: MuJoCo (physics_arm.hpp) instead of the kinematic arm
   Arm *arm = &sim;  // the arm the chain drives (sim_arm.hpp's interface): the kinematic one unless plugged
   CtlState st;
   RowWriter rows;
