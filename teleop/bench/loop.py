@@ -56,6 +56,7 @@ class BenchLoop(Report):
     source: str = fact("the target source (scripted figure8)")
     record: bool = fact("native and python record both sinks (MCAP + Rerun)")
     record_settings: dict | None = fact("record.mcap, rerun, tf_every, ring_rows, flush_s (None without record)")
+    sim: str = fact("sim.kind: the arm the live variants drive (kinematic or mujoco)")
     spin_margin_s: float = fact("loop.spin_margin_s", "s")
     realtime_requested: object = fact("loop.realtime as asked (auto, true, false)")
     cpu_requested: object = fact("loop.cpu as asked")
@@ -173,7 +174,7 @@ def _goals(variants: dict, rate_hz: float, record: bool) -> dict:
 
 def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = "dls", *, record: bool = False,
                realtime: bool | str = "auto", cpu: int | str | None = "auto", urdf: str | None = None,
-               ee: str | None = None, rotations: int = MIN_ROTATIONS, progress: bool = True) -> BenchLoop:
+               ee: str | None = None, rotations: int = MIN_ROTATIONS, sim: str = "kinematic", progress: bool = True) -> BenchLoop:
     """The live loop on the native thread, on FixedRateLoop (the reference) and the C floor, interleaved.
 
     Variants, each for duration_s in all, run in `rotations` segments of duration_s / rotations, the order
@@ -188,7 +189,8 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
     (us; p50 the median of the segments', the others the worst segment's), the host's steal time over its
     segments (/proc/stat), the scheduling obtained; recording, rows written / dropped / lost, the writer's CPU.
     ``goal``: the native loop's compute bounds at this rate (GOAL_COMPUTE_US), missed <= missed_bound(floor) and,
-    recording, nothing dropped. `realtime`, `cpu`: loop.realtime and loop.cpu (as `teleop run`'s).
+    recording, nothing dropped. `realtime`, `cpu`: loop.realtime and loop.cpu (as `teleop run`'s). `sim`:
+    sim.kind of the live variants ("mujoco": the physics arm, stepped in the chain).
     """
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise InputError(f"duration_s must be a positive number of seconds, got {duration_s!r}")
@@ -197,7 +199,7 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
     seg = duration_s / rotations
     sets = {"source.kind": "scripted", "source.trajectory": "figure8", "run.duration_s": float(seg),
             "loop.rate_hz": float(rate_hz), "ik.method": method, "loop.realtime": realtime,
-            "loop.cpu": -1 if cpu is None else cpu}
+            "loop.cpu": -1 if cpu is None else cpu, "sim.kind": sim}
     if record:
         sets |= {"record.mcap": True, "record.rerun": True}
     cfg = _bench_config(sets, urdf, ee)
@@ -224,7 +226,7 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
     return BenchLoop(
         benchmark="loop", rate_hz=float(rate_hz), duration_s=float(duration_s), rotations=rotations, method=method,
         robot=str(cfg.robot.urdf), ee=resolve_robot(cfg.robot.urdf, cfg.robot.ee or None)[1],
-        source="scripted figure8", record=bool(record),
+        source="scripted figure8", record=bool(record), sim=cfg.sim.kind,
         record_settings={k: getattr(cfg.record, k) for k in ("mcap", "rerun", "tf_every", "ring_rows", "flush_s")}
         if record else None,
         spin_margin_s=cfg.loop.spin_margin_s, realtime_requested=cfg.loop.realtime, cpu_requested=cfg.loop.cpu,
@@ -246,7 +248,7 @@ def format_loop_table(d: dict) -> str:
     rs = d.get("record_settings")
     lines = [
         f"Loop benchmark: {d['rate_hz']:g} Hz, {d['duration_s']:g} s per variant in {d['rotations']} rotations, "
-        f"method {d['method']}, source {d['source']}, spin margin {1e6 * d['spin_margin_s']:g} us, loop.realtime "
+        f"method {d['method']}, sim {d['sim']}, source {d['source']}, spin margin {1e6 * d['spin_margin_s']:g} us, loop.realtime "
         f"{str(d['realtime_requested']).lower()}, loop.cpu {d['cpu_requested']}"
         + (f", recording MCAP + Rerun (tf_every {rs['tf_every']}, ring {rs['ring_rows']} rows, flush "
            f"{rs['flush_s']:g} s)" if rs else ""),

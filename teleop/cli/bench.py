@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 
+from teleop.config import add_sim_flag
 from teleop.cli._common import _emit, _robot, _robot_flags
 from teleop.errors import InputError, TeleopError
 
@@ -45,7 +46,7 @@ def cmd_bench(args) -> int:
         res = bench.bench_loop(duration_s=60.0 if args.duration is None else args.duration, rate_hz=args.rate,
                                method=methods[0] if methods else "dls", record=args.record,
                                realtime=args.realtime, cpu=args.cpu, urdf=args.robot, ee=args.ee,
-                               rotations=args.rotations)
+                               rotations=args.rotations, sim=args.sim or "kinematic")
         _emit(args, res, bench.format_loop_table(res))
         return 0
     if args.what == "record":
@@ -127,6 +128,7 @@ def add_parser(sub) -> None:
                         "--realtime alone = true: required, exit 2 when refused; false: none)")
     s.add_argument("--cpu", default="auto", help="loop: loop.cpu, the loop thread's CPU (default auto: the last one "
                                                  "with real time on; -1: no pinning)")
+    add_sim_flag(s)
     s.add_argument("--rotations", type=int, default=6,
                    help="loop: rounds in which native, python and floor take turns (default 6), --duration split evenly")
     s.add_argument("--seed", type=int, default=0)
