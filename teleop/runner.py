@@ -365,7 +365,7 @@ def _run_native(native, src, rec, duration, n_max: int, stop: dict, ticker: Tick
     feeder.start()
     try:
         stats = native.run(duration_s=duration, max_ticks=n_max - 1, should_stop=lambda: stop["flag"],
-                           supervise=supervise)
+                           supervise=supervise, helper_tids=(feeder.native_id,))
     finally:
         feeder.stop()
         if rec is not None:

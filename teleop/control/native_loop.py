@@ -24,8 +24,10 @@ targets the loop applied, and ``accepted == returned + superseded`` holds exactl
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
+from contextlib import suppress
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -127,18 +129,22 @@ class NativeLoop:
         self._k.request_stop()
 
     def run(self, *, duration_s: float | None = None, max_ticks: int | None = None, should_stop=None,
-            supervise=None) -> LoopStats:
+            supervise=None, helper_tids=()) -> LoopStats:
         """Start the thread, set its scheduling (FixedRateLoop's realtime / cpu, on the thread's id), let it go
         and supervise it until it ends: every SUPERVISE_S, on_first_tick once the first tick ran, supervise()
         (the caller's checks), should_stop() (True: the loop ends after its current tick). The thread is joined
-        and the scheduling given back on every path. Returns the LoopStats; self.results the rest."""
+        and the scheduling given back on every path. With the loop thread pinned, the supervising thread and
+        helper_tids (the feeder) run on the other CPUs meanwhile (_keep_off_the_loop_cpu). Returns the LoopStats;
+        self.results the rest."""
         k = self._k
+        restore: dict = {}  # the supervising thread's affinity, given back at the end
         k.start(float(duration_s or 0.0), int(max_ticks or 0))
         try:
             self._os._tid = k.tid
             if not self._virtual:
                 self._os._acquire_os()  # InputError (realtime = true refused): the thread is stopped below
             k.spin_s = self._os.spin_s
+            restore = self._keep_off_the_loop_cpu(helper_tids)
             k.go()
             first = self._on_first_tick
             while True:
@@ -154,10 +160,31 @@ class NativeLoop:
         finally:
             k.join()
             self._os._release_os()
+            for tid, cpus in restore.items():
+                with suppress(OSError):
+                    os.sched_setaffinity(tid, cpus)
         self.results = self._results(k.results())
         if self.results.raw["error"]:
             raise TeleopError(f"the native loop thread failed: {self.results.raw['error']}")
         return self.stats()
+
+    def _keep_off_the_loop_cpu(self, tids) -> dict:
+        """When the loop thread is pinned to one CPU and the process may use others: move the calling (supervising)
+        thread and the helper threads `tids` (the feeder) off it, so that its CPU is the loop's alone. Returns
+        {tid: previous affinity} for the main thread (the helpers end with the run)."""
+        aff = self._os.affinity
+        try:
+            allowed = os.sched_getaffinity(0)
+        except (OSError, AttributeError):
+            return {}
+        if not aff or len(aff) != 1 or len(allowed) < 2:
+            return {}
+        others = set(allowed) - set(aff)
+        restore = {0: allowed}
+        for tid in (0, *tids):
+            with suppress(OSError):
+                os.sched_setaffinity(tid, others)
+        return restore
 
     def _results(self, r: dict) -> NativeResults:
         return NativeResults(
