@@ -244,3 +244,31 @@ def parse_message_index(body) -> tuple[int, np.ndarray]:
     """A Message Index record's (channel id, (n, 2) uint64 (log time, offset) entries, a copy)."""
     cid, nbytes = struct.unpack_from("<HI", body, 0)
     return cid, np.frombuffer(bytes(body[6:6 + nbytes]), "<u8").reshape(-1, 2)
+
+
+def parse_statistics(body) -> tuple[int, int, int, dict[int, int]]:
+    """A Statistics record's (message count, message start time, message end time, {channel id: messages})."""
+    messages, = struct.unpack_from("<Q", body, 0)
+    t_start, t_end = struct.unpack_from("<QQ", body, 8 + 2 + 4 * 4)
+    (n,) = struct.unpack_from("<I", body, 42)
+    counts = {}
+    for p in range(46, 46 + n, 10):
+        cid, c = struct.unpack_from("<HQ", body, p)
+        counts[cid] = c
+    return messages, t_start, t_end, counts
+
+
+def chunk_messages(data) -> tuple[dict[int, np.ndarray], int]:
+    """The Message records of a chunk's (decompressed) records, walked one by one: ({channel id: (n, 2) uint64
+    (log time, offset) entries, as its Message Index record holds them}, the end of the last whole record)."""
+    found: dict[int, list[tuple[int, int]]] = {}
+    pos, size = 0, len(data)
+    while pos + 9 <= size:
+        op, ln = struct.unpack_from("<BQ", data, pos)
+        if pos + 9 + ln > size:
+            break
+        if op == OP_MESSAGE and ln >= MSG_HEADER - 9:
+            cid, _seq, log = struct.unpack_from("<HIQ", data, pos + 9)
+            found.setdefault(cid, []).append((log, pos))
+        pos += 9 + ln
+    return {cid: np.array(e, "<u8").reshape(-1, 2) for cid, e in found.items()}, pos

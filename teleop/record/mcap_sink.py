@@ -21,7 +21,8 @@ the last flush. The records' layouts, the channels and the chunk CRC are teleop.
 teleop's readers share), the compiled frame program teleop.record.mcap_frames', the /tf transforms
 teleop.record.urdf_links'.
 
-Channels (message encoding "cdr", schema encoding "ros2msg"; stamps and log/publish times = the row's
+Channels (message encoding "cdr", schema encoding "ros2msg", metadata {"offered_qos_profiles": rosbag2's YAML text}
+(teleop.record.bag_metadata: latched for /robot_description and /tf_static); stamps and log/publish times = the row's
 ``stamp_ns``, ns since the Unix epoch, from the anchored tick deadline; ROOT = the URDF root link):
     /teleop/tick       teleop_msgs/msg/Tick            every tick
     /joint_states      sensor_msgs/msg/JointState      every tick: name = joint names, position = q
@@ -60,6 +61,8 @@ and may hold: freeze (joint names frozen when the Robot was built, as Robot.from
 task ("pose" (default), "weighted-pose", "position", "planar", "planar-pose": sets the frame of /ik/error),
 fingerprint (a precomputed fingerprint() dict), extra (dict of further "teleop" metadata entries).
 
+close() then writes RUN/metadata.yaml, the folder as a ROS 2 bag (teleop.record.bag_metadata), from its counts.
+
 Errors: an unwritable directory or file raises OSError from the constructor. A failed write (full disk,
 RLIMIT_FSIZE) raises OSError once, naming the file; the file is truncated back to its last complete
 chunk and the sink is then `failed`: later write()/flush() count their rows in `rows_lost` without
@@ -77,6 +80,7 @@ import zstandard  # the chunks' default compression (a dependency of mcap)
 from mcap.writer import __version__ as MCAP_VERSION
 
 from teleop.record import cdr
+from teleop.record.bag_metadata import channel_metadata, write_bag_metadata
 from teleop.record.mcap_frames import encode_numpy, frame_encoder
 from teleop.record.mcap_format import (CHANNELS, FORMAT, LZ4, MAGIC, MESSAGE_ENCODING, MESSAGE_HEADER, MSG_HEADER, NONE,
                                        OP_CHANNEL, OP_CHUNK_INDEX, OP_MESSAGE, OP_METADATA_INDEX, OP_SCHEMA,
@@ -288,7 +292,8 @@ class McapSink:
             r = schema_record(sid, sname, SCHEMA_ENCODING, cdr.schema_text(sname).encode())
             self._schema_recs.append(r)
         for topic, sname in CHANNELS:
-            r = channel_record(self._channel_ids[topic], self._schema_ids[sname], topic, MESSAGE_ENCODING, {})
+            r = channel_record(self._channel_ids[topic], self._schema_ids[sname], topic, MESSAGE_ENCODING,
+                               channel_metadata(topic))
             self._channel_recs.append(r)
         parts += self._schema_recs + self._channel_recs
         self._offset = sum(len(p) for p in parts)
@@ -352,7 +357,7 @@ class McapSink:
     def close(self, stats: dict | None = None) -> None:
         """Finalize the file: the queued rows, a "recorder" metadata record (rows written and lost,
         ticks, chunks, messages, plus `stats`, e.g. {"drops": rows the ring dropped}), the summary and the
-        footer. Idempotent. Raises (after closing the file) only on a new failure: an OSError while
+        footer; then RUN/metadata.yaml (teleop.record.bag_metadata). Idempotent. Raises (after closing the file) only on a new failure: an OSError while
         writing, or the ValueError of rows out of order (the file is finalized without them)."""
         if self.closed:
             return
@@ -373,6 +378,11 @@ class McapSink:
                     os.ftruncate(self._fd, self._good_offset)
                 except OSError:
                     pass
+        if self.failed is None:  # finalized: RUN/metadata.yaml beside it
+            try:
+                self._bag_metadata()
+            except OSError as exc:
+                err = exc
         self.closed = True
         os.close(self._fd)
         if err is not None:
@@ -540,6 +550,15 @@ class McapSink:
         self.rows_written += len(rows)
 
     # ------------------------------------------------------------------ file
+    def _bag_metadata(self) -> None:
+        """RUN/metadata.yaml (teleop.record.bag_metadata): the finalized file as a ROS 2 bag, counted as written."""
+        counts = {topic: self._counts.get(self._channel_ids[topic], 0) for topic, _ in CHANNELS}
+        try:
+            write_bag_metadata(self.path.parent, self.path.name, CHANNELS, counts, self._t_start, self._t_end,
+                               {"writer": "McapSink"})
+        except OSError as exc:  # the MCAP itself is finalized
+            raise OSError(exc.errno, f"{self.path.parent / 'metadata.yaml'}: cannot write it: {exc.strerror}") from exc
+
     def _write_all(self, b: bytes) -> None:
         mv = memoryview(b)
         while len(mv):
