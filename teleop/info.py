@@ -2,6 +2,7 @@
 
     d = info("logs/RUN/run.mcap")     # or the run folder
     print(format_info(d))             # or json.dumps(d) for --json
+    r = repair("logs/RUN")            # --repair: finalize a cut log, (re)write RUN/metadata.yaml
 
 The file is read front to back (memory-mapped): every record up to the end, or up to the first
 incomplete one when the writer died (``finalized`` False, ``truncated`` True when a partial record
@@ -15,7 +16,14 @@ executed-tick index), deadlines_missed (from deadline_index), lateness_us and co
 ({mean, p50, p99, p99.9, max}), error_pos_m and error_rot_rad (same, over ticks with a goal),
 status_counts and ctl_mode_counts ({name: count}), has_target_ticks, method, rate_hz, drops and
 rows_lost (from the "recorder" metadata written at close; None when the file was not finalized),
-recorder, teleop (the "teleop" metadata, JSON values decoded), fingerprint.
+recorder, teleop (the "teleop" metadata, JSON values decoded), fingerprint, repair (the "repair" metadata
+of a file `--repair` finalized, else None).
+
+``repair(path)`` (``teleop info --repair``): a cut log is finalized (teleop.record.mcap_repair: every whole chunk
+kept, a summary added, the cut file kept as run.mcap.cut) and RUN/metadata.yaml is (re)written from the
+repaired file's summary (teleop.record.bag_metadata), so ROS 2 tools open the folder as a bag; a finalized log
+only gets its metadata.yaml (a log recorded before teleop wrote one, say). Returns mcap_repair.repair's report
+with ``metadata_yaml`` (its path).
 """
 
 from __future__ import annotations
@@ -165,11 +173,38 @@ def _decode_ticks(sc: _Scan) -> np.ndarray | None:
     return out
 
 
+def _log_path(path) -> Path:
+    path = Path(path)
+    return path / "run.mcap" if path.is_dir() else path
+
+
+def repair(path) -> dict:
+    """Finalize a cut log and (re)write its folder's metadata.yaml (see the module doc)."""
+    from teleop.record.bag_metadata import write_from_mcap
+    from teleop.record.mcap_repair import repair as repair_mcap
+
+    path = _log_path(path)
+    report = repair_mcap(path)
+    custom = {"writer": "teleop info --repair"}
+    if report["repaired"]:
+        custom["recovered_from"] = Path(report["cut"]).name
+    report["metadata_yaml"] = str(write_from_mcap(path, custom))
+    return report
+
+
+def format_repair(r: dict) -> str:
+    """One line of what repair(path) did."""
+    if not r["repaired"]:
+        return f"{r['path']}: finalized, nothing to repair; wrote {r['metadata_yaml']}"
+    return (f"{r['path']}: repaired: {r['chunks']} whole chunks, {r['messages']} messages kept"
+            + (f", {r['bad_chunks']} corrupt chunks left out" if r["bad_chunks"] else "")
+            + f" ({r['bytes_before']} -> {r['bytes_after']} bytes; the cut file kept as {r['cut']}); "
+            f"wrote {r['metadata_yaml']}")
+
+
 def info(path) -> dict:
     """Summary of a teleop MCAP log (a file, or a run folder holding run.mcap); see the module doc."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "run.mcap"
+    path = _log_path(path)
     sc = _scan(path)
     teleop = json_values(sc.metadata.get("teleop", {}))
     recorder = json_values(sc.metadata["recorder"]) if "recorder" in sc.metadata else None
@@ -189,6 +224,7 @@ def info(path) -> dict:
         "drops": recorder.get("drops") if recorder else None,
         "rows_lost": recorder.get("rows_lost") if recorder else None,
         "recorder": recorder, "teleop": teleop, "fingerprint": fingerprint,
+        "repair": json_values(sc.metadata["repair"]) if "repair" in sc.metadata else None,
     }
     ticks = _decode_ticks(sc)
     status_names = {int(k): v for k, v in (teleop.get("status_codes") or {}).items()}
@@ -231,6 +267,8 @@ def _fmt_stats(s: dict | None, unit: str, fmt: str = "{:.1f}") -> str:
 def format_info(d: dict) -> str:
     """A human-readable report of info(path)."""
     state = "finalized" if d["finalized"] else ("NOT finalized (truncated)" if d["truncated"] else "NOT finalized")
+    if d.get("repair"):
+        state += " by teleop info --repair"
     lines = [f"{d['path']}: {state}, {d['chunks']} chunks" + (f", {d['bad_chunks']} corrupt" if d["bad_chunks"] else ""),
              f"duration   {d['duration_s']:.3f} s   ticks {d['ticks']}"
              + (f" ({d['first_tick']}..{d['last_tick']}, {d['ticks_missing']} missing)" if d["ticks"] else "")

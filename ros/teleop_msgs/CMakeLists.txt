@@ -1,0 +1,17 @@
+cmake_minimum_required(VERSION 3.8)
+project(teleop_msgs)
+
+find_package(ament_cmake REQUIRED)
+find_package(rosidl_default_generators REQUIRED)
+find_package(std_msgs REQUIRED)
+find_package(geometry_msgs REQUIRED)
+
+# msg/*.msg are the schemas teleop's MCAP logs embed (teleop/record/cdr.py: TICK_MSG, INPUT_MSG)
+rosidl_generate_interfaces(${PROJECT_NAME}
+  "msg/Tick.msg"
+  "msg/Input.msg"
+  DEPENDENCIES std_msgs geometry_msgs
+)
+
+ament_export_dependencies(rosidl_default_runtime)
+ament_package()
