@@ -25,6 +25,7 @@ MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_STATISTICS, OP_METADATA = 0x07, 0x08, 0x0B, 0x0C
 OP_METADATA_INDEX, OP_DATA_END, OP_SUMMARY_OFFSET = 0x0D, 0x0F, 0x0E
+OP_ATTACHMENT, OP_ATTACHMENT_INDEX = 0x09, 0x0A   # (teleop writes none)
 MSG_HEADER = 31            # opcode u8, length u64, channel u16, sequence u32, log_time u64, publish_time u64
 MESSAGE_HEADER = np.dtype([("op", "u1"), ("len", "<u8"), ("chan", "<u2"), ("seq", "<u4"), ("log", "<u8"),
                            ("pub", "<u8")])  # packed: 31 bytes

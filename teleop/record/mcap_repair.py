@@ -10,7 +10,8 @@ decompress to their recorded size and CRC (copied byte for byte), each followed 
 (those of the file when they are whole, else rebuilt by walking the chunk's records), then a ``repair`` Metadata
 record (what was recovered), Data End, the summary (schemas, channels, statistics, chunk indexes, metadata
 indexes) and the footer. What is lost is what no reader could use: the partial record at the cut, corrupt chunks
-(counted), records outside chunks other than schemas, channels and metadata (counted; teleop writes none).
+(counted), records outside chunks other than schemas, channels and metadata (counted; teleop writes none), and
+what a file cut inside its summary holds of it (rebuilt).
 
 The repaired file replaces ``run.mcap`` (written beside it, then renamed); the cut one is kept as
 ``run.mcap.cut``. A finalized file is left as it is (``repaired`` False). Errors: ValueError for a file that is
@@ -22,15 +23,16 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from teleop.record.mcap_format import (MAGIC, OP_CHANNEL, OP_CHUNK, OP_CHUNK_INDEX, OP_HEADER, OP_METADATA,
-                                       OP_METADATA_INDEX, OP_SCHEMA, OP_STATISTICS, chunk_index_record,
-                                       chunk_messages, crc32, data_end_record, message_index_record, meta_json,
-                                       metadata_index_record, metadata_record, parse_channel, parse_chunk,
-                                       parse_metadata, parse_schema, record, statistics_record,
-                                       summary_and_footer)
+from teleop.record.mcap_format import (MAGIC, OP_ATTACHMENT_INDEX, OP_CHANNEL, OP_CHUNK, OP_CHUNK_INDEX, OP_HEADER,
+                                       OP_METADATA, OP_METADATA_INDEX, OP_SCHEMA, OP_STATISTICS, OP_SUMMARY_OFFSET,
+                                       chunk_index_record, chunk_messages, crc32, data_end_record,
+                                       message_index_record, meta_json, metadata_index_record, metadata_record,
+                                       parse_channel, parse_chunk, parse_metadata, parse_schema, record,
+                                       statistics_record, summary_and_footer)
 from teleop.record.mcap_reader import RecordVisitor, decompress_chunk, read_records
 
 CUT_SUFFIX = ".cut"
+SUMMARY_OPS = (OP_STATISTICS, OP_CHUNK_INDEX, OP_METADATA_INDEX, OP_SUMMARY_OFFSET, OP_ATTACHMENT_INDEX)
 
 
 class _Rewrite(RecordVisitor):
@@ -60,18 +62,22 @@ class _Rewrite(RecordVisitor):
         self._write(record(OP_HEADER, bytes(body)))
 
     def _record(self, op: int, body) -> None:
-        if op in (OP_SCHEMA, OP_CHANNEL, OP_METADATA):
-            rec = record(op, bytes(body))
-            at = self._write(rec)
-            if op == OP_SCHEMA:
-                self.schemas.setdefault(parse_schema(body)[0], rec)
-            elif op == OP_CHANNEL:
-                cid, _, topic, _ = parse_channel(body)
-                self.channels.setdefault(cid, rec)
-                self.topics.setdefault(cid, topic)
-            else:
-                self.metadata_index.append((at, len(rec), parse_metadata(body)[0]))
-        else:
+        """Schemas and channels the first time their id appears (the summary of a file cut inside it repeats
+        them), every Metadata record; a cut summary's own records are left out, anything else is counted."""
+        rec = record(op, bytes(body))
+        if op == OP_SCHEMA:
+            sid = parse_schema(body)[0]
+            if sid not in self.schemas:
+                self.schemas[sid] = rec
+                self._write(rec)
+        elif op == OP_CHANNEL:
+            cid, _, topic, _ = parse_channel(body)
+            if cid not in self.channels:
+                self.channels[cid], self.topics[cid] = rec, topic
+                self._write(rec)
+        elif op == OP_METADATA:
+            self.metadata_index.append((self._write(rec), len(rec), parse_metadata(body)[0]))
+        elif op not in SUMMARY_OPS:
             self.skipped_records += 1
 
     def _chunk(self, body, indexes) -> None:

@@ -133,6 +133,20 @@ def test_repair_of_a_cut_sink_file(arm7_folder, tmp_path):
     assert repair(mcap) == {"path": str(mcap), "repaired": False}
 
 
+def test_repair_of_a_file_cut_inside_its_summary(arm7_folder, tmp_path):
+    folder, _ = arm7_folder
+    copy = tmp_path / "run"
+    shutil.copytree(folder, copy)
+    mcap = copy / "run.mcap"
+    os.truncate(mcap, mcap.stat().st_size - 60)  # the footer and part of the summary offsets gone
+    r = repair(mcap)
+    assert r["repaired"] and r["skipped_records"] == 0
+    bag_metadata.write_from_mcap(mcap, {"writer": "McapSink"})
+    assert (copy / "metadata.yaml").read_text() == (folder / "metadata.yaml").read_text()
+    whole, cut = info(folder), info(mcap)
+    assert cut["channels"] == whole["channels"] and cut["recorder"] == whole["recorder"] and cut["repair"]
+
+
 # ------------------------------------------------------------------------------------------- teleop_msgs
 def _embedded_schemas(path: Path) -> dict[str, str]:
     from mcap.reader import make_reader
