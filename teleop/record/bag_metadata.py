@@ -9,8 +9,8 @@ Jazzy's rosbag2 (0.26) writes (rosbag2_storage/yaml.hpp, bag_metadata.hpp), with
 version, storage_identifier (``mcap``), duration {nanoseconds} (last message time - first), starting_time
 {nanoseconds_since_epoch} (the first message's log time; INT64_MAX when there is none, as rosbag2), message_count,
 topics_with_message_count (every channel, in channel order, with its message count: topic_metadata {name, type,
-serialization_format ``cdr``, offered_qos_profiles (a YAML list, version 9's form), type_description_hash ``""``:
-we do not compute RIHS01 hashes}), compression_format and compression_mode (``""``: the chunks are compressed
+serialization_format ``cdr``, offered_qos_profiles (a YAML list, version 9's form), type_description_hash (the
+type's RIHS01 hash, teleop.record.type_hash; ``""`` for a type teleop does not log)}), compression_format and compression_mode (``""``: the chunks are compressed
 inside the MCAP, which rosbag2 calls storage compression, not bag compression), relative_file_paths (the MCAP's
 file name), files (one entry: path, starting_time, duration, message_count), custom_data (strings: teleop's
 format and the writer) and ros_distro (``""``: no ROS distribution wrote it). The file is written to a temporary
@@ -22,7 +22,8 @@ latched: reliable, keep-last with depth 1, transient-local (as robot_state_publi
 offer them), so a node that subscribes after they were played still gets them. Deadline, lifespan and liveliness
 lease are infinite ({sec: 9223372036, nsec: 854775807}, RMW_DURATION_INFINITE as rmw reports it), liveliness
 automatic. Each MCAP channel's metadata carries the same list under ``offered_qos_profiles`` as YAML text, the
-string rosbag2's MCAP storage writes (``serialize_rclcpp_qos_vector``: yaml-cpp's block style, no final newline).
+string rosbag2's MCAP storage writes (``serialize_rclcpp_qos_vector``: yaml-cpp's block style, no final newline),
+and ``topic_type_hash``, the type's RIHS01 hash, as Jazzy's MCAP storage writes beside it.
 
 The YAML is written here (a fixed structure: maps, lists, plain or JSON-quoted strings, integers, booleans).
 """
@@ -37,6 +38,7 @@ from pathlib import Path
 from teleop.record.mcap_format import (FORMAT, MESSAGE_ENCODING, OP_CHANNEL, OP_SCHEMA, OP_STATISTICS, parse_channel,
                                        parse_schema, parse_statistics)
 from teleop.record.mcap_reader import RecordVisitor, read_records
+from teleop.record.type_hash import type_hash
 
 FILENAME = "metadata.yaml"
 VERSION = 9                # rosbag2's metadata version in ROS 2 Jazzy (rosbag2 0.26)
@@ -62,9 +64,17 @@ def qos_yaml(topic: str) -> str:
     return to_yaml([qos_profile(topic)]).rstrip("\n")
 
 
-def channel_metadata(topic: str) -> dict[str, str]:
-    """An MCAP channel's metadata, as rosbag2's MCAP storage writes it."""
-    return {"offered_qos_profiles": qos_yaml(topic)}
+def type_description_hash(type_name: str) -> str:
+    """The type's RIHS01 hash (teleop.record.type_hash) for the types teleop logs, "" for any other."""
+    try:
+        return type_hash(type_name)
+    except (KeyError, ValueError):
+        return ""
+
+
+def channel_metadata(topic: str, type_name: str) -> dict[str, str]:
+    """An MCAP channel's metadata, as rosbag2's MCAP storage writes it: the QoS offered, the type's hash."""
+    return {"offered_qos_profiles": qos_yaml(topic), "topic_type_hash": type_description_hash(type_name)}
 
 
 # ------------------------------------------------------------------------------------------- YAML
@@ -120,7 +130,8 @@ def bag_metadata(file_name: str, channels, counts: dict[str, int], start_ns: int
     start = NO_TIME_NS if not total or start_ns is None else int(start_ns)
     duration = 0 if not total or start_ns is None else int(end_ns) - int(start_ns)
     topics = [{"topic_metadata": {"name": t, "type": name, "serialization_format": MESSAGE_ENCODING,
-                                  "offered_qos_profiles": [qos_profile(t)], "type_description_hash": ""},
+                                  "offered_qos_profiles": [qos_profile(t)],
+                                  "type_description_hash": type_description_hash(name)},
                "message_count": int(counts.get(t, 0))} for t, name in channels]
     span = {"starting_time": {"nanoseconds_since_epoch": start}, "duration": {"nanoseconds": duration}}
     return {"rosbag2_bagfile_information": {

@@ -21,9 +21,10 @@ the last flush. The records' layouts, the channels and the chunk CRC are teleop.
 teleop's readers share), the compiled frame program teleop.record.mcap_frames', the /tf transforms
 teleop.record.urdf_links'.
 
-Channels (message encoding "cdr", schema encoding "ros2msg", metadata {"offered_qos_profiles": rosbag2's YAML text}
-(teleop.record.bag_metadata: latched for /robot_description and /tf_static); stamps and log/publish times = the row's
-``stamp_ns``, ns since the Unix epoch, from the anchored tick deadline; ROOT = the URDF root link):
+Channels (message encoding "cdr", schema encoding "ros2msg", metadata {"offered_qos_profiles": rosbag2's YAML
+text, "topic_type_hash": RIHS01} (teleop.record.bag_metadata: latched for /robot_description and /tf_static);
+stamps and log/publish times = the row's ``stamp_ns``, ns since the Unix epoch, from the anchored tick
+deadline; ROOT = the URDF root link):
     /teleop/tick       teleop_msgs/msg/Tick            every tick
     /joint_states      sensor_msgs/msg/JointState      every tick: name = joint names, position = q
     /joint_command     sensor_msgs/msg/JointState      every tick: position = q_cmd, velocity = v_cmd
@@ -293,7 +294,7 @@ class McapSink:
             self._schema_recs.append(r)
         for topic, sname in CHANNELS:
             r = channel_record(self._channel_ids[topic], self._schema_ids[sname], topic, MESSAGE_ENCODING,
-                               channel_metadata(topic))
+                               channel_metadata(topic, sname))
             self._channel_recs.append(r)
         parts += self._schema_recs + self._channel_recs
         self._offset = sum(len(p) for p in parts)

@@ -60,6 +60,8 @@ def read_bag(folder: Path) -> dict:
     counts, times, ticks = {}, [], []
     with AnyReader([folder]) as rd:
         qos = {c.topic: c.ext.offered_qos_profiles for c in rd.connections}
+        for c in rd.connections:  # metadata.yaml's type_description_hash: ROS 2 Jazzy's RIHS01 of the type
+            assert c.digest == STORES[Stores.ROS2_JAZZY].hash_rihs01(c.msgtype), c.topic
         for c, t, raw in rd.messages():
             counts[c.topic] = counts.get(c.topic, 0) + 1
             times.append(t)

@@ -22,6 +22,7 @@ from teleop.info import info
 from teleop.record import bag_metadata, cdr
 from teleop.record.mcap_format import CHANNELS
 from teleop.record.mcap_repair import repair
+from teleop.record.type_hash import type_hash
 from teleop.robot import Robot
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -195,6 +196,26 @@ def test_embedded_standard_schemas_are_ros2s_own(store):
             types.update(get_types_from_msg(body, dep_name))
         mine.register(types)
         assert mine.hash_rihs01(name) == ts.hash_rihs01(name), name
+
+
+@pytest.mark.parametrize("store", [Stores.ROS2_JAZZY, Stores.ROS2_HUMBLE])
+def test_type_hashes_are_rosbags_rihs01(store, arm7_folder):
+    """Our RIHS01 of every logged type = rosbags' of the distribution's own definition (ours: from the .msg);
+    the same hashes in metadata.yaml and in the channels' topic_type_hash."""
+    ts = get_typestore(store)
+    for name in OUR_TYPES:
+        ts.register(get_types_from_msg((MSG_DIR / f"{name.split('/')[-1]}.msg").read_text(), name))
+    for _, name in CHANNELS:
+        assert type_hash(name) == ts.hash_rihs01(name), name
+    listed = _yaml((arm7_folder[0] / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    from mcap.reader import make_reader
+
+    with open(arm7_folder[0] / "run.mcap", "rb") as f:
+        channels = {c.topic: c.metadata for c in make_reader(f).get_summary().channels.values()}
+    for t in listed["topics_with_message_count"]:
+        tm = t["topic_metadata"]
+        assert tm["type_description_hash"] == type_hash(tm["type"]) == channels[tm["name"]]["topic_type_hash"]
+    assert bag_metadata.type_description_hash("pkg/msg/NotOurs") == ""
 
 
 def test_teleop_msgs_register_in_the_ros2_typestores():
