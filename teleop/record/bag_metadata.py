@@ -25,6 +25,9 @@ automatic. Each MCAP channel's metadata carries the same list under ``offered_qo
 string rosbag2's MCAP storage writes (``serialize_rclcpp_qos_vector``: yaml-cpp's block style, no final newline),
 and ``topic_type_hash``, the type's RIHS01 hash, as Jazzy's MCAP storage writes beside it.
 
+``write_from_mcap`` takes each topic's QoS and hash from its channel's metadata (rosbags, for one, reads a topic
+only when metadata.yaml and the channel agree): a log written before the channels carried any gets ``[]``.
+
 The YAML is written here (a fixed structure: maps, lists, plain or JSON-quoted strings, integers, booleans).
 """
 
@@ -36,7 +39,7 @@ import re
 from pathlib import Path
 
 from teleop.record.mcap_format import (FORMAT, MESSAGE_ENCODING, OP_CHANNEL, OP_SCHEMA, OP_STATISTICS, parse_channel,
-                                       parse_schema, parse_statistics)
+                                       parse_channel_metadata, parse_schema, parse_statistics)
 from teleop.record.mcap_reader import RecordVisitor, read_records
 from teleop.record.type_hash import type_hash
 
@@ -122,17 +125,27 @@ def to_yaml(v) -> str:
 
 
 # ------------------------------------------------------------------------------------------- metadata
+def _topic_metadata(topic: str, type_name: str, meta: dict[str, str]) -> dict:
+    """A topic's topic_metadata, from its channel's metadata (``meta``): rosbags, for one, reads a topic's
+    messages only when metadata.yaml offers the QoS and hash its channel does. Our QoS text as the profile list;
+    none (a log written before teleop offered any) as []; another text as it is (version 8's form)."""
+    text = meta.get("offered_qos_profiles", "")
+    qos = [qos_profile(topic)] if text == qos_yaml(topic) else (text or [])
+    return {"name": topic, "type": type_name, "serialization_format": MESSAGE_ENCODING, "offered_qos_profiles": qos,
+            "type_description_hash": meta.get("topic_type_hash", type_description_hash(type_name))}
+
+
 def bag_metadata(file_name: str, channels, counts: dict[str, int], start_ns: int | None, end_ns: int | None,
-                 custom: dict[str, str] | None = None) -> dict:
+                 custom: dict[str, str] | None = None, channel_meta: dict[str, dict[str, str]] | None = None) -> dict:
     """The ``metadata.yaml`` document: channels [(topic, type name)] in order, counts {topic: messages}, the first
-    and last log time (ns since the epoch; None without messages), custom_data {str: str}."""
+    and last log time (ns since the epoch; None without messages), custom_data {str: str}, the channels' metadata
+    {topic: {key: value}} (None: what teleop writes, channel_metadata's)."""
     total = int(sum(counts.get(t, 0) for t, _ in channels))
     start = NO_TIME_NS if not total or start_ns is None else int(start_ns)
     duration = 0 if not total or start_ns is None else int(end_ns) - int(start_ns)
-    topics = [{"topic_metadata": {"name": t, "type": name, "serialization_format": MESSAGE_ENCODING,
-                                  "offered_qos_profiles": [qos_profile(t)],
-                                  "type_description_hash": type_description_hash(name)},
-               "message_count": int(counts.get(t, 0))} for t, name in channels]
+    meta = channel_meta if channel_meta is not None else {t: channel_metadata(t, n) for t, n in channels}
+    topics = [{"topic_metadata": _topic_metadata(t, name, meta.get(t, {})), "message_count": int(counts.get(t, 0))}
+              for t, name in channels]
     span = {"starting_time": {"nanoseconds_since_epoch": start}, "duration": {"nanoseconds": duration}}
     return {"rosbag2_bagfile_information": {
         "version": VERSION, "storage_identifier": STORAGE, "duration": span["duration"],
@@ -143,11 +156,13 @@ def bag_metadata(file_name: str, channels, counts: dict[str, int], start_ns: int
 
 
 def write_bag_metadata(run_dir, file_name: str, channels, counts: dict[str, int], start_ns: int | None,
-                       end_ns: int | None, custom: dict[str, str] | None = None) -> Path:
+                       end_ns: int | None, custom: dict[str, str] | None = None,
+                       channel_meta: dict[str, dict[str, str]] | None = None) -> Path:
     """Write RUN/metadata.yaml (bag_metadata's arguments), atomically; returns its path. Raises OSError."""
     path = Path(run_dir) / FILENAME
     tmp = path.with_name(FILENAME + ".tmp")
-    tmp.write_text(to_yaml(bag_metadata(file_name, channels, counts, start_ns, end_ns, custom)), "utf-8")
+    doc = bag_metadata(file_name, channels, counts, start_ns, end_ns, custom, channel_meta)
+    tmp.write_text(to_yaml(doc), "utf-8")
     os.replace(tmp, path)
     return path
 
@@ -157,7 +172,7 @@ class _Summary(RecordVisitor):
 
     def __init__(self):
         self.schemas: dict[int, str] = {}
-        self.channels: dict[int, tuple[str, int]] = {}
+        self.channels: dict[int, tuple[str, int, dict[str, str]]] = {}
         self.stats: tuple | None = None
 
     def _start_chunk(self, body):
@@ -172,14 +187,15 @@ class _Summary(RecordVisitor):
             self.schemas[sid] = name
         elif op == OP_CHANNEL:
             cid, sid, topic, _ = parse_channel(body)
-            self.channels[cid] = (topic, sid)
+            self.channels[cid] = (topic, sid, parse_channel_metadata(body))
         elif op == OP_STATISTICS:
             self.stats = parse_statistics(body)
 
 
-def read_summary(mcap_path) -> tuple[list[tuple[str, str]], dict[str, int], int | None, int | None]:
-    """(channels [(topic, type name)] in channel id order, counts {topic: messages}, first and last log time) from
-    a finalized MCAP's Statistics record; ValueError for a file that is not finalized or has no statistics."""
+def read_summary(mcap_path) -> tuple[list[tuple[str, str]], dict[str, int], int | None, int | None, dict]:
+    """(channels [(topic, type name)] in channel id order, counts {topic: messages}, first and last log time, the
+    channels' metadata {topic: {key: value}}) from a finalized MCAP's summary (its Statistics record); ValueError
+    for a file that is not finalized or has no statistics."""
     sm = _Summary()
     read_records(mcap_path, sm, error=ValueError)
     if not sm.finalized or sm.stats is None:
@@ -187,11 +203,12 @@ def read_summary(mcap_path) -> tuple[list[tuple[str, str]], dict[str, int], int 
     messages, t0, t1, per_cid = sm.stats
     channels = [(sm.channels[c][0], sm.schemas.get(sm.channels[c][1], "")) for c in sorted(sm.channels)]
     counts = {sm.channels[c][0]: n for c, n in per_cid.items() if c in sm.channels}
-    return channels, counts, (t0 if messages else None), (t1 if messages else None)
+    meta = {topic: m for topic, _, m in sm.channels.values()}
+    return channels, counts, (t0 if messages else None), (t1 if messages else None), meta
 
 
 def write_from_mcap(mcap_path, custom: dict[str, str] | None = None) -> Path:
     """(Re)write metadata.yaml beside a finalized MCAP from its summary (read_summary); returns its path."""
     mcap_path = Path(mcap_path)
-    channels, counts, t0, t1 = read_summary(mcap_path)
-    return write_bag_metadata(mcap_path.parent, mcap_path.name, channels, counts, t0, t1, custom)
+    channels, counts, t0, t1, meta = read_summary(mcap_path)
+    return write_bag_metadata(mcap_path.parent, mcap_path.name, channels, counts, t0, t1, custom, meta)

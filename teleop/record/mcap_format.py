@@ -220,16 +220,28 @@ def parse_channel(body) -> tuple[int, int, str, int]:
     return cid, sid, topic, p
 
 
-def parse_metadata(body) -> tuple[str, dict[str, str]]:
-    """A Metadata record's (name, {key: value})."""
-    name, p = parse_str(body, 0)
-    (n,) = struct.unpack_from("<I", body, p)
-    end, p, d = p + 4 + n, p + 4, {}
+def parse_map(body, pos: int) -> tuple[dict[str, str], int]:
+    """(the string map at pos, the position after it)."""
+    (n,) = struct.unpack_from("<I", body, pos)
+    end, p, d = pos + 4 + n, pos + 4, {}
     while p < end:
         k, p = parse_str(body, p)
         v, p = parse_str(body, p)
         d[k] = v
-    return name, d
+    return d, end
+
+
+def parse_metadata(body) -> tuple[str, dict[str, str]]:
+    """A Metadata record's (name, {key: value})."""
+    name, p = parse_str(body, 0)
+    return name, parse_map(body, p)[0]
+
+
+def parse_channel_metadata(body) -> dict[str, str]:
+    """A Channel record's metadata map."""
+    _, _, _, p = parse_channel(body)
+    _, p = parse_str(body, p)  # the message encoding
+    return parse_map(body, p)[0]
 
 
 def parse_chunk(body) -> tuple[int, int, int, int, str, object]:

@@ -52,11 +52,14 @@ def test_channel_qos_parses_with_rosbags_as_the_profiles_we_offer():
 
 
 # ------------------------------------------------------------------------------------------- YAML
-@pytest.mark.parametrize("value", ["", "true", "No", "~", "null", "1", "0.5", "a: b", "- x", "#c", "ünï", "x\ny",
+@pytest.mark.parametrize("value", ["", "true", "No", "y", "on", "~", "null", "1", "0.5", "a: b", "- x", "#c", "ünï", "x\ny",
                                    'q"uote', "/teleop/tick", "teleop-mcap/1", "run.mcap", " lead"])
 def test_yaml_strings_read_back_as_written(value):
+    import yaml  # PyYAML: YAML 1.1's plain scalars (y, n, on, ...), as yaml-cpp reads them
+
     d = {"k": value, "l": [value, {"m": value}], "n": 2 ** 63 - 1, "b": False, "none": None, "e": {}, "f": []}
-    assert _yaml(bag_metadata.to_yaml(d)) == d
+    text = bag_metadata.to_yaml(d)
+    assert _yaml(text) == d == yaml.safe_load(text)
 
 
 def test_metadata_document_reads_back_and_counts_add_up():
@@ -146,6 +149,24 @@ def test_repair_of_a_file_cut_inside_its_summary(arm7_folder, tmp_path):
     assert (copy / "metadata.yaml").read_text() == (folder / "metadata.yaml").read_text()
     whole, cut = info(folder), info(mcap)
     assert cut["channels"] == whole["channels"] and cut["recorder"] == whole["recorder"] and cut["repair"]
+
+
+def test_a_kept_recording_becomes_a_bag(tmp_path):
+    """A log written before metadata.yaml existed (no QoS in its channels): `teleop info --repair` writes one, with
+    the QoS its channels offer (none)."""
+    from teleop.info import repair as info_repair
+
+    copy = tmp_path / "old"
+    shutil.copytree(RECORDING.parent, copy)
+    assert not (copy / "metadata.yaml").exists()
+    r = info_repair(copy)
+    assert not r["repaired"] and r["metadata_yaml"] == str(copy / "metadata.yaml")
+    whole = {t: c["messages"] for t, c in info(copy)["channels"].items()}
+    with Bag2Reader(copy) as bag:
+        assert {c.topic: c.msgcount for c in bag.connections} == whole
+        assert sum(1 for _ in bag.messages()) == sum(whole.values())
+        for c in bag.connections:  # as its channels: none offered (rosbags reads a topic only when they agree)
+            assert c.ext.offered_qos_profiles == [], c.topic
 
 
 # ------------------------------------------------------------------------------------------- teleop_msgs
