@@ -55,7 +55,7 @@ def test_channel_qos_parses_with_rosbags_as_the_profiles_we_offer():
 @pytest.mark.parametrize("value", ["", "true", "No", "y", "on", "~", "null", "1", "0.5", "a: b", "- x", "#c", "ünï", "x\ny",
                                    'q"uote', "/teleop/tick", "teleop-mcap/1", "run.mcap", " lead"])
 def test_yaml_strings_read_back_as_written(value):
-    import yaml  # PyYAML: YAML 1.1's plain scalars (y, n, on, ...), as yaml-cpp reads them
+    yaml = pytest.importorskip("yaml")  # PyYAML (installed with placo's dependencies): YAML 1.1, as yaml-cpp reads
 
     d = {"k": value, "l": [value, {"m": value}], "n": 2 ** 63 - 1, "b": False, "none": None, "e": {}, "f": []}
     text = bag_metadata.to_yaml(d)
