@@ -16,32 +16,12 @@ configuration at the start of the tick), q_cmd and v_cmd are compared with the r
 JointState representation (bit for bit), and status, mode, iterations and error norms tick by tick. With
 ``out_dir`` every replayed tick is recorded like a live run (teleop.runner.make_recorder and RowFiller:
 run.mcap and run.rrd with the recorded stamps; lateness and compute NaN), plus config.toml and
-replay.json (the report). The report (a dict, JSON-able apart from ``per_tick``'s numpy arrays):
-    ticks, first_tick, last_tick, contiguous, finalized, rate_hz, method {recorded, replayed}
-    bit_identical      q, q_cmd, v_cmd, status, ctl_mode, iterations and error norms all equal bit for bit
-    max_abs_dq_cmd, max_abs_dq, max_abs_dv_cmd   (rad or m; continuous joints wrapped into (-pi, pi])
-    first_diff_tick    the first tick where any compared field differs (None when none does)
-    fields             {field: {"differing_ticks", "first_tick"}} for each compared field
-    fingerprint        {"match", "differs" [field names], "details" {field: {recorded, current}},
-                        "ignored_differences", "libraries_differ" (the package versions and BLAS among
-                        "differs"), "arithmetic_version" {recorded, current}} (teleop.record.fingerprint:
-                        package versions, python, platform and kernel, machine, IK kernel, CPU model and
-                        flags, BLAS/LAPACK and its runtime core, numpy's SIMD and the controller arithmetic's
-                        version, 1 for a log without it; executable, cpu_count and cpu_affinity are ignored)
-    what_if            True when the config (or q0) differs from the recorded one; config_changes
-                       {key: [recorded, replayed]}
-    comparison         recorded vs replayed side by side: tracking error (position m, rotation rad; mean,
-                       p50, p99, max over the ticks with a goal, each run against its own goal),
-                       joint_distance (|q_replayed - q_recorded| per tick in joint space: max, mean, p99),
-                       iterations (total, mean, max), status_counts and ctl_mode_counts {label: count}
-    per_tick           numpy arrays: tick, err_pos_m / err_rot_rad {recorded, replayed}, status,
-                       iterations {recorded, replayed}, joint_distance, abs_dq_cmd (max over joints),
-                       q and q_cmd (replayed, nq)
-    warnings, speed {wall_s (the replay loop, and writing with out_dir), ticks_per_s, x_realtime, read_s
-                       (load_log's time), x_realtime_with_reading, import_s (importing the sinks' modules,
-                       before the timed region), path ("compiled": every tick in one C++
-                       call, teleop.ik.kernel's Pipeline; "python": tick by tick)}, out (the run folder),
-                       strict_failed
+replay.json (the report). The report: teleop.replay_report.ReplayReport, read like a dict, every key declared
+there with its unit and meaning (docs/FORMATS.md "Replay report" is generated from it); its to_json() leaves out
+``per_tick``'s numpy arrays (report_json(r, per_tick=True) has them as lists). In short: bit_identical (q, q_cmd,
+v_cmd, status, ctl_mode, iterations and error norms all equal bit for bit), the largest differences and the
+first differing tick, per-field counts, the fingerprint's comparison, what_if and config_changes, recorded vs
+replayed statistics side by side (comparison), speed, warnings.
 ``strict=True`` raises ReplayMismatch (carrying the report, after writing out_dir) on any difference:
 joints or fields not bit-identical, a fingerprint mismatch, or a changed config.
 """
@@ -64,10 +44,11 @@ from teleop.errors import ReplayError, TeleopError
 from teleop.record.fingerprint import arithmetic_note, compare_fingerprints
 from teleop.record.log import Log, config_from_dict, flatten_config, joint_layout, joint_positions, load_log
 from teleop.replay_compiled import compiled_pipeline
-from teleop.replay_report import format_report, report_json
+from teleop.replay_report import (ReplayComparison, ReplayMethod, ReplayRecord, ReplayReport, ReplaySide,
+                                  ReplaySpeed, format_report, report_json)
 from teleop.stats import percentile, summary
 
-__all__ = ["Log", "ReplayError", "ReplayMismatch", "format_report", "load_log", "replay", "report_json",
+__all__ = ["Log", "ReplayError", "ReplayMismatch", "ReplayReport", "format_report", "load_log", "replay", "report_json",
            "resolve_config"]
 
 # config keys that do not change what the controller computes in a replay
@@ -222,13 +203,13 @@ def _recorded_ik_path(log: Log, cfg, changes: dict):
 
 
 def _build(log: Log, cfg, changes: dict) -> _Chain:
-    """Robot, Controller, SimulatedArm and Pipeline exactly as teleop.runner.Run.build, from the log's URDF text,
+    """Robot, Controller, the simulated arm (runner.make_arm: kinematic or MuJoCo) and Pipeline exactly as
+    teleop.runner.Run.build, from the log's URDF text,
     q0 and the config."""
     from teleop.control.controller import Controller
     from teleop.control.pipeline import Pipeline
     from teleop.robot import Robot
-    from teleop.runner import Run, controller_params
-    from teleop.sim import SimulatedArm
+    from teleop.runner import Run, controller_params, make_arm
     from teleop.sources.replay import ReplaySource
 
     robot = Robot.from_urdf_string(log.urdf_text, log.ee_frame, freeze=tuple(log.freeze))
@@ -242,7 +223,7 @@ def _build(log: Log, cfg, changes: dict) -> _Chain:
     q_rest = cfg.ik.q_rest or q0  # as Run.build
     try:
         ctl = Controller(robot, controller_params(cfg), q_rest=np.asarray(q_rest, float))
-        sim = SimulatedArm(robot, q0, 1.0 / cfg.loop.rate_hz, cfg.sim.lag_tau_s)
+        sim = make_arm(robot, q0, 1.0 / cfg.loop.rate_hz, cfg.sim)
     except (TeleopError, ValueError) as exc:
         raise ReplayError(f"cannot build the controller: {exc}") from None
     compiled = compiled_pipeline(ctl, sim, cfg, log, robot)  # None: the Python loop, tick by tick
@@ -274,6 +255,22 @@ def _warnings(log: Log, ctl, changes: dict) -> tuple[list, dict]:
     return warnings, fpc
 
 
+def _physics_warnings(log: Log, sim, changes: dict) -> list:
+    """A physics arm's (teleop.physics.MujocoArm's) bits depend on the MuJoCo build and the compiled model: the log's
+    metadata "sim" records both (runner.record_meta); a difference is said (unless a sim.* key was changed)."""
+    rec = log.meta.get("sim") or {}
+    if not rec.get("model_hash") or any(k.startswith("sim.") for k in changes):
+        return []
+    out = []
+    if rec.get("mujoco") != getattr(sim, "mujoco_version", None):
+        out.append(f"mujoco {getattr(sim, 'mujoco_version', None)} here, {rec.get('mujoco')} in the recording: the "
+                   "physics arm's steps may differ bit for bit")
+    if rec["model_hash"] != getattr(sim, "model_hash", None):
+        out.append("the physics model differs from the recorded one (MuJoCo model hash): the replay may differ bit "
+                   "for bit")
+    return out
+
+
 def _open_recorder(chain: _Chain, log: Log, cfg, changes: dict, out_dir: Path | None) -> tuple:
     """(recorder, RowFiller, import_s) recording the replay into out_dir like a live run (teleop.runner's
     make_recorder, the recorded stamps); (None, None, 0.0) without out_dir (or a recorder)."""
@@ -287,7 +284,8 @@ def _open_recorder(chain: _Chain, log: Log, cfg, changes: dict, out_dir: Path | 
         if rec is not None:
             rec.meta["t0_unix_ns"] = int(log.meta.get("t0_unix_ns", int(log.stamp_ns[0])))
             rec.meta["seeds"] = log.meta.get("seeds", rec.meta.get("seeds"))
-            rec.meta["extra"] = {"replay_of": str(log.path), "replay_config_changes": changes,
+            rec.meta.setdefault("extra", {})
+            rec.meta["extra"] |= {"replay_of": str(log.path), "replay_config_changes": changes,
                                  "replay_recorded_method": log.method}
             filler = RowFiller(chain.robot.nq, chain.robot.nv, cfg.ik.method, float(log.deadline_s[0]),
                                int(log.stamp_ns[0]))
@@ -399,7 +397,7 @@ def _differences(log: Log, robot, out: _Replayed) -> tuple:
     return dq, dqc, dv, masks
 
 
-def _comparison(log: Log, out: _Replayed, dist: np.ndarray) -> dict:
+def _comparison(log: Log, out: _Replayed, dist: np.ndarray) -> ReplayComparison:
     """The report's "comparison": recorded vs replayed side by side, and the joint-space distance."""
     from teleop.control.controller import Status
 
@@ -409,21 +407,19 @@ def _comparison(log: Log, out: _Replayed, dist: np.ndarray) -> dict:
     rec_goal = np.isfinite(log.goal_p[:, 0])
 
     def side(err_p, err_r, goal, it, stt, md):
-        return {"error_pos_m": _stats(np.where(goal, err_p, np.nan)),
-                "error_rot_rad": _stats(np.where(goal, err_r, np.nan)),
-                "iterations": {"total": int(it.sum()), "mean": float(it.mean()), "max": int(it.max())},
-                "status_counts": _counts(stt, status_names), "ctl_mode_counts": _counts(md, mode_names)}
+        return ReplaySide(error_pos_m=_stats(np.where(goal, err_p, np.nan)),
+                          error_rot_rad=_stats(np.where(goal, err_r, np.nan)),
+                          iterations={"total": int(it.sum()), "mean": float(it.mean()), "max": int(it.max())},
+                          status_counts=_counts(stt, status_names), ctl_mode_counts=_counts(md, mode_names))
 
-    return {
-        "recorded": side(log.err_pos_m, log.err_rot_rad, rec_goal, log.iterations, log.status, log.ctl_mode),
-        "replayed": side(out.err_pos_m, out.err_rot_rad, out.has_goal, out.iterations, out.status, out.ctl_mode),
-        "joint_distance": {"max": float(dist.max()), "mean": float(dist.mean()),
-                           "p99": percentile(dist, 99)},
-    }
+    return ReplayComparison(
+        recorded=side(log.err_pos_m, log.err_rot_rad, rec_goal, log.iterations, log.status, log.ctl_mode),
+        replayed=side(out.err_pos_m, out.err_rot_rad, out.has_goal, out.iterations, out.status, out.ctl_mode),
+        joint_distance={"max": float(dist.max()), "mean": float(dist.mean()), "p99": percentile(dist, 99)})
 
 
-def _report(log: Log, cfg, changes: dict, out: _Replayed, robot, fpc: dict, warnings: list, speed: dict,
-            out_dir: Path | None) -> tuple[dict, dict]:
+def _report(log: Log, cfg, changes: dict, out: _Replayed, robot, fpc: dict, warnings: list, speed: ReplaySpeed,
+            out_dir: Path | None) -> tuple[ReplayReport, dict]:
     """(the report without its record, differences, strict_failed and per_tick entries; the per-tick arrays
     it will hold)."""
     ticks = log.tick
@@ -434,21 +430,19 @@ def _report(log: Log, cfg, changes: dict, out: _Replayed, robot, fpc: dict, warn
         anyd |= m
     identical = not anyd.any()
     dist = np.sqrt((dq ** 2).sum(axis=1))
-    report = {
-        "log": str(log.path), "finalized": log.finalized, "ticks": log.ticks, "first_tick": int(ticks[0]),
-        "last_tick": int(ticks[-1]), "contiguous": log.contiguous, "inputs": log.input_count,
-        "rate_hz": cfg.loop.rate_hz,
-        "method": {"recorded": log.method, "replayed": cfg.ik.method},
-        "bit_identical": bool(identical),
-        "max_abs_dq_cmd": float(dqc.max()), "max_abs_dq": float(dq.max()), "max_abs_dv_cmd": float(dv.max()),
-        "first_diff_tick": _first(anyd, ticks), "fields": fields,
-        "fingerprint": fpc,
-        "what_if": bool(_effective(changes)) or "robot.q0" in changes, "config_changes": changes,
-        "comparison": _comparison(log, out, dist),
-        "warnings": warnings,
-        "speed": speed,
-        "out": None if out_dir is None else str(out_dir),
-    }
+    report = ReplayReport(
+        log=str(log.path), finalized=log.finalized, ticks=log.ticks, first_tick=int(ticks[0]),
+        last_tick=int(ticks[-1]), contiguous=log.contiguous, inputs=log.input_count, rate_hz=cfg.loop.rate_hz,
+        method=ReplayMethod(recorded=log.method, replayed=cfg.ik.method),
+        bit_identical=bool(identical),
+        max_abs_dq_cmd=float(dqc.max()), max_abs_dq=float(dq.max()), max_abs_dv_cmd=float(dv.max()),
+        first_diff_tick=_first(anyd, ticks), fields=fields,
+        fingerprint=fpc,
+        what_if=bool(_effective(changes)) or "robot.q0" in changes, config_changes=changes,
+        comparison=_comparison(log, out, dist),
+        warnings=warnings,
+        speed=speed,
+        out=None if out_dir is None else str(out_dir))
     per_tick = {
         "tick": ticks.copy(), "deadline_s": log.deadline_s.copy(),
         "err_pos_m": {"recorded": log.err_pos_m.copy(), "replayed": out.err_pos_m},
@@ -462,15 +456,15 @@ def _report(log: Log, cfg, changes: dict, out: _Replayed, robot, fpc: dict, warn
     return report, per_tick
 
 
-def _speed(log: Log, wall: float, import_s: float, compiled: bool) -> dict:
+def _speed(log: Log, wall: float, import_s: float, compiled: bool) -> ReplaySpeed:
     duration = float(log.deadline_s[-1] - log.deadline_s[0]) + 1.0 / log.rate_hz  # the recorded span
-    return {"wall_s": wall, "ticks_per_s": log.ticks / wall if wall > 0 else None,
-            "x_realtime": duration / wall if wall > 0 else None,
-            "read_s": log.read_s, "import_s": import_s, "path": "compiled" if compiled else "python",
-            "x_realtime_with_reading": duration / (wall + log.read_s) if wall + log.read_s > 0 else None}
+    return ReplaySpeed(wall_s=wall, ticks_per_s=log.ticks / wall if wall > 0 else None,
+                       x_realtime=duration / wall if wall > 0 else None,
+                       read_s=log.read_s, import_s=import_s, path="compiled" if compiled else "python",
+                       x_realtime_with_reading=duration / (wall + log.read_s) if wall + log.read_s > 0 else None)
 
 
-def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=None) -> dict:
+def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=None) -> ReplayReport:
     """Re-run the log's ticks through shaping, controller and simulated arm in simulated time and compare
     with the recording (see the module docstring for the report). ``log``: a Log or a path."""
     from teleop.config import dump
@@ -485,6 +479,7 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
     cfg = _recorded_ik_path(log, cfg, changes)
     chain = _build(log, cfg, changes)
     warnings, fpc = _warnings(log, chain.ctl, changes)
+    warnings += _physics_warnings(log, chain.sim, changes)
     out = _Replayed.empty(log.ticks, chain.robot.nq, chain.robot.nv)
     out_dir = None if out_dir is None else Path(out_dir)
     rec, filler, import_s = _open_recorder(chain, log, cfg, changes, out_dir)
@@ -498,19 +493,20 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
     speed = _speed(log, wall, import_s, chain.compiled is not None)
     report, per_tick = _report(log, cfg, changes, out, chain.robot, fpc, warnings, speed, out_dir)
     if rec_report is not None:
-        report["record"] = {"written": rec_report.get("written"), "drops": rec_report.get("drops"),
-                            "sink_errors": rec_report.get("sink_errors"),
-                            "files": [str(out_dir / f) for f in ("run.mcap", "run.rrd") if (out_dir / f).exists()]}
+        report.record = ReplayRecord(written=rec_report.get("written"), drops=rec_report.get("drops"),
+                                     sink_errors=rec_report.get("sink_errors"),
+                                     files=[str(out_dir / f) for f in ("run.mcap", "run.rrd")
+                                            if (out_dir / f).exists()])
         if rec_report.get("drops") or rec_report.get("sink_errors"):
             warnings.append(f"the replay's recording lost rows (drops {rec_report.get('drops')}, sink errors "
                             f"{rec_report.get('sink_errors')})")
     diff = _difference_reasons(report)
-    report["differences"] = diff
-    report["strict_failed"] = bool(strict and diff)
+    report.differences = diff
+    report.strict_failed = bool(strict and diff)
     if out_dir is not None:
         dump(cfg, out_dir / "config.toml")
-        (out_dir / "replay.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
-    report["per_tick"] = per_tick
+        (out_dir / "replay.json").write_text(json.dumps(report.to_json(), indent=2, default=str) + "\n")
+    report.per_tick = per_tick
     if strict and diff:
         raise ReplayMismatch(report)
     return report
@@ -519,6 +515,8 @@ def replay(log, overrides=None, out_dir=None, strict: bool = False, config_path=
 # =============================================================================================== CLI
 def add_replay_parser(sub) -> argparse.ArgumentParser:
     """`teleop replay` on an argparse subparsers object (cli.build_parser)."""
+    from teleop.config import add_sim_flag
+
     s = sub.add_parser("replay", help="re-run a recorded log offline (bit-identical check, or a what-if)",
                        description="Re-run a recorded run's shaping, controller and simulated arm in simulated "
                                    "time from its MCAP log and compare with the recording.")
@@ -527,6 +525,7 @@ def add_replay_parser(sub) -> argparse.ArgumentParser:
     s.add_argument("--alpha", type=float, help="what-if: partial-step factor (ik.alpha)")
     s.add_argument("--config", help="what-if: TOML whose keys override the recorded config")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="what-if: override a config key (repeatable)")
+    add_sim_flag(s)  # what-if: another simulated arm
     s.add_argument("--out", help="write the replay as a run folder (run.mcap, run.rrd, config.toml, replay.json)")
     s.add_argument("--strict", action="store_true", help="exit 1 on any difference (joints, fingerprint, config)")
     s.add_argument("--per-tick", action="store_true", help="--json: include the per-tick arrays")
@@ -537,7 +536,7 @@ def add_replay_parser(sub) -> argparse.ArgumentParser:
 
 def cmd_replay(args) -> int:
     """0: replayed (and, with --strict, no difference); 1: --strict and a difference; 2: bad input."""
-    sets = list(args.set or [])
+    sets = list(args.set or []) + [f"sim.kind={args.sim}"] * bool(getattr(args, "sim", None))
     if args.method is not None:
         sets.append(f"ik.method={args.method}")
     if args.alpha is not None:

@@ -16,6 +16,7 @@ import numpy as np
 from teleop.bench.common import _bench_config, _children_cpu_s, _file_sizes, _nan_none, _say
 from teleop.errors import InputError
 from teleop.record.fingerprint import machine_info
+from teleop.report import Report, fact, reportclass
 from teleop.robots import resolve as resolve_robot
 from teleop.runner import loop_cpu, run as run_live
 
@@ -39,6 +40,33 @@ def _steal_ticks() -> int | None:
         return int(cols[8]) if cols[0] == "cpu" and len(cols) > 8 else None
     except (OSError, ValueError, IndexError):
         return None
+
+
+@reportclass
+class BenchLoop(Report):
+    """`teleop bench loop --json`: the native loop, FixedRateLoop and the C floor, interleaved (bench_loop)."""
+
+    benchmark: str = fact('"loop"')
+    rate_hz: float = fact("the loop rate", "Hz")
+    duration_s: float = fact("each variant's duration, in all", "s")
+    rotations: int = fact("segments per variant, the order rotated every round")
+    method: str = fact("the IK method")
+    robot: str = fact("robot.urdf (a preset's name or a path)")
+    ee: str = fact("the end-effector frame")
+    source: str = fact("the target source (scripted figure8)")
+    record: bool = fact("native and python record both sinks (MCAP + Rerun)")
+    record_settings: dict | None = fact("record.mcap, rerun, tf_every, ring_rows, flush_s (None without record)")
+    spin_margin_s: float = fact("loop.spin_margin_s", "s")
+    realtime_requested: object = fact("loop.realtime as asked (auto, true, false)")
+    cpu_requested: object = fact("loop.cpu as asked")
+    load1_before: float = fact("the 1-minute load average before")
+    goal: dict = fact("compute_p50_us_max, compute_p99_us_max, missed_max, and whether each was met (compute_met, "
+                      "missed_met; recording dropped_records, record_met), met (all of them)")
+    machine: dict = fact("the machine (teleop.record.fingerprint.machine_info)")
+    variants: dict = fact(
+        "{native, python, floor: variant}: ticks, deadlines, missed_deadlines, lateness_us and compute_us {p50, "
+        "p99, p99.9, max} (us), steal, the scheduling obtained; native and python add status_counts, loop and, "
+        "recording, record {rows, written, drops, lost, sink_errors, sinks, bytes, writer_cpu_s, errors}")
 
 
 def _stats_dict(st) -> dict:
@@ -88,7 +116,8 @@ def _live_result(s: dict, writer_cpu_s, sizes) -> dict:
     if sizes is not None:
         rec = s.get("record") or {}
         v["record"] = {"rows": rec.get("rows"), "written": rec.get("written"), "drops": rec.get("drops"),
-                       "lost": rec.get("lost"), "sink_errors": rec.get("sink_errors"), "sinks": rec.get("sinks"),
+                       "lost": rec.get("lost"), "sink_errors": rec.get("sink_errors"),
+                       "sinks": [dict(x) for x in rec.get("sinks") or []],
                        "bytes": sizes, "writer_cpu_s": writer_cpu_s, "errors": s.get("errors", [])}
     return v
 
@@ -144,7 +173,7 @@ def _goals(variants: dict, rate_hz: float, record: bool) -> dict:
 
 def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = "dls", *, record: bool = False,
                realtime: bool | str = "auto", cpu: int | str | None = "auto", urdf: str | None = None,
-               ee: str | None = None, rotations: int = MIN_ROTATIONS, progress: bool = True) -> dict:
+               ee: str | None = None, rotations: int = MIN_ROTATIONS, progress: bool = True) -> BenchLoop:
     """The live loop on the native thread, on FixedRateLoop (the reference) and the C floor, interleaved.
 
     Variants, each for duration_s in all, run in `rotations` segments of duration_s / rotations, the order
@@ -192,14 +221,14 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
     for n, v in variants.items():
         say(f"{n}: {v['ticks']} ticks of {v['deadlines']} deadlines, {v['missed_deadlines']} missed, compute p50 "
             f"{v['compute_us']['p50']} us")
-    return {"benchmark": "loop", "rate_hz": float(rate_hz), "duration_s": float(duration_s), "rotations": rotations,
-            "method": method, "robot": str(cfg.robot.urdf), "ee": resolve_robot(cfg.robot.urdf, cfg.robot.ee or None)[1],
-            "source": "scripted figure8", "record": bool(record),
-            "record_settings": {k: getattr(cfg.record, k) for k in ("mcap", "rerun", "tf_every", "ring_rows",
-                                                                    "flush_s")} if record else None,
-            "spin_margin_s": cfg.loop.spin_margin_s, "realtime_requested": cfg.loop.realtime,
-            "cpu_requested": cfg.loop.cpu, "load1_before": load1, "goal": _goals(variants, rate_hz, record),
-            "machine": machine_info(), "variants": variants}
+    return BenchLoop(
+        benchmark="loop", rate_hz=float(rate_hz), duration_s=float(duration_s), rotations=rotations, method=method,
+        robot=str(cfg.robot.urdf), ee=resolve_robot(cfg.robot.urdf, cfg.robot.ee or None)[1],
+        source="scripted figure8", record=bool(record),
+        record_settings={k: getattr(cfg.record, k) for k in ("mcap", "rerun", "tf_every", "ring_rows", "flush_s")}
+        if record else None,
+        spin_margin_s=cfg.loop.spin_margin_s, realtime_requested=cfg.loop.realtime, cpu_requested=cfg.loop.cpu,
+        load1_before=load1, goal=_goals(variants, rate_hz, record), machine=machine_info(), variants=variants)
 
 
 def _mb(b) -> str:

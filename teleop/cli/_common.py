@@ -29,8 +29,11 @@ def _robot_flags(s, what: str = "") -> None:
     s.add_argument("--ee", metavar="FRAME", help=what + EE_HELP)
 
 
-def _emit(args, obj: dict, text: str) -> None:
-    print(json.dumps(obj) if args.json else text)
+def _emit(args, obj, text: str) -> None:
+    """--json: obj as one JSON object (teleop.report.Reports in it as their to_json()); else text."""
+    from teleop.report import to_plain
+
+    print(json.dumps(to_plain(obj)) if args.json else text)
 
 
 def _zenoh_flags(s) -> None:

@@ -48,7 +48,7 @@ def test_bench_tick_structure_and_counts(arm7):
     for name in _lanes(["dls", "pinv"]):
         assert d["methods"][name]["path"] == ("numpy" if name.endswith("(numpy)") else "compiled")
     assert placo["median_vs_placo"] == 1.0
-    json.dumps(d, allow_nan=False)
+    json.dumps(d.to_json(), allow_nan=False)
     table = bench.format_tick_table(d)
     assert all(name in table for name in ("dls", "pinv", "placo"))
 
@@ -58,7 +58,7 @@ def test_bench_tick_all_lanes_in_one_pass(arm7):
     assert list(d["methods"]) == _lanes(["dls", "gd"]) + ["placo"] and d["interleave"] == "all"
     assert d["methods"]["placo"]["passes"] == 1 and d["methods"]["placo"]["timed_ticks"] == 50
     assert all(r["pos_err_m"]["max"] is None for r in d["methods"].values())  # 60 ticks < settle_s = 1 s
-    json.dumps(d, allow_nan=False)
+    json.dumps(d.to_json(), allow_nan=False)
     assert "-" in bench.format_tick_table(d)
     with pytest.raises(InputError):
         bench.bench_tick(arm7, ticks=10, interleave="some", progress=False)
@@ -104,7 +104,7 @@ def test_bench_loop_structure_and_counts():
     floor = d["variants"]["floor"]["missed_deadlines"]
     assert g["missed_max"] == floor + 3 * floor ** 0.5 + 3 and g["missed_met"] == (nat["missed_deadlines"] <= g["missed_max"])
     assert g["compute_met"] == (nat["compute_us"]["p50"] <= 10.0 and nat["compute_us"]["p99"] <= 30.0)
-    json.dumps(d, allow_nan=False)
+    json.dumps(d.to_json(), allow_nan=False)
     table = bench.format_loop_table(d)
     assert all(n in table for n in ("native", "python", "floor", "goal (native)"))
     with pytest.raises(InputError):
@@ -189,7 +189,7 @@ def test_bench_loop_records_every_tick():
         assert set(rec["bytes"]) == {"run.mcap", "run.rrd"} and rec["writer_cpu_s"] >= 0
     assert "record" not in d["variants"]["floor"]
     assert d["goal"]["record_met"] is True
-    json.dumps(d, allow_nan=False)
+    json.dumps(d.to_json(), allow_nan=False)
     assert "native: recorded:" in bench.format_loop_table(d) and "dropped records" in bench.format_loop_table(d)
 
 
@@ -279,7 +279,7 @@ def _check_replay_result(d: dict, repeat: int, python_runs: int, warmup: int) ->
             continue
         a, b = d["variants"][num]["wall_s"]["median"], d["variants"][den]["wall_s"]["median"]
         assert d["ratios"][name]["ratio"] == pytest.approx(a / b)
-    json.dumps(d, allow_nan=False)
+    json.dumps(d.to_json(), allow_nan=False)
     table = bench.format_replay_table(d)
     assert all(r["label"] in table for r in d["variants"].values())
     goal_line = next(line for line in table.splitlines() if line.startswith("goal"))
