@@ -25,6 +25,7 @@ MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_STATISTICS, OP_METADATA = 0x07, 0x08, 0x0B, 0x0C
 OP_METADATA_INDEX, OP_DATA_END, OP_SUMMARY_OFFSET = 0x0D, 0x0F, 0x0E
+OP_ATTACHMENT, OP_ATTACHMENT_INDEX = 0x09, 0x0A   # (teleop writes none)
 MSG_HEADER = 31            # opcode u8, length u64, channel u16, sequence u32, log_time u64, publish_time u64
 MESSAGE_HEADER = np.dtype([("op", "u1"), ("len", "<u8"), ("chan", "<u2"), ("seq", "<u4"), ("log", "<u8"),
                            ("pub", "<u8")])  # packed: 31 bytes
@@ -219,16 +220,28 @@ def parse_channel(body) -> tuple[int, int, str, int]:
     return cid, sid, topic, p
 
 
-def parse_metadata(body) -> tuple[str, dict[str, str]]:
-    """A Metadata record's (name, {key: value})."""
-    name, p = parse_str(body, 0)
-    (n,) = struct.unpack_from("<I", body, p)
-    end, p, d = p + 4 + n, p + 4, {}
+def parse_map(body, pos: int) -> tuple[dict[str, str], int]:
+    """(the string map at pos, the position after it)."""
+    (n,) = struct.unpack_from("<I", body, pos)
+    end, p, d = pos + 4 + n, pos + 4, {}
     while p < end:
         k, p = parse_str(body, p)
         v, p = parse_str(body, p)
         d[k] = v
-    return name, d
+    return d, end
+
+
+def parse_metadata(body) -> tuple[str, dict[str, str]]:
+    """A Metadata record's (name, {key: value})."""
+    name, p = parse_str(body, 0)
+    return name, parse_map(body, p)[0]
+
+
+def parse_channel_metadata(body) -> dict[str, str]:
+    """A Channel record's metadata map."""
+    _, _, _, p = parse_channel(body)
+    _, p = parse_str(body, p)  # the message encoding
+    return parse_map(body, p)[0]
 
 
 def parse_chunk(body) -> tuple[int, int, int, int, str, object]:
@@ -244,3 +257,31 @@ def parse_message_index(body) -> tuple[int, np.ndarray]:
     """A Message Index record's (channel id, (n, 2) uint64 (log time, offset) entries, a copy)."""
     cid, nbytes = struct.unpack_from("<HI", body, 0)
     return cid, np.frombuffer(bytes(body[6:6 + nbytes]), "<u8").reshape(-1, 2)
+
+
+def parse_statistics(body) -> tuple[int, int, int, dict[int, int]]:
+    """A Statistics record's (message count, message start time, message end time, {channel id: messages})."""
+    messages, = struct.unpack_from("<Q", body, 0)
+    t_start, t_end = struct.unpack_from("<QQ", body, 8 + 2 + 4 * 4)
+    (n,) = struct.unpack_from("<I", body, 42)
+    counts = {}
+    for p in range(46, 46 + n, 10):
+        cid, c = struct.unpack_from("<HQ", body, p)
+        counts[cid] = c
+    return messages, t_start, t_end, counts
+
+
+def chunk_messages(data) -> tuple[dict[int, np.ndarray], int]:
+    """The Message records of a chunk's (decompressed) records, walked one by one: ({channel id: (n, 2) uint64
+    (log time, offset) entries, as its Message Index record holds them}, the end of the last whole record)."""
+    found: dict[int, list[tuple[int, int]]] = {}
+    pos, size = 0, len(data)
+    while pos + 9 <= size:
+        op, ln = struct.unpack_from("<BQ", data, pos)
+        if pos + 9 + ln > size:
+            break
+        if op == OP_MESSAGE and ln >= MSG_HEADER - 9:
+            cid, _seq, log = struct.unpack_from("<HIQ", data, pos + 9)
+            found.setdefault(cid, []).append((log, pos))
+        pos += 9 + ln
+    return {cid: np.array(e, "<u8").reshape(-1, 2) for cid, e in found.items()}, pos
