@@ -32,14 +32,27 @@ def missed_bound(floor_missed: int) -> float:
     return floor_missed + 3.0 * math.sqrt(floor_missed) + 3.0
 
 
-def _steal_ticks() -> int | None:
-    """The machine's steal time so far (USER_HZ ticks, /proc/stat's cpu line, 8th value), or None."""
+def _steal_ticks() -> dict | None:
+    """The machine's steal time so far, USER_HZ ticks (/proc/stat, the 8th value): {"all": the cpu line's, N: cpuN's},
+    or None where there is no /proc/stat."""
     try:
         with open("/proc/stat") as fh:
-            cols = fh.readline().split()
-        return int(cols[8]) if cols[0] == "cpu" and len(cols) > 8 else None
+            out = {}
+            for line in fh:
+                cols = line.split()
+                if not cols or not cols[0].startswith("cpu"):
+                    break
+                out["all" if cols[0] == "cpu" else int(cols[0][3:])] = int(cols[8])
+        return out or None
     except (OSError, ValueError, IndexError):
         return None
+
+
+def _steal_since(s0: dict | None, s1: dict | None, acc: dict | None) -> dict | None:
+    """acc + (s1 - s0), key by key (None when a reading is missing)."""
+    if s0 is None or s1 is None or acc is None:
+        return None
+    return {k: acc.get(k, 0) + s1[k] - s0[k] for k in s1 if k in s0}
 
 
 @reportclass
@@ -123,7 +136,7 @@ def _live_result(s: dict, writer_cpu_s, sizes) -> dict:
     return v
 
 
-def _pool(segments: list[dict], steal: int | None, hz: float, wall_s: float) -> dict:
+def _pool(segments: list[dict], steal: dict | None, hz: float, wall_s: float) -> dict:
     """One variant over its segments: counts summed; p50 the median of the segments' p50, p99 / p99.9 / max the
     worst segment's (conservative: the segments' samples are not pooled); steal over the variant's segments."""
     def pct(key: str) -> dict:
@@ -134,8 +147,11 @@ def _pool(segments: list[dict], steal: int | None, hz: float, wall_s: float) -> 
     v = {"ticks": sum(x["ticks"] for x in segments), "deadlines": sum(x["deadlines"] for x in segments),
          "missed_deadlines": sum(x["missed_deadlines"] for x in segments), "segments": len(segments),
          "lateness_us": pct("lateness_us"), "compute_us": pct("compute_us"),
-         "steal_ms": None if steal is None else 1e3 * steal / hz,
-         "steal_share": None if steal is None or wall_s <= 0 else steal / hz / wall_s / (os.cpu_count() or 1),
+         "steal_ms": None if steal is None else 1e3 * steal["all"] / hz,
+         "steal_share": None if steal is None or wall_s <= 0 else steal["all"] / hz / wall_s / (os.cpu_count() or 1),
+         # the loop's own CPU (pinned: one in its affinity): the steal that can delay its wake-ups
+         "steal_loop_cpu_ms": (1e3 * steal.get(segments[0]["affinity"][0], 0) / hz
+                               if steal is not None and len(segments[0].get("affinity") or ()) == 1 else None),
          **{k: first[k] for k in ("scheduler", "affinity", "memory_locked", "realtime_fallback")}}
     if "status_counts" in first:
         v["status_counts"] = {}
@@ -205,7 +221,7 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
     cfg = _bench_config(sets, urdf, ee)
     say = _say("bench loop", progress)
     segments = {n: [] for n in VARIANTS}
-    steal = {n: 0 for n in VARIANTS}
+    steal = {n: {} for n in VARIANTS}
     wall = {n: 0.0 for n in VARIANTS}
     load1 = os.getloadavg()[0]
     for i in range(rotations):
@@ -217,7 +233,7 @@ def bench_loop(duration_s: float = 60.0, rate_hz: float = 1000.0, method: str = 
             segments[name].append(_floor(cfg, rate_hz, seg) if name == "floor" else _live(cfg, name, record))
             s1 = _steal_ticks()
             wall[name] += time.monotonic() - t0
-            steal[name] = None if s0 is None or s1 is None or steal[name] is None else steal[name] + s1 - s0
+            steal[name] = _steal_since(s0, s1, steal[name])
     hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
     variants = {n: _pool(segments[n], steal[n], hz, wall[n]) for n in VARIANTS}
     for n, v in variants.items():
@@ -256,16 +272,19 @@ def format_loop_table(d: dict) -> str:
         f"pin {v['pin']}; load1 before {d['load1_before']:.2f}",
         "",
         f"{'variant':<8} {'ticks':>7} {'deadlines':>9} {'missed':>7} {'late p50':>9} {'p99':>7} {'p99.9':>7} "
-        f"{'max':>8} {'compute p50':>12} {'p99':>7} {'max':>8} {'steal ms':>9}  scheduler, affinity, memory",
+        f"{'max':>8} {'compute p50':>12} {'p99':>7} {'max':>8} {'steal ms':>9} {'loop cpu':>8}  scheduler, affinity, "
+        "memory",
     ]
     for name, r in d["variants"].items():
         la, co = r["lateness_us"], r["compute_us"]
         lines.append(f"{name:<8} {r['ticks']:>7} {r['deadlines']:>9} {r['missed_deadlines']:>7} "
                      f"{f(la['p50']):>9} {f(la['p99']):>7} {f(la['p99.9']):>7} {f(la['max']):>8} "
-                     f"{f(co['p50']):>12} {f(co['p99']):>7} {f(co['max']):>8} {f(r['steal_ms'], '{:.0f}'):>9}  "
+                     f"{f(co['p50']):>12} {f(co['p99']):>7} {f(co['max']):>8} {f(r['steal_ms'], '{:.0f}'):>9} "
+                     f"{f(r.get('steal_loop_cpu_ms'), '{:.0f}'):>8}  "
                      f"{r['scheduler']}, {r['affinity']}, {'locked' if r.get('memory_locked') else 'not locked'}")
     lines.append("late: wake time - deadline; compute: wake to the end of the tick (the row written); us. p50: the "
-                 "median of the rotations' segments; p99, p99.9, max: the worst segment's. steal: the host's, "
+                 "median of the rotations' segments; p99, p99.9, max: the worst segment's. steal: the host's (loop cpu: on the "
+                 "loop thread's CPU), "
                  "/proc/stat, over the variant's segments")
     c50, c99 = g["compute_p50_us_max"], g["compute_p99_us_max"]
     lines.append(f"goal (native): compute p50 <= {f(c50, '{:g}')} us and p99 <= {f(c99, '{:g}')} us: "

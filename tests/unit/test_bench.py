@@ -24,7 +24,7 @@ TICK_KEYS = {"benchmark", "robot", "ee", "nq", "nv", "dt_s", "ticks", "warmup", 
 LOOP_KEYS = {"benchmark", "rate_hz", "duration_s", "rotations", "method", "source", "spin_margin_s", "goal",
              "machine", "variants", "load1_before"}
 VARIANT_KEYS = {"ticks", "deadlines", "missed_deadlines", "lateness_us", "compute_us", "scheduler", "affinity",
-                "steal_ms", "segments"}
+                "steal_ms", "steal_loop_cpu_ms", "segments"}
 
 
 def test_bench_tick_structure_and_counts(arm7):
