@@ -66,19 +66,30 @@ class _TimedController:
 class _Lane:
     def __init__(self, name: str, stream: Stream, goal_ctl: Controller):
         n, robot = stream.n, stream.robot
-        self.name, self.robot = name, robot
+        self.name, self.robot, self.dt = name, robot, stream.dt
         self.goals = _Goals(goal_ctl)
         self.q = np.empty((n, robot.nq))           # measured q at each tick (before its command)
         self.err_p = np.full(n, np.nan)
         self.err_r = np.full(n, np.nan)
         self.times = np.zeros(n, np.int64)
         self.status = np.zeros(n, np.int16)
+        self.p_ee = np.full((n, 3), np.nan)        # the measured end-effector position, m
+        self.p_goal = np.full((n, 3), np.nan)      # the goal's position (NaN before the first), m
+        self.effort = np.full(n, np.nan)            # a physics arm's peak |effort| / effort limit after each tick
+
+    def after_step(self, k: int, arm, q_cmd) -> None:
+        """What the arm did with tick k's command: a physics arm's peak effort ratio."""
+        limit = getattr(arm, "effort_limit", None)
+        if limit is not None:
+            self.effort[k] = float(np.max(np.abs(arm.efforts) / limit))
 
     def measure(self, k: int, q, ref):
         T = self.robot.fk(q)
         self.q[k] = q
         goal = self.goals.update(ref, T)
+        self.p_ee[k] = T.translation
         if goal is not None:
+            self.p_goal[k] = goal.translation
             self.err_p[k], self.err_r[k] = pose_errors(T, goal)
         return T, goal
 
@@ -113,6 +124,7 @@ class _OurLane(_Lane):
             self.err_p[k], self.err_r[k] = st.err_pos_m, st.err_rot_rad
         self.times[k] = self.timed.last_ns
         self.status[k] = status
+        self.after_step(k, pipe.arm, q_cmd)
         if ref_used.kind != ref.kind or (ref.position_m is not None and not (
                 np.array_equal(ref_used.position_m, ref.position_m)
                 and np.array_equal(ref_used.quat_xyzw, ref.quat_xyzw))):
@@ -187,6 +199,7 @@ class _PlacoLane(_Lane):
         self.times[k] = t1 - t0
         self.status[k] = code
         self.arm.step(q_next)
+        self.after_step(k, self.arm, q_next)
         if self.rows is not None:
             self._row(k, t, target, ref, goal, T_ee, q, q_next, code)
 

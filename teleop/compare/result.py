@@ -35,10 +35,34 @@ def _joint_distance(robot: Robot, qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     return np.array([float(np.linalg.norm(robot.difference(a, b))) for a, b in zip(qa, qb)])
 
 
+MAX_LAG_TICKS = 300  # lag_ms: the shifts tried, 0 .. this many ticks
+
+
+def lag_ticks(p: np.ndarray, p_goal: np.ndarray, settle: int, max_shift: int = MAX_LAG_TICKS) -> int | None:
+    """How far the end effector runs behind its goal, in ticks: the shift s (0..max_shift) that minimises the RMS of
+    p[k] - p_goal[k - s] over the ticks after `settle` where both are known (the servo's lag and the IK's; the
+    kinematic arm: about a tick). None when too few ticks."""
+    n = len(p)
+    lo = max(settle, max_shift)
+    if n - lo < 10:
+        return None
+    errs = []
+    for s in range(max_shift + 1):
+        d = p[lo:] - p_goal[lo - s:n - s]
+        ok = np.isfinite(d).all(axis=1)
+        errs.append(float(np.mean(np.sum(d[ok] ** 2, axis=1))) if ok.sum() >= 10 else np.inf)
+    return None if not np.isfinite(min(errs)) else int(np.argmin(errs))
+
+
 def _row(lane: _Lane, settle: int) -> dict:
-    return {"pos_err_m": _err_stats(lane.err_p[settle:]), "rot_err_rad": _err_stats(lane.err_r[settle:]),
-            "error_samples": int(np.isfinite(lane.err_p[settle:]).sum()),
-            "tick_us": _time_stats(lane.times), "timed_ticks": int(lane.times.size)}
+    row = {"pos_err_m": _err_stats(lane.err_p[settle:]), "rot_err_rad": _err_stats(lane.err_r[settle:]),
+           "error_samples": int(np.isfinite(lane.err_p[settle:]).sum()),
+           "tick_us": _time_stats(lane.times), "timed_ticks": int(lane.times.size)}
+    lag = lag_ticks(lane.p_ee, lane.p_goal, settle)
+    row["lag_ms"] = None if lag is None else lag * lane.dt * 1e3  # the end effector behind the goal
+    eff = lane.effort[np.isfinite(lane.effort)]
+    row["peak_effort_ratio"] = float(eff.max()) if eff.size else None  # a physics arm's max |effort| / limit
+    return row
 
 
 def _our_status(codes: np.ndarray) -> dict:
@@ -143,7 +167,9 @@ class CompareResult(Report):
         "{method: row}, the methods then placo. A row: pos_err_m / rot_err_rad {mean, p99, max} (m, rad), "
         "error_samples, tick_us {median, p99, mean, max} (us), timed_ticks, joint_dist_to_placo_rad {mean, max}, "
         "placo_median_us (placo's median in the same pass), median_vs_placo (> 1: slower than placo), clamps "
-        "{velocity-clamped, joint-limit}, status {label: ticks}; a method adds alpha and ref_mismatch_ticks; "
+        "{velocity-clamped, joint-limit}, status {label: ticks}, lag_ms (the end effector behind its goal: the "
+        "shift minimising their RMS distance, ms), peak_effort_ratio (a physics arm's max |effort| / effort limit, "
+        "else None); a method adds alpha and ref_mismatch_ticks; "
         "placo adds passes, median_us_per_pass, identical_passes and qp_errors (when its QP raised)")
     plots: list = fact("the PNG files written (with out_plots)", optional=True)
     logs: dict = fact("{lane: run folder} (with out_dir)", optional=True)

@@ -51,6 +51,12 @@ def format_table(d: dict) -> str:
              + f" us{'' if pl.get('identical_passes', True) else '; the passes DIFFER'})",
              "clamps: ticks with status velocity-clamped / joint-limit (placo: ticks where its velocity / joint-limit "
              "bound was active)"]
+    phys = {n: r for n, r in d["methods"].items() if r.get("peak_effort_ratio") is not None}
+    if phys:
+        notes.append("physics arm (sim.kind mujoco): lag (the end effector behind its goal: the servos' and the IK's) / "
+                     "peak |effort| as a share of the effort limit: " + ", ".join(
+                         f"{n} {f(r.get('lag_ms'), fmt='{:.0f}')} ms / {f(r['peak_effort_ratio'], 100, '{:.0f}')} %"
+                         for n, r in phys.items()))
     mismatch = {n: r["ref_mismatch_ticks"] for n, r in d["methods"].items() if r.get("ref_mismatch_ticks")}
     if mismatch:
         notes.append("shaping restarted while halted (reference differs from placo's) at ticks: "

@@ -79,3 +79,6 @@ def test_compare_runs_its_lanes_through_the_physics_arm():
     e_kin = kin["methods"]["dls"]["pos_err_m"]["mean"]
     e_phys = phys["methods"]["dls"]["pos_err_m"]["mean"]
     assert e_phys > 2 * e_kin > 0
+    k, p = kin["methods"]["dls"], phys["methods"]["dls"]
+    assert k["peak_effort_ratio"] is None and 0 < p["peak_effort_ratio"] <= 1.0 + 1e-9  # within the effort limits
+    assert p["lag_ms"] > k["lag_ms"] >= 0  # the servos add lag

@@ -317,3 +317,19 @@ def test_null_space_posture_mapping_pulls_as_ours(arm7):
     assert raw.posture_mapping == "weight" and raw.posture_task_weight == 1e-3  # the default, unchanged
     with pytest.raises(InputError, match="posture_mapping"):
         PlacoReference(arm7, posture_weight=1e-3, posture_mapping="soft")
+
+
+def test_lag_ticks_finds_the_shift_of_a_delayed_trajectory():
+    """compare's lag_ms: the shift minimising the RMS of p[k] - p_goal[k - s]: exact on a delayed copy; NaN goals
+    (before the first) are left out; too short a run gives None."""
+    from teleop.compare.result import lag_ticks
+
+    t = np.arange(3000) * 1e-3
+    goal = np.stack([np.sin(2 * np.pi * t / 1.3), np.cos(2 * np.pi * t / 0.7), 0.1 * t], axis=1)
+    for shift in (0, 1, 7, 120):
+        p = np.roll(goal, shift, axis=0)
+        p[:shift] = goal[0]
+        g = goal.copy()
+        g[:50] = np.nan
+        assert lag_ticks(p, g, settle=400) == shift
+    assert lag_ticks(goal[:100], goal[:100], settle=0) is None
