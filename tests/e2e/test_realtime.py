@@ -277,6 +277,8 @@ def test_demo_loop_thread_is_fifo_writer_sender_and_helpers_are_other(tmp_path):
     fifo, mlock = fifo_granted(), mlock_granted()
     assert loop_tid is not None and loop_tid != proc.pid  # the loop runs on its own thread, not the main one
     loop_policy, loop_affinity = main_threads.pop(loop_tid)
+    if len(allowed) > 1:  # the supervising main thread keeps off the loop's CPU while the loop runs
+        assert main_threads[proc.pid][1] == allowed - {max(allowed)}
     assert (loop_policy == "SCHED_FIFO") == fifo and loop_affinity == {max(allowed)}
     assert (locked_kb > 0) == mlock
     assert {p for p, _ in main_threads.values()} <= {"SCHED_OTHER"}  # e.g. OpenBLAS's (none on one CPU)
