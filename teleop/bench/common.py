@@ -3,7 +3,9 @@ small measures (children's CPU time, the files' sizes, NaN as None)."""
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import resource
 import sys
 from pathlib import Path
@@ -43,3 +45,18 @@ def _children_cpu_s() -> float:
 def _file_sizes(folder: Path, names=("run.mcap", "run.rrd")) -> dict:
     return {n: (folder / n).stat().st_size for n in names if (folder / n).is_file()}
 
+
+
+@contextlib.contextmanager
+def loop_path(name: str):
+    """Within: `teleop run` ticks on the Python loop (name "python": TELEOP_LOOP_PYTHON=1, the reference) or on the
+    native loop thread (any other name); the variable is given back after."""
+    old = os.environ.get("TELEOP_LOOP_PYTHON")
+    os.environ["TELEOP_LOOP_PYTHON"] = "1" if name == "python" else "0"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("TELEOP_LOOP_PYTHON", None)
+        else:
+            os.environ["TELEOP_LOOP_PYTHON"] = old

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teleop.bench.common import _bench_config, _children_cpu_s, _file_sizes, _nan_none, _say
+from teleop.bench.common import _bench_config, _children_cpu_s, _file_sizes, _nan_none, _say, loop_path
 from teleop.errors import InputError
 from teleop.record.fingerprint import machine_info
 from teleop.report import Report, fact, reportclass
@@ -105,9 +105,7 @@ def _floor(cfg, rate_hz: float, duration_s: float) -> dict:
 def _live(cfg, name: str, record: bool) -> dict:
     """`teleop run` (runner.run) for cfg's duration: on the native loop, or on FixedRateLoop (TELEOP_LOOP_PYTHON=1,
     the reference); recording both sinks into a temporary folder when `record`."""
-    old = os.environ.get("TELEOP_LOOP_PYTHON")
-    os.environ["TELEOP_LOOP_PYTHON"] = "1" if name == "python" else "0"
-    try:
+    with loop_path(name):
         if not record:
             return _live_result(run_live(cfg, out_dir=None), None, None)
         with tempfile.TemporaryDirectory(prefix="teleop-bench-loop-") as tmp:
@@ -115,11 +113,6 @@ def _live(cfg, name: str, record: bool) -> dict:
             cpu0 = _children_cpu_s()
             s = run_live(cfg, out_dir=out)
             return _live_result(s, _children_cpu_s() - cpu0, _file_sizes(out))  # the writer: joined by stop()
-    finally:
-        if old is None:
-            os.environ.pop("TELEOP_LOOP_PYTHON", None)
-        else:
-            os.environ["TELEOP_LOOP_PYTHON"] = old
 
 
 def _live_result(s: dict, writer_cpu_s, sizes) -> dict:

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from teleop.bench.common import loop_path
 from teleop.stats import summary
 
 GOAL_EXTRA_US = 200.0     # send -> applied p99 <= 1 tick + this
@@ -182,8 +183,10 @@ def _live(variant: str, duration_s: float, rate_hz: float, target_rate_hz: float
             watcher = subprocess.Popen([sys.executable, "-m", "teleop.cli", "watch", "zenoh:teleop/bench", "--json",
                                         "--connect", connect, "--duration", str(duration_s + SENDER_LEAD_S + 10),
                                         "--until-final"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        summary = run(cfg, out_dir=None if tmp is None else Path(tmp.name) / "run", built=built,
-                      on_first_tick=lambda: first.setdefault("t", time.monotonic()), install_signals=False)
+        with loop_path("python"):  # the probe's poll is the tick's only on the Python loop (the native loop's
+            # feeder polls between ticks; its own receive -> applied is the summary's receive_to_applied_ms)
+            summary = run(cfg, out_dir=None if tmp is None else Path(tmp.name) / "run", built=built,
+                          on_first_tick=lambda: first.setdefault("t", time.monotonic()), install_signals=False)
     finally:
         sender.wait(timeout=60)
         watched = None
@@ -224,7 +227,10 @@ def _live(variant: str, duration_s: float, rate_hz: float, target_rate_hz: float
 def bench_zenoh(duration_s: float = 60.0, rate_hz: float = 1000.0, target_rate_hz: float = 97.0, method: str = "dls",
                 variants=("transport", "udp", "zenoh", "zenoh+state"), progress: bool = True,
                 realtime="auto") -> dict:
-    """Run the variants (module docstring); a JSON-able dict. realtime: loop.realtime of the live runs."""
+    """Run the variants (module docstring); a JSON-able dict. realtime: loop.realtime of the live runs.
+    The live runs tick on the Python loop (TELEOP_LOOP_PYTHON=1): its source poll is the tick, so the probe's
+    poll time is when a target is applied (on the native loop a feeder thread polls between ticks).
+    """
     from teleop.record.fingerprint import machine_info
     from teleop.errors import InputError
 
