@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import live_rows
 from teleop.ik import kernel as K
 
 pytestmark = pytest.mark.skipif(not K.available(), reason=f"the kernel is not built: {K.UNAVAILABLE}")
@@ -663,43 +664,6 @@ def test_set_rows_refuses_offsets_outside_the_template(rig):
 
 
 # ================================================================================= 4. the live loop's pipeline
-def _live_rows(compiled: bool, overrides: dict, seconds: float, scenario: str | None = None, source=None,
-               inhibit_at: int | None = None) -> np.ndarray:
-    """make_log's tick loop (as teleop.runner.run's tick) with the Python Pipeline + RowFiller, or with
-    teleop.control.pipeline.CompiledPipeline and its rows(): the rows it would log."""
-    from teleop.config import load
-    from teleop.control.pipeline import CompiledPipeline, Pipeline
-    from teleop.record.rows import RowFiller
-    from teleop.schema import row_dtype
-    from teleop.runner import Run
-
-    cfg = load(SCENARIOS / f"{scenario}.toml" if scenario else None, {k: str(v) for k, v in overrides.items()})
-    now = [0.0]
-    r = Run.build(cfg, clock=lambda: now[0])
-    if source is not None:
-        r = dataclasses.replace(r, source=source(lambda: now[0], r.robot.fk(r.q0)))
-    shaping = cfg.shaping.to_shaping_config()
-    if compiled:
-        pipe = CompiledPipeline(r.controller, r.sim, shaping)
-        filler = pipe.rows()
-    else:
-        pipe = Pipeline(r.controller, r.sim, shaping)
-        filler = RowFiller(r.robot.nq, r.robot.nv, cfg.ik.method, 0.0, 0)
-    filler.t0_mono, filler.t0_ns = 0.25, 1_700_000_000_000_000_000
-    dt = 1.0 / cfg.loop.rate_hz
-    n = int(round(seconds / dt))
-    rows = np.zeros(n, row_dtype(r.robot.nq, r.robot.nv))  # zeros: the assignment below copies fields, not padding
-    for k in range(n):
-        now[0] = t = k * dt
-        target = r.source.poll()
-        q = pipe.q
-        ref, q_cmd, status = pipe.step(target, t)
-        rows[k] = filler.fill(k, k + 3, t, 1e-6 * k, 2e-6 * k, target, ref, pipe.state, q, q_cmd, status)
-        if inhibit_at is not None and k == inhibit_at:
-            pipe.state.inhibit = True
-    return rows
-
-
 @pytest.mark.parametrize("case", [
     ({"ik.method": "dls"}, None, None, None),
     ({"ik.method": "pinv"}, "phone_30hz", None, None),
@@ -710,8 +674,8 @@ def test_the_live_compiled_pipeline_logs_the_python_pipelines_rows(case):
     """teleop run's tick on the compiled pipeline (runner.make_pipeline) and on the Python one: the same rows,
     byte for byte (q, commands, reference, goal, poses, errors, statuses, the target fields carried over)."""
     overrides, scenario, source, inhibit_at = case
-    a = _live_rows(False, overrides, 2.0, scenario, source, inhibit_at)
-    b = _live_rows(True, overrides, 2.0, scenario, source, inhibit_at)
+    a = live_rows(False, overrides, 2.0, scenario, source, inhibit_at)
+    b = live_rows(True, overrides, 2.0, scenario, source, inhibit_at)
     assert a.tobytes() == b.tobytes(), _first_row_difference(a, b)
     assert len(np.unique(a["status"])) > 1 and np.any(a["has_target"] == 1)
 

@@ -6,44 +6,14 @@ sessions, halts and resumes (the dls and pinv methods). Counts and values only, 
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
+from helpers import live_rows
 from teleop.ik import kernel as K
 
 pytestmark = pytest.mark.skipif(not K.available(), reason=f"the kernel is not built: {K.UNAVAILABLE}")
 pytest.importorskip("mujoco")
-
-
-def _rows(compiled: bool, overrides: dict, n: int) -> np.ndarray:
-    from teleop.config import load
-    from teleop.control.pipeline import CompiledPipeline, Pipeline
-    from teleop.record.rows import RowFiller
-    from teleop.runner import Run
-    from teleop.schema import row_dtype
-
-    cfg = load(None, {"sim.kind": "mujoco", **{k: str(v) for k, v in overrides.items()}})
-    now = [0.0]
-    r = Run.build(cfg, clock=lambda: now[0])
-    shaping = cfg.shaping.to_shaping_config()
-    if compiled:
-        pipe = CompiledPipeline(r.controller, r.sim, shaping)
-        filler = pipe.rows()
-    else:
-        pipe = Pipeline(r.controller, r.sim, shaping)
-        filler = RowFiller(r.robot.nq, r.robot.nv, cfg.ik.method, 0.0, 0)
-    filler.t0_mono, filler.t0_ns = 0.0, 1_700_000_000_000_000_000
-    dt = 1.0 / cfg.loop.rate_hz
-    rows = np.zeros(n, row_dtype(r.robot.nq, r.robot.nv))
-    for k in range(n):
-        now[0] = t = k * dt
-        target = r.source.poll()
-        q = pipe.q
-        ref, q_cmd, status = pipe.step(target, t)
-        rows[k] = filler.fill(k, k, t, 0.0, 0.0, target, ref, pipe.state, q, q_cmd, status)
-    return rows, r
 
 
 CASES = {
@@ -56,8 +26,8 @@ CASES = {
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_the_compiled_physics_chain_logs_the_python_chains_rows(name):
-    a, _ = _rows(False, CASES[name], 1500)
-    b, r = _rows(True, CASES[name], 1500)
+    overrides = {"sim.kind": "mujoco", **CASES[name]}
+    a, b = live_rows(False, overrides, 1.5), live_rows(True, overrides, 1.5)
     assert a.tobytes() == b.tobytes(), next(f for f in a.dtype.names if a[f].tobytes() != b[f].tobytes())
     assert np.abs(a["q"][-1] - a["q"][0]).max() > 1e-3  # the arm moved
     from teleop.control.pipeline import CompiledPipeline

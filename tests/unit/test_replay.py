@@ -787,8 +787,8 @@ def test_cut_short_anywhere_both_readers_agree(runs, logs, tmp_path):
                 assert not log.finalized and log.contiguous
                 assert _bits_of(log.q_cmd_joint) == _bits_of(full.q_cmd_joint[:log.ticks])
                 seen.add(log.ticks)
-            elif "no \"teleop\" metadata" in outcome[2]:  # cut before the metadata record (a short run's file)
-                assert frac < 0.1, outcome[2]
+            elif "no \"teleop\" metadata" in outcome[2]:  # cut inside the "teleop" metadata record (a short file)
+                assert int(len(data) * frac) < data.find(b"\x0b\x00\x00\x00fingerprint"), outcome[2]
             else:  # a chunk ending inside a tick: its last tick incomplete
                 assert "messages for" in outcome[2]
                 errors += 1
